@@ -1,0 +1,252 @@
+"""BatchedEnv: the torch-native core that owns the state and implements the step contract.
+
+The Gymnasium, PettingZoo and TorchRL faces all wrap this one class (DESIGN.md sections 3-4,
+SPEC.md section 6). It is assembled at construction from a dynamics model and a task chosen by
+config; ``step`` contains no branching on the model type.
+
+Host synchronisations (DESIGN.md section 5), each marked ``# host sync`` where it happens: the
+action finiteness check (off with ``check_actions=False``) and one ``done.any()`` per step that
+skips the reset work when no env finished.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from diffaero_envs.core.config import EnvConfig
+from diffaero_envs.core.validation import validate_action, validate_reset_mask
+from diffaero_envs.dynamics import make_dynamics
+from diffaero_envs.dynamics.base import tree_detach, tree_where
+from diffaero_envs.tasks.base import StepOutcome, Task
+
+
+class BatchedEnv:
+    """``num_envs`` worlds of one task, simulated as batched tensors on one device.
+
+    Args:
+        task_cls: the task class (e.g. :class:`~diffaero_envs.tasks.position_control.PositionControl`).
+        config: an instance of ``task_cls.config_cls``.
+
+    Public shapes squeeze the agent axis for single-agent tasks: actions ``[N, act_dim]``,
+    observations ``[N, obs_dim]``, rewards ``[N]``. Multi-agent tasks keep ``[N, A, ...]``.
+    """
+
+    def __init__(self, task_cls: type[Task], config: EnvConfig) -> None:
+        if not isinstance(config, task_cls.config_cls):
+            raise TypeError(f"{task_cls.__name__} needs a {task_cls.config_cls.__name__}, got {type(config).__name__}")
+        self.config = config
+        self.device = config.torch_device
+        self.dtype = config.torch_dtype
+        self.num_envs = int(config.num_envs)
+        self.model = make_dynamics(config.dynamics, config.dynamics_config())
+        self.task = task_cls(config, self.model, self.device, self.dtype)
+        self.n_agents = self.task.n_agents
+        self.multi_agent = getattr(self.task, "multi_agent", False)
+        self.action_dim = self.model.action_dim
+        self.obs_dim = self.task.obs_dim
+        self.state_dim = self.task.state_dim
+        self.max_steps = self.task.max_steps
+        self.dt = float(config.dt)
+        self.generator = torch.Generator(device=self.device)
+        seed = config.seed if config.seed is not None else int(np.random.SeedSequence().entropy % 2**63)
+        self.generator.manual_seed(seed)
+        self._seed = seed
+        self._transition = self._make_transition()
+        self._reset_rows(None)
+
+    # ------------------------------------------------------------------------------------------
+    # public API
+    # ------------------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[Tensor, dict]:
+        """Reset all envs (or ``options["reset_mask"]``) and render their first observation.
+
+        ``seed`` re-seeds the env's generator, so equal seeds give equal trajectories.
+        """
+        mask = None
+        if options:
+            unknown = set(options) - {"reset_mask"}
+            if unknown:
+                raise ValueError(f"unknown reset options {sorted(unknown)}; the only option is 'reset_mask'")
+            if options.get("reset_mask") is not None:
+                mask = validate_reset_mask(options["reset_mask"], self.num_envs, self.device)
+        if seed is not None:
+            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+                raise TypeError(f"seed must be an int, got {seed!r}")
+            self.generator.manual_seed(int(seed))
+            self._seed = int(seed)
+        self._reset_rows(mask)
+        obs = self._public(self.task.observe(self.state, self.task_state, self.last_action)).detach()
+        return obs, {"state": self.get_state()}
+
+    def step(self, action: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
+        """Advance every env by one control period with normalized actions in [-1, 1].
+
+        Returns ``(obs, reward, terminated, truncated, info)`` per DESIGN.md section 4.
+        """
+        a = validate_action(action, self._action_shape(), self.device, self.dtype, self.config.check_actions)
+        if not self.multi_agent:
+            a = a.unsqueeze(1)
+        if self.config.clip_actions:
+            a = a.clamp(-1.0, 1.0)
+        u = self.action_low + self.action_scale * (a + 1.0)
+        return self._advance(u, a)
+
+    def step_physical(self, action: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
+        """Step with a physical action (model units, no rescaling or clipping); benchmark parity."""
+        u = validate_action(action, self._action_shape(), self.device, self.dtype, self.config.check_actions)
+        if not self.multi_agent:
+            u = u.unsqueeze(1)
+        a = (u - self.action_low) / self.action_scale - 1.0
+        return self._advance(u, a)
+
+    def rescale_action(self, action: Tensor) -> Tensor:
+        """Map normalized actions in [-1, 1] to the per-env physical range."""
+        a = action if self.multi_agent else action.unsqueeze(1)
+        u = self.action_low + self.action_scale * (a + 1.0)
+        return u if self.multi_agent else u.squeeze(1)
+
+    @property
+    def action_high(self) -> Tensor:
+        """Per-env physical upper action bounds ``[N, A, act_dim]``."""
+        return self.action_low + 2.0 * self.action_scale
+
+    def detach(self) -> None:
+        """Cut the autograd graph of every env (learners call this between rollouts)."""
+        self.state = tree_detach(self.state)
+        self.task_state = tree_detach(self.task_state)
+        self.last_action = self.last_action.detach()
+
+    def get_obs(self, with_grad: bool = False) -> Tensor:
+        """The current observation (detached unless ``with_grad``)."""
+        obs = self._public(self.task.observe(self.state, self.task_state, self.last_action))
+        return obs if with_grad else obs.detach()
+
+    def get_state(self, with_grad: bool = False) -> Tensor:
+        """The current privileged state ``[N, S]`` (detached unless ``with_grad``)."""
+        state = self.task.privileged_state(self.state, self.task_state)
+        return state if with_grad else state.detach()
+
+    @property
+    def seed(self) -> int:
+        """The last seed given to the generator."""
+        return self._seed
+
+    # ------------------------------------------------------------------------------------------
+    # internals
+    # ------------------------------------------------------------------------------------------
+    def _action_shape(self) -> tuple[int, ...]:
+        if self.multi_agent:
+            return (self.num_envs, self.n_agents, self.action_dim)
+        return (self.num_envs, self.action_dim)
+
+    def _public(self, x: Tensor) -> Tensor:
+        """Drop the agent axis for single-agent tasks."""
+        return x if self.multi_agent else x.squeeze(1)
+
+    def _make_transition(self):
+        """The pure step core (dynamics + task), optionally compiled with ``torch.compile``."""
+        model, task = self.model, self.task
+
+        def transition(state, params, task_state, step_count, u, a):
+            heading = task.heading(state, task_state) if model.needs_heading else None
+            new_state = model.step(state, u, params, heading)
+            t = step_count + 1
+            outcome = task.evaluate(state, new_state, task_state, t)
+            final_obs = task.observe(new_state, outcome.task_state, a)
+            final_state = task.privileged_state(new_state, outcome.task_state)
+            return new_state, t, outcome, final_obs, final_state
+
+        if self.config.compile:
+            return torch.compile(transition, dynamic=False)
+        return transition
+
+    def _advance(self, u: Tensor, a: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
+        a_obs = a.detach()
+        state, t, outcome, final_obs, final_state = self._transition(
+            self.state, self.params, self.task_state, self.step_count, u, a_obs
+        )
+        outcome: StepOutcome
+        terminated, truncated = outcome.terminated, outcome.truncated
+        done = terminated | truncated
+        team_reward = outcome.reward.sum(-1)
+        episode_return = self.episode_return + team_reward
+        episode = {"return": episode_return, "length": t, "success": outcome.success}
+
+        self.state, self.task_state, self.step_count = state, outcome.task_state, t
+        self.episode_return, self.last_action = episode_return, a_obs
+
+        any_done = self.config.autoreset and bool(done.any())  # host sync: skip reset work
+        if any_done:
+            self._reset_rows(done)
+            obs = self.task.observe(self.state, self.task_state, self.last_action)
+        else:
+            obs = final_obs
+        obs = self._public(obs)
+        if not self.config.obs_with_grad:
+            obs = obs.detach()
+
+        info = {
+            "diff_reward": self._public(-outcome.loss),
+            "state": self.get_state(),
+            "success": outcome.success,
+            "reward_terms": {k: self._public(v) for k, v in outcome.reward_terms.items()},
+            "diff_reward_terms": {k: self._public(v.detach()) for k, v in outcome.loss_terms.items()},
+            "final_obs": self._public(final_obs),
+            "_final_obs": done,
+            "final_state": final_state,
+            "episode": episode,
+            "_episode": done,
+            "final_info": {"success": outcome.success, "episode": episode, "_episode": done},
+            "_final_info": done,
+            "reset_mask": done if self.config.autoreset else torch.zeros_like(done),
+        }
+        if self.multi_agent:
+            info["team_reward"] = team_reward
+            info["team_diff_reward"] = -outcome.loss.sum(-1)
+        reward = self._public(outcome.reward)
+        return obs, reward, terminated, truncated, info
+
+    def _reset_rows(self, mask: Tensor | None) -> None:
+        """Re-sample the episodes of ``mask`` rows (all rows when ``None``) with fresh state."""
+        n, a = self.num_envs, self.n_agents
+        start, task_state = self.task.sample(self.generator, n)
+        params = self.model.sample_params(self.generator, n, a, self.device, self.dtype)
+        state = self.model.initial_state(start, params)
+        zeros_t = torch.zeros(n, dtype=torch.long, device=self.device)
+        zeros_r = torch.zeros(n, dtype=self.dtype, device=self.device)
+        zeros_a = torch.zeros(n, a, self.action_dim, dtype=self.dtype, device=self.device)
+        if mask is None:
+            self.params, self.state, self.task_state = params, state, task_state
+            self.step_count, self.episode_return, self.last_action = zeros_t, zeros_r, zeros_a
+        else:
+            self.params = tree_where(mask, params, self.params)
+            self.state = tree_where(mask, state, self.state)
+            self.task_state = tree_where(mask, task_state, self.task_state)
+            self.step_count = torch.where(mask, zeros_t, self.step_count)
+            self.episode_return = torch.where(mask, zeros_r, self.episode_return)
+            self.last_action = torch.where(mask.view(n, 1, 1), zeros_a, self.last_action)
+        lo, hi = self.model.action_bounds(self.params)
+        self.action_low = lo
+        self.action_scale = 0.5 * (hi - lo)
+
+    def snapshot(self) -> dict[str, Any]:
+        """Detached copies of everything a step may change (for tests and debugging)."""
+        def copy(tree):
+            return dataclasses.replace(tree, **{
+                f.name: (None if getattr(tree, f.name) is None else getattr(tree, f.name).detach().clone())
+                for f in dataclasses.fields(tree)
+            })
+
+        return {
+            "state": copy(self.state),
+            "params": copy(self.params),
+            "task_state": copy(self.task_state),
+            "step_count": self.step_count.clone(),
+            "episode_return": self.episode_return.clone(),
+            "generator": self.generator.get_state().clone(),
+        }

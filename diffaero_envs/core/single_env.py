@@ -1,0 +1,80 @@
+"""The numpy one-world view returned by ``gym.make`` (CPU, float32, passes ``check_env``)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from diffaero_envs.core.batched_env import BatchedEnv
+from diffaero_envs.core.config import build_config
+from diffaero_envs.core.spaces import single_action_space, single_observation_space, single_state_space
+from diffaero_envs.tasks.base import Task
+
+_FORCED = {"num_envs": 1, "device": "cpu", "autoreset": False}
+
+
+class DiffAeroEnv(gym.Env):
+    """One world on the CPU with numpy observations and actions.
+
+    Episodes end with ``terminated`` or ``truncated``; call :meth:`reset` afterwards (no
+    autoreset, as ``gym.Env`` expects). ``info`` holds numpy copies of the batched env's keys
+    (``diff_reward`` as a float, ``state``, ``success``, ``reward_terms``).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, task_cls: type[Task], env_id: str = "", render_mode: str | None = None, **kwargs: Any) -> None:
+        for key, value in _FORCED.items():
+            if key in kwargs and kwargs[key] != value:
+                raise ValueError(
+                    f"gym.make gives a one-world CPU view, so {key}={kwargs[key]!r} is not allowed; "
+                    f"use gym.make_vec(id, num_envs=..., device=...) for batched or GPU envs"
+                )
+            kwargs[key] = value
+        if render_mode is not None:
+            raise ValueError(f"render_mode {render_mode!r} is not supported yet; use None")
+        self.render_mode = render_mode
+        config = build_config(task_cls.config_cls, kwargs, env_id)
+        self.core = BatchedEnv(task_cls, config)
+        self.action_space = single_action_space(self.core)
+        self.observation_space = single_observation_space(self.core)
+        self.state_space = single_state_space(self.core)
+        self.max_episode_steps = self.core.max_steps
+        self._needs_reset = True
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        """Start a new episode; ``seed`` re-seeds both ``np_random`` and the torch generator."""
+        super().reset(seed=seed)
+        if options:
+            raise ValueError(f"reset options {sorted(options)} are not supported by the one-world view")
+        obs, info = self.core.reset(seed=seed)
+        self._needs_reset = False
+        return _np(obs[0]), {"state": _np(info["state"][0])}
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
+        """Step with a normalized action of shape ``(act_dim,)``."""
+        if self._needs_reset:
+            raise RuntimeError("the episode has ended (or never started); call reset() first")
+        batched = action[None] if isinstance(action, (np.ndarray, torch.Tensor)) else [action]
+        with torch.no_grad():
+            obs, reward, terminated, truncated, info = self.core.step(batched)
+        term, trunc = bool(terminated[0]), bool(truncated[0])
+        self._needs_reset = term or trunc
+        out_info = {
+            "diff_reward": float(info["diff_reward"][0]),
+            "state": _np(info["state"][0]),
+            "success": bool(info["success"][0]),
+            "reward_terms": {k: float(v[0]) for k, v in info["reward_terms"].items()},
+        }
+        return _np(obs[0]), float(reward[0]), term, trunc, out_info
+
+    def close(self) -> None:
+        """Nothing to release."""
+        super().close()
+
+
+def _np(x: torch.Tensor) -> np.ndarray:
+    return x.detach().cpu().numpy().astype(np.float32, copy=True)

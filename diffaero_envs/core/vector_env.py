@@ -1,0 +1,78 @@
+"""The batched Gymnasium ``VectorEnv`` over :class:`BatchedEnv` (torch in, torch out)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+from torch import Tensor
+
+from diffaero_envs.core.batched_env import BatchedEnv
+from diffaero_envs.core.config import build_config
+from diffaero_envs.core.spaces import single_action_space, single_observation_space, single_state_space
+from diffaero_envs.tasks.base import Task
+
+
+class DiffAeroVectorEnv(VectorEnv):
+    """``gym.make_vec(id, num_envs=N, device=...)``: N worlds as torch tensors on one device.
+
+    Values are torch tensors on ``device`` (a documented deviation from Gymnasium's numpy
+    default). Same-step autoreset: the observation returned for a finished env is the first
+    observation of its new episode; the terminal one is in ``info["final_obs"]`` with mask
+    ``info["_final_obs"]``. ``info["diff_reward"]`` is the differentiable reward; see
+    :class:`BatchedEnv` and DESIGN.md section 4 for every info key.
+    """
+
+    def __init__(self, task_cls: type[Task], env_id: str = "", **kwargs: Any) -> None:
+        kwargs.setdefault("num_envs", 1)
+        config = build_config(task_cls.config_cls, kwargs, env_id)
+        self.core = BatchedEnv(task_cls, config)
+        self.num_envs = self.core.num_envs
+        self.device = self.core.device
+        mode = AutoresetMode.SAME_STEP if config.autoreset else AutoresetMode.DISABLED
+        self.autoreset_mode = mode
+        self.metadata = {"autoreset_mode": mode, "render_modes": [], "torch": True}
+        self.render_mode = None
+        self.single_action_space = single_action_space(self.core)
+        self.single_observation_space = single_observation_space(self.core)
+        self.single_state_space = single_state_space(self.core)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.state_space = batch_space(self.single_state_space, self.num_envs)
+        self.max_episode_steps = self.core.max_steps
+        self.closed = False
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Tensor, dict]:
+        """Reset all envs (or ``options["reset_mask"]``); ``seed`` re-seeds the generator."""
+        super().reset(seed=seed)
+        return self.core.reset(seed=seed, options=options)
+
+    def step(self, actions: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
+        """Step all envs with normalized actions ``[N, act_dim]`` in [-1, 1]."""
+        return self.core.step(actions)
+
+    def step_physical(self, actions: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
+        """Step with physical actions (benchmark parity, SPEC.md section 11)."""
+        return self.core.step_physical(actions)
+
+    def detach(self) -> None:
+        """Cut the autograd graph of every env."""
+        self.core.detach()
+
+    def get_obs(self, with_grad: bool = False) -> Tensor:
+        """Current observation of every env."""
+        return self.core.get_obs(with_grad)
+
+    def get_state(self, with_grad: bool = False) -> Tensor:
+        """Current privileged state of every env ``[N, S]``."""
+        return self.core.get_state(with_grad)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The env dtype."""
+        return self.core.dtype
+
+    def close_extras(self, **kwargs: Any) -> None:
+        """Nothing to release: all state is tensors."""

@@ -1,0 +1,292 @@
+"""Shared pieces of the dynamics models: parameter tables, integrators, gradient decay.
+
+A dynamics model (SPEC.md section 3) is an object that holds its configuration and exposes a
+pure ``step(state, action, params) -> state`` over a frozen state dataclass whose fields are
+shaped ``[N, A, ...]`` (N envs, A agents). The env owns the state and the per-env parameters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, ClassVar, TypeVar
+
+import torch
+from torch import Tensor
+
+GRAVITY = 9.81  # m/s^2, world z-up: gravity vector (0, 0, -GRAVITY)
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One physical parameter: its default, its per-episode randomization range and its limits.
+
+    ``minimum`` is the smallest physical value (``positive=True`` makes it exclusive), used to
+    reject non-physical overrides such as a negative mass.
+    """
+
+    default: float
+    low: float
+    high: float
+    unit: str = ""
+    doc: str = ""
+    minimum: float = 0.0
+    positive: bool = True
+
+    def with_override(self, name: str, value: float | tuple[float, float]) -> ParamSpec:
+        """Return a spec fixed at ``value`` (a number) or randomized in ``value = (min, max)``."""
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            low = high = default = float(value)
+        elif isinstance(value, (tuple, list)) and len(value) == 2:
+            low, high = float(value[0]), float(value[1])
+            if low > high:
+                raise ValueError(f"dynamics_params[{name!r}] = {value}: min must be <= max")
+            default = min(max(self.default, low), high)
+        else:
+            raise TypeError(
+                f"dynamics_params[{name!r}] must be a number or a (min, max) pair, got {value!r}"
+            )
+        for v in (low, high):
+            if not math.isfinite(v):
+                raise ValueError(f"dynamics_params[{name!r}] = {value}: values must be finite")
+            bad = v <= self.minimum if self.positive else v < self.minimum
+            if bad:
+                relation = ">" if self.positive else ">="
+                raise ValueError(
+                    f"dynamics_params[{name!r}] = {value} is not physical: {name} must be "
+                    f"{relation} {self.minimum} {self.unit}".rstrip()
+                )
+        return dataclasses.replace(self, default=default, low=low, high=high)
+
+
+def apply_param_overrides(
+    specs: Mapping[str, ParamSpec], overrides: Mapping[str, Any] | None, model: str
+) -> dict[str, ParamSpec]:
+    """Merge user overrides into a model's parameter table, rejecting unknown names."""
+    merged = dict(specs)
+    for name, value in (overrides or {}).items():
+        if name not in merged:
+            import difflib
+
+            close = difflib.get_close_matches(name, list(merged), n=1)
+            hint = f" Did you mean {close[0]!r}?" if close else ""
+            raise KeyError(
+                f"unknown dynamics parameter {name!r} for dynamics={model!r}.{hint} "
+                f"Valid names: {sorted(merged)}"
+            )
+        merged[name] = merged[name].with_override(name, value)
+    return merged
+
+
+def sample_params(
+    params_cls: type[T],
+    specs: Mapping[str, ParamSpec],
+    randomize: bool,
+    generator: torch.Generator,
+    shape: tuple[int, int],
+    device: torch.device,
+    dtype: torch.dtype,
+) -> T:
+    """Draw one value per env and agent for every parameter of ``params_cls``.
+
+    One full-batch uniform draw ``[P, N, A]`` covers all P parameters, so the generator advances
+    by the same amount whether or not randomization is on, and resets stay loop-free (the env
+    merges the rows it resets with ``torch.where``).
+    """
+    names = [f.name for f in dataclasses.fields(params_cls)]
+    u = torch.rand((len(names), *shape), generator=generator, device=device, dtype=dtype)
+    values = {}
+    for i, name in enumerate(names):
+        spec = specs[name]
+        if randomize and spec.high > spec.low:
+            values[name] = spec.low + (spec.high - spec.low) * u[i]
+        else:
+            values[name] = torch.full(shape, spec.default, device=device, dtype=dtype)
+    return params_cls(**values)
+
+
+def tree_where(mask: Tensor, new: T, old: T) -> T:
+    """Field-wise ``torch.where(mask, new, old)`` over a dataclass of ``[N, ...]`` tensors.
+
+    ``mask`` is ``[N]`` bool; fields that are ``None`` stay ``None``.
+    """
+    out = {}
+    for f in dataclasses.fields(old):
+        a, b = getattr(new, f.name), getattr(old, f.name)
+        if b is None:
+            out[f.name] = None
+            continue
+        m = mask.view(mask.shape[0], *([1] * (b.dim() - 1)))
+        out[f.name] = torch.where(m, a, b)
+    return type(old)(**out)
+
+
+def tree_map(fn: Callable[[Tensor], Tensor], tree: T) -> T:
+    """Apply ``fn`` to every tensor field of a dataclass (``None`` fields stay ``None``)."""
+    return type(tree)(
+        **{
+            f.name: (None if getattr(tree, f.name) is None else fn(getattr(tree, f.name)))
+            for f in dataclasses.fields(tree)
+        }
+    )
+
+
+def tree_detach(tree: T) -> T:
+    """Detach every tensor field of a dataclass."""
+    return tree_map(Tensor.detach, tree)
+
+
+class _GradDecay(torch.autograd.Function):
+    """Identity in the forward pass; multiplies the incoming gradient by ``factor`` backwards."""
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, factor: float) -> Tensor:
+        ctx.factor = factor
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None]:
+        return grad * ctx.factor, None
+
+
+def grad_decay(x: Tensor, alpha: float, dt: float) -> Tensor:
+    """The gradient-decay identity ``G_α`` of SPEC.md 3.1 (backward scale ``exp(−α dt)``).
+
+    A no-op when α <= 0, when grad mode is off, or when x carries no graph.
+    """
+    if alpha <= 0.0 or not torch.is_grad_enabled() or not x.requires_grad:
+        return x
+    return _GradDecay.apply(x, math.exp(-alpha * dt))
+
+
+State = tuple[Tensor, ...]
+Derivative = Callable[[State], State]
+
+
+def euler_step(f: Derivative, x: State, h: float) -> State:
+    """Explicit Euler ``x' = x + h f(x)`` over a tuple of tensors."""
+    k = f(x)
+    return tuple(xi + h * ki for xi, ki in zip(x, k, strict=True))
+
+
+def rk4_step(f: Derivative, x: State, h: float) -> State:
+    """Classical 4-stage Runge-Kutta over a tuple of tensors (SPEC.md 2.3)."""
+    k1 = f(x)
+    k2 = f(tuple(xi + (0.5 * h) * ki for xi, ki in zip(x, k1, strict=True)))
+    k3 = f(tuple(xi + (0.5 * h) * ki for xi, ki in zip(x, k2, strict=True)))
+    k4 = f(tuple(xi + h * ki for xi, ki in zip(x, k3, strict=True)))
+    return tuple(
+        xi + (h / 6.0) * (a + 2.0 * (b + c) + d)
+        for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True)
+    )
+
+
+INTEGRATORS: dict[str, Callable[[Derivative, State, float], State]] = {
+    "rk4": rk4_step,
+    "euler": euler_step,
+}
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    """Options of the dynamics models (SPEC.md section 3 and section 8's constructor kwargs).
+
+    ``None`` means "the model's default". Options that belong to one model only
+    (``rotor_limits`` for ``quad``, ``rate_tau`` for ``simple_quad``, ...) raise if set for
+    another model.
+    """
+
+    dt: float = 1.0 / 30.0  # control period [s]
+    integrator: str = "rk4"  # "rk4" | "euler" (pmd ignores it: one explicit update)
+    n_substeps: int = 1  # physics sub-steps per control step
+    alpha: float | None = None  # gradient decay rate [1/s]; None = model default
+    randomize: bool = True  # per-episode domain randomization of every parameter
+    dynamics_preset: str = "default"  # "default" | "crazyflie2" (quadrotor family)
+    dynamics_params: Mapping[str, Any] | None = None  # name -> value or (min, max)
+    action_frame: str | None = None  # point mass: "local" (default) | "world"
+    align_yaw: str | None = None  # point mass: "vel_ema" (default) | "velocity" | "target"
+    controller_params: str | None = None  # quad: "nominal" (default) | "true"
+    rotor_limits: bool | None = None  # quad: per-rotor thrust limits (preset default)
+    motor_tau: float | None = None  # quad: motor lag time constant [s], 0 = off
+    drag: bool | None = None  # simple_quad: linear drag on/off (default off)
+    rate_tau: float | None = None  # simple_quad: body-rate lag [s], 0 = off
+
+
+class DynamicsModel:
+    """Base class of the dynamics models.
+
+    Subclasses set the class attributes, define ``params_cls`` (a dataclass of ``[N, A]``
+    tensors) and ``param_specs``, and implement :meth:`initial_state`, :meth:`step`,
+    :meth:`action_bounds` and :meth:`hover_action`.
+    """
+
+    name: ClassVar[str]
+    family: ClassVar[str]  # "point_mass" | "quadrotor": picks observation/reward layouts
+    state_dim: ClassVar[int]
+    action_dim: ClassVar[int]
+    default_alpha: ClassVar[float]
+    params_cls: ClassVar[type]
+    own_options: ClassVar[tuple[str, ...]] = ()
+
+    def __init__(self, config: DynamicsConfig, specs: Mapping[str, ParamSpec]) -> None:
+        _check_foreign_options(self.name, config, self.own_options)
+        if config.integrator not in INTEGRATORS:
+            raise ValueError(f"integrator must be one of {sorted(INTEGRATORS)}, got {config.integrator!r}")
+        if not (isinstance(config.n_substeps, int) and config.n_substeps >= 1):
+            raise ValueError(f"n_substeps must be an integer >= 1, got {config.n_substeps!r}")
+        if not (config.dt > 0 and math.isfinite(config.dt)):
+            raise ValueError(f"dt must be a positive finite number of seconds, got {config.dt!r}")
+        self.config = config
+        self.dt = float(config.dt)
+        self.h = self.dt / config.n_substeps
+        self.n_substeps = config.n_substeps
+        self.alpha = self.default_alpha if config.alpha is None else float(config.alpha)
+        self.integrate_fn = INTEGRATORS[config.integrator]
+        self.param_specs = apply_param_overrides(specs, config.dynamics_params, self.name)
+
+    def sample_params(
+        self,
+        generator: torch.Generator,
+        num_envs: int,
+        n_agents: int,
+        device: torch.device,
+        dtype: torch.dtype,
+    ) -> Any:
+        """Per-env, per-agent parameters for new episodes (defaults if randomization is off)."""
+        return sample_params(
+            self.params_cls,
+            self.param_specs,
+            self.config.randomize,
+            generator,
+            (num_envs, n_agents),
+            device,
+            dtype,
+        )
+
+    def decay(self, x: Tensor) -> Tensor:
+        """Apply this model's gradient decay to one post-step state tensor."""
+        return grad_decay(x, self.alpha, self.dt)
+
+
+_OPTION_OWNERS = {
+    "action_frame": ("pmc", "pmd"),
+    "align_yaw": ("pmc", "pmd"),
+    "controller_params": ("quad",),
+    "rotor_limits": ("quad",),
+    "motor_tau": ("quad",),
+    "drag": ("simple_quad",),
+    "rate_tau": ("simple_quad",),
+}
+
+
+def _check_foreign_options(model: str, config: DynamicsConfig, own: tuple[str, ...]) -> None:
+    for option, owners in _OPTION_OWNERS.items():
+        if getattr(config, option) is not None and model not in owners:
+            raise ValueError(
+                f"option {option}={getattr(config, option)!r} applies to dynamics in {owners}, "
+                f"not to dynamics={model!r}; remove it or choose one of those models"
+            )

@@ -1,0 +1,45 @@
+"""The one registration table: env id -> task class (DESIGN.md section 2).
+
+Importing :mod:`diffaero_envs` registers every id with Gymnasium, with both an ``entry_point``
+(the numpy one-world view for ``gym.make``) and a ``vector_entry_point`` (the batched torch env
+for ``gym.make_vec``).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any
+
+import gymnasium as gym
+
+from diffaero_envs.core.single_env import DiffAeroEnv
+from diffaero_envs.core.vector_env import DiffAeroVectorEnv
+from diffaero_envs.tasks.base import Task
+from diffaero_envs.tasks.position_control import PositionControl
+
+ENV_TABLE: dict[str, type[Task]] = {
+    "DiffAero/PositionControl-v0": PositionControl,
+}
+
+
+def make_single(env_id: str, **kwargs: Any) -> DiffAeroEnv:
+    """Entry point of ``gym.make(env_id)``: the one-world numpy view."""
+    return DiffAeroEnv(ENV_TABLE[env_id], env_id=env_id, **kwargs)
+
+
+def make_vector(env_id: str, num_envs: int = 1, **kwargs: Any) -> DiffAeroVectorEnv:
+    """Entry point of ``gym.make_vec(env_id, num_envs=N)``: the batched torch env."""
+    return DiffAeroVectorEnv(ENV_TABLE[env_id], env_id=env_id, num_envs=num_envs, **kwargs)
+
+
+def register_all() -> None:
+    """Register every id of :data:`ENV_TABLE` with Gymnasium (idempotent)."""
+    for env_id in ENV_TABLE:
+        if env_id in gym.registry:
+            continue
+        gym.register(
+            id=env_id,
+            entry_point=partial(make_single, env_id),
+            vector_entry_point=partial(make_vector, env_id),
+            disable_env_checker=False,
+        )

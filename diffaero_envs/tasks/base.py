@@ -1,0 +1,139 @@
+"""The Task protocol and shared reward terms (SPEC.md 7.1).
+
+A task owns episode sampling for the whole batch (the env merges the rows it resets), the
+observation, the privileged state, the two reward channels as named weighted terms,
+termination, truncation and success. It never owns the dynamics state: the env passes it in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from diffaero_envs.core.config import EnvConfig
+from diffaero_envs.dynamics.base import DynamicsModel
+
+NORM_EPS_SQ = 1e-12  # squared-norm floor: keeps d‖x‖/dx finite at x = 0
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    """What a task reports for one step, evaluated on the post-step, pre-reset state.
+
+    Term dictionaries map a term name to ``[N, A]`` values (unweighted). ``loss`` carries the
+    graph; everything else is detached.
+    """
+
+    loss: Tensor  # [N, A] weighted differentiable loss ℓ
+    reward: Tensor  # [N, A] non-differentiable reward r (detached)
+    loss_terms: dict[str, Tensor]  # name -> [N, A], graph-carrying
+    reward_terms: dict[str, Tensor]  # name -> [N, A], detached
+    terminated: Tensor  # [N] bool
+    truncated: Tensor  # [N] bool, already masked by ~terminated
+    success: Tensor  # [N] bool
+    task_state: Any  # the task state after this step's events (e.g. arrival time)
+
+
+class Task:
+    """Base class of the tasks; subclasses implement the methods below.
+
+    ``observe``, ``privileged_state`` and ``evaluate`` are pure functions of their inputs and are
+    called with grad mode on or off; they never mutate anything.
+    """
+
+    config_cls: ClassVar[type[EnvConfig]]
+    max_time: float  # seconds until the time limit
+    obs_dim: int
+    state_dim: int
+
+    def __init__(self, config: EnvConfig, model: DynamicsModel, device: torch.device, dtype: torch.dtype) -> None:
+        self.config = config
+        self.model = model
+        self.device = device
+        self.dtype = dtype
+        self.dt = float(config.dt)
+        self.n_agents = 1
+
+    @property
+    def max_steps(self) -> int:
+        """Episode step limit ``round(max_time / dt)`` unless ``max_episode_steps`` overrides it."""
+        if self.config.max_episode_steps is not None:
+            return int(self.config.max_episode_steps)
+        return int(round(self.max_time / self.dt))
+
+    def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Finite per-entry bounds ``(low, high)`` of one agent's observation vector."""
+        raise NotImplementedError
+
+    def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Finite per-entry bounds of the privileged state."""
+        bound = np.full(self.state_dim, 1e4, dtype=np.float32)
+        return -bound, bound
+
+    def sample(self, generator: torch.Generator, num_envs: int) -> tuple[Tensor, Any]:
+        """Draw new episodes for all ``num_envs`` rows: start positions ``[N, A, 3]`` and task state."""
+        raise NotImplementedError
+
+    def heading(self, state: Any, task_state: Any) -> Tensor | None:
+        """Heading vector for point-mass yaw alignment (``align_yaw='target'``), ``[N, A, 3]``."""
+        return None
+
+    def observe(self, state: Any, task_state: Any, last_action: Tensor) -> Tensor:
+        """Observation ``[N, A, D]`` (graph-carrying where SPEC.md says so)."""
+        raise NotImplementedError
+
+    def privileged_state(self, state: Any, task_state: Any) -> Tensor:
+        """Privileged critic state ``[N, S]``."""
+        raise NotImplementedError
+
+    def evaluate(
+        self,
+        prev_state: Any,
+        state: Any,
+        task_state: Any,
+        step_count: Tensor,
+    ) -> StepOutcome:
+        """Events, termination, truncation, success and both reward channels for one step."""
+        raise NotImplementedError
+
+
+def safe_norm(x: Tensor) -> Tensor:
+    """‖x‖ over the last axis of 3-vectors, with a finite gradient at 0."""
+    ax, ay, az = x.unbind(-1)
+    return (ax * ax + ay * ay + az * az).clamp_min(NORM_EPS_SQ).sqrt()
+
+
+def squared_norm(x: Tensor) -> Tensor:
+    """‖x‖² over the last axis of 3-vectors."""
+    ax, ay, az = x.unbind(-1)
+    return ax * ax + ay * ay + az * az
+
+
+def smooth_l1_of_norm(x: Tensor) -> Tensor:
+    """ρ(‖x‖) with ρ the Huber loss, β = 1: ``‖x‖²/2`` below 1, ``‖x‖ − 1/2`` above."""
+    sq = squared_norm(x)
+    return torch.where(sq < 1.0, 0.5 * sq, sq.clamp_min(NORM_EPS_SQ).sqrt() - 0.5)
+
+
+def target_velocity(position: Tensor, target: Tensor, v_max: Tensor) -> Tensor:
+    """``(p* − p) / max(‖p* − p‖ / v_max, 1)`` (detached), ``[N, A, 3]``."""
+    delta = (target - position).detach()
+    scale = (safe_norm(delta) / v_max).clamp_min(1.0)
+    return delta / scale.unsqueeze(-1)
+
+
+def weighted_sum(terms: dict[str, Tensor], weights: dict[str, float]) -> Tensor:
+    """``Σ_k w_k term_k`` over the weights' keys (terms absent from ``weights`` are ignored)."""
+    total = None
+    for name, w in weights.items():
+        if w == 0.0:
+            continue
+        value = w * terms[name]
+        total = value if total is None else total + value
+    if total is None:
+        return torch.zeros_like(next(iter(terms.values())))
+    return total
