@@ -29,16 +29,20 @@ class BatchedEnv:
     """``num_envs`` worlds of one task, simulated as batched tensors on one device.
 
     Args:
-        task_cls: the task class (e.g. :class:`~diffaero_envs.tasks.position_control.PositionControl`).
+        task_cls: the task class, e.g. ``PositionControl``.
         config: an instance of ``task_cls.config_cls``.
 
     Public shapes squeeze the agent axis for single-agent tasks: actions ``[N, act_dim]``,
     observations ``[N, obs_dim]``, rewards ``[N]``. Multi-agent tasks keep ``[N, A, ...]``.
+
     """
 
     def __init__(self, task_cls: type[Task], config: EnvConfig) -> None:
         if not isinstance(config, task_cls.config_cls):
-            raise TypeError(f"{task_cls.__name__} needs a {task_cls.config_cls.__name__}, got {type(config).__name__}")
+            raise TypeError(
+                f"{task_cls.__name__} needs a {task_cls.config_cls.__name__}, "
+                f"got {type(config).__name__}"
+            )
         self.config = config
         self.device = config.torch_device
         self.dtype = config.torch_dtype
@@ -53,10 +57,14 @@ class BatchedEnv:
         self.max_steps = self.task.max_steps
         self.dt = float(config.dt)
         self.generator = torch.Generator(device=self.device)
-        seed = config.seed if config.seed is not None else int(np.random.SeedSequence().entropy % 2**63)
+        seed = (
+            config.seed
+            if config.seed is not None
+            else int(np.random.SeedSequence().entropy % 2**63)
+        )
         self.generator.manual_seed(seed)
         self._seed = seed
-        self._transition = self._make_transition()
+        self._make_cores()
         self._reset_rows(None)
 
     # ------------------------------------------------------------------------------------------
@@ -71,7 +79,9 @@ class BatchedEnv:
         if options:
             unknown = set(options) - {"reset_mask"}
             if unknown:
-                raise ValueError(f"unknown reset options {sorted(unknown)}; the only option is 'reset_mask'")
+                raise ValueError(
+                    f"unknown reset options {sorted(unknown)}; the only option is 'reset_mask'"
+                )
             if options.get("reset_mask") is not None:
                 mask = validate_reset_mask(options["reset_mask"], self.num_envs, self.device)
         if seed is not None:
@@ -79,16 +89,17 @@ class BatchedEnv:
                 raise TypeError(f"seed must be an int, got {seed!r}")
             self.generator.manual_seed(int(seed))
             self._seed = int(seed)
-        self._reset_rows(mask)
-        obs = self._public(self.task.observe(self.state, self.task_state, self.last_action)).detach()
-        return obs, {"state": self.get_state()}
+        obs, priv = self._reset_rows(mask)
+        return self._public(obs).detach(), {"state": priv.detach()}
 
     def step(self, action: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
         """Advance every env by one control period with normalized actions in [-1, 1].
 
         Returns ``(obs, reward, terminated, truncated, info)`` per DESIGN.md section 4.
         """
-        a = validate_action(action, self._action_shape(), self.device, self.dtype, self.config.check_actions)
+        a = validate_action(
+            action, self._action_shape(), self.device, self.dtype, self.config.check_actions
+        )
         if not self.multi_agent:
             a = a.unsqueeze(1)
         if self.config.clip_actions:
@@ -98,7 +109,9 @@ class BatchedEnv:
 
     def step_physical(self, action: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
         """Step with a physical action (model units, no rescaling or clipping); benchmark parity."""
-        u = validate_action(action, self._action_shape(), self.device, self.dtype, self.config.check_actions)
+        u = validate_action(
+            action, self._action_shape(), self.device, self.dtype, self.config.check_actions
+        )
         if not self.multi_agent:
             u = u.unsqueeze(1)
         a = (u - self.action_low) / self.action_scale - 1.0
@@ -119,17 +132,29 @@ class BatchedEnv:
         """Cut the autograd graph of every env (learners call this between rollouts)."""
         self.state = tree_detach(self.state)
         self.task_state = tree_detach(self.task_state)
-        self.last_action = self.last_action.detach()
+        self.counters = tree_detach(self.counters)
 
     def get_obs(self, with_grad: bool = False) -> Tensor:
         """The current observation (detached unless ``with_grad``)."""
-        obs = self._public(self.task.observe(self.state, self.task_state, self.last_action))
+        obs = self._public(
+            self.task.observe(self.state, self.task_state, self.counters.last_action)
+        )
         return obs if with_grad else obs.detach()
 
     def get_state(self, with_grad: bool = False) -> Tensor:
         """The current privileged state ``[N, S]`` (detached unless ``with_grad``)."""
         state = self.task.privileged_state(self.state, self.task_state)
         return state if with_grad else state.detach()
+
+    @property
+    def step_count(self) -> Tensor:
+        """Steps taken in each env's current episode ``[N]`` (long)."""
+        return self.counters.step_count
+
+    @property
+    def episode_return(self) -> Tensor:
+        """Sum of rewards in each env's current episode ``[N]``."""
+        return self.counters.episode_return
 
     @property
     def seed(self) -> int:
@@ -148,9 +173,14 @@ class BatchedEnv:
         """Drop the agent axis for single-agent tasks."""
         return x if self.multi_agent else x.squeeze(1)
 
-    def _make_transition(self):
-        """The pure step core (dynamics + task), optionally compiled with ``torch.compile``."""
+    def _make_cores(self) -> None:
+        """Build the two pure cores (step transition, masked reset), compiled if asked.
+
+        Random draws happen eagerly outside them, so eager and compiled runs consume the
+        generator identically.
+        """
         model, task = self.model, self.task
+        randomizes = model.randomizes
 
         def transition(state, params, task_state, step_count, u, a):
             heading = task.heading(state, task_state) if model.needs_heading else None
@@ -161,41 +191,55 @@ class BatchedEnv:
             final_state = task.privileged_state(new_state, outcome.task_state)
             return new_state, t, outcome, final_obs, final_state
 
+        def masked_reset(mask, task_noise, param_noise, state, params, task_state, counters):
+            start, new_task_state = task.episodes_from_noise(task_noise)
+            new_params = model.params_from_noise(param_noise) if randomizes else params
+            new_state = model.initial_state(start, new_params)
+            if randomizes:
+                params = tree_where(mask, new_params, params)
+            state = tree_where(mask, new_state, state)
+            task_state = tree_where(mask, new_task_state, task_state)
+            counters = tree_where(mask, _Counters.zeros_like(counters), counters)
+            obs = task.observe(state, task_state, counters.last_action)
+            priv = task.privileged_state(state, task_state)
+            return state, params, task_state, counters, obs, priv
+
+        self._transition = transition
+        self._masked_reset = masked_reset
         if self.config.compile:
-            return torch.compile(transition, dynamic=False)
-        return transition
+            self._transition = torch.compile(transition, dynamic=False)
+            self._masked_reset = torch.compile(masked_reset, dynamic=False)
 
     def _advance(self, u: Tensor, a: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
         a_obs = a.detach()
         state, t, outcome, final_obs, final_state = self._transition(
-            self.state, self.params, self.task_state, self.step_count, u, a_obs
+            self.state, self.params, self.task_state, self.counters.step_count, u, a_obs
         )
         outcome: StepOutcome
         terminated, truncated = outcome.terminated, outcome.truncated
         done = terminated | truncated
         team_reward = outcome.reward.sum(-1)
-        episode_return = self.episode_return + team_reward
+        episode_return = self.counters.episode_return + team_reward
         episode = {"return": episode_return, "length": t, "success": outcome.success}
+        self.state, self.task_state = state, outcome.task_state
+        self.counters = _Counters(t, episode_return, a_obs)
 
-        self.state, self.task_state, self.step_count = state, outcome.task_state, t
-        self.episode_return, self.last_action = episode_return, a_obs
-
-        any_done = self.config.autoreset and bool(done.any())  # host sync: skip reset work
-        if any_done:
-            self._reset_rows(done)
-            obs = self.task.observe(self.state, self.task_state, self.last_action)
+        if self.config.autoreset and bool(done.any()):  # host sync: skip reset work
+            obs, priv = self._reset_rows(done)
         else:
-            obs = final_obs
+            obs, priv = final_obs, final_state
         obs = self._public(obs)
         if not self.config.obs_with_grad:
             obs = obs.detach()
 
         info = {
             "diff_reward": self._public(-outcome.loss),
-            "state": self.get_state(),
+            "state": priv.detach(),
             "success": outcome.success,
             "reward_terms": {k: self._public(v) for k, v in outcome.reward_terms.items()},
-            "diff_reward_terms": {k: self._public(v.detach()) for k, v in outcome.loss_terms.items()},
+            "diff_reward_terms": {
+                k: self._public(v.detach()) for k, v in outcome.loss_terms.items()
+            },
             "final_obs": self._public(final_obs),
             "_final_obs": done,
             "final_state": final_state,
@@ -211,42 +255,83 @@ class BatchedEnv:
         reward = self._public(outcome.reward)
         return obs, reward, terminated, truncated, info
 
-    def _reset_rows(self, mask: Tensor | None) -> None:
-        """Re-sample the episodes of ``mask`` rows (all rows when ``None``) with fresh state."""
+    def _reset_rows(self, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Re-sample the episodes of ``mask`` rows (all rows when ``None``) with fresh state.
+
+        Returns the new observation ``[N, A, D]`` and privileged state ``[N, S]``.
+        """
         n, a = self.num_envs, self.n_agents
-        start, task_state = self.task.sample(self.generator, n)
-        params = self.model.sample_params(self.generator, n, a, self.device, self.dtype)
-        state = self.model.initial_state(start, params)
-        zeros_t = torch.zeros(n, dtype=torch.long, device=self.device)
-        zeros_r = torch.zeros(n, dtype=self.dtype, device=self.device)
-        zeros_a = torch.zeros(n, a, self.action_dim, dtype=self.dtype, device=self.device)
-        if mask is None:
-            self.params, self.state, self.task_state = params, state, task_state
-            self.step_count, self.episode_return, self.last_action = zeros_t, zeros_r, zeros_a
+        task_noise = self.task.episode_noise(self.generator, n)
+        param_noise = self.model.param_noise(self.generator, n, a, self.device, self.dtype)
+        if mask is None:  # first reset, or reset() of every env: no old state to merge with
+            start, self.task_state = self.task.episodes_from_noise(task_noise)
+            self.params = self.model.params_from_noise(param_noise)
+            self.state = self.model.initial_state(start, self.params)
+            self.counters = _Counters.zeros(n, a, self.action_dim, self.device, self.dtype)
+            obs = self.task.observe(self.state, self.task_state, self.counters.last_action)
+            priv = self.task.privileged_state(self.state, self.task_state)
         else:
-            self.params = tree_where(mask, params, self.params)
-            self.state = tree_where(mask, state, self.state)
-            self.task_state = tree_where(mask, task_state, self.task_state)
-            self.step_count = torch.where(mask, zeros_t, self.step_count)
-            self.episode_return = torch.where(mask, zeros_r, self.episode_return)
-            self.last_action = torch.where(mask.view(n, 1, 1), zeros_a, self.last_action)
-        lo, hi = self.model.action_bounds(self.params)
-        self.action_low = lo
-        self.action_scale = 0.5 * (hi - lo)
+            self.state, self.params, self.task_state, self.counters, obs, priv = self._masked_reset(
+                mask,
+                task_noise,
+                param_noise,
+                self.state,
+                self.params,
+                self.task_state,
+                self.counters,
+            )
+        if mask is None or self.model.randomizes:
+            lo, hi = self.model.action_bounds(self.params)
+            self.action_low, self.action_scale = lo, 0.5 * (hi - lo)
+        return obs, priv
 
     def snapshot(self) -> dict[str, Any]:
         """Detached copies of everything a step may change (for tests and debugging)."""
+
         def copy(tree):
-            return dataclasses.replace(tree, **{
-                f.name: (None if getattr(tree, f.name) is None else getattr(tree, f.name).detach().clone())
-                for f in dataclasses.fields(tree)
-            })
+            return dataclasses.replace(
+                tree,
+                **{
+                    f.name: (
+                        None
+                        if getattr(tree, f.name) is None
+                        else getattr(tree, f.name).detach().clone()
+                    )
+                    for f in dataclasses.fields(tree)
+                },
+            )
 
         return {
             "state": copy(self.state),
             "params": copy(self.params),
             "task_state": copy(self.task_state),
-            "step_count": self.step_count.clone(),
-            "episode_return": self.episode_return.clone(),
+            "counters": copy(self.counters),
             "generator": self.generator.get_state().clone(),
         }
+
+
+@dataclasses.dataclass(frozen=True)
+class _Counters:
+    """Per-env bookkeeping that resets with the episode."""
+
+    step_count: Tensor  # [N] long, steps taken in the current episode
+    episode_return: Tensor  # [N], sum of (team) rewards in the current episode
+    last_action: Tensor  # [N, A, act_dim], last normalized action (zero after reset)
+
+    @staticmethod
+    def zeros(n: int, a: int, act_dim: int, device: torch.device, dtype: torch.dtype) -> _Counters:
+        """Counters of fresh episodes."""
+        return _Counters(
+            torch.zeros(n, dtype=torch.long, device=device),
+            torch.zeros(n, dtype=dtype, device=device),
+            torch.zeros(n, a, act_dim, dtype=dtype, device=device),
+        )
+
+    @staticmethod
+    def zeros_like(c: _Counters) -> _Counters:
+        """Zeros shaped like ``c``."""
+        return _Counters(
+            torch.zeros_like(c.step_count),
+            torch.zeros_like(c.episode_return),
+            torch.zeros_like(c.last_action),
+        )

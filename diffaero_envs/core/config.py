@@ -72,7 +72,9 @@ class EnvConfig:
         _check_choice(self, "reward_preset", ("default", "rl"))
         _check_positive(self, "dt")
         if self.alpha is not None and not (math.isfinite(self.alpha) and self.alpha >= 0):
-            raise ValueError(f"alpha must be a finite number >= 0 (0 disables decay), got {self.alpha!r}")
+            raise ValueError(
+                f"alpha must be a finite number >= 0 (0 disables decay), got {self.alpha!r}"
+            )
         if self.max_episode_steps is not None:
             _check_int(self, "max_episode_steps", 1)
         if self.seed is not None and not isinstance(self.seed, int):

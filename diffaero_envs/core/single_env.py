@@ -10,7 +10,11 @@ import torch
 
 from diffaero_envs.core.batched_env import BatchedEnv
 from diffaero_envs.core.config import build_config
-from diffaero_envs.core.spaces import single_action_space, single_observation_space, single_state_space
+from diffaero_envs.core.spaces import (
+    single_action_space,
+    single_observation_space,
+    single_state_space,
+)
 from diffaero_envs.tasks.base import Task
 
 _FORCED = {"num_envs": 1, "device": "cpu", "autoreset": False}
@@ -26,11 +30,14 @@ class DiffAeroEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, task_cls: type[Task], env_id: str = "", render_mode: str | None = None, **kwargs: Any) -> None:
+    def __init__(
+        self, task_cls: type[Task], env_id: str = "", render_mode: str | None = None, **kwargs: Any
+    ) -> None:
         for key, value in _FORCED.items():
             if key in kwargs and kwargs[key] != value:
                 raise ValueError(
-                    f"gym.make gives a one-world CPU view, so {key}={kwargs[key]!r} is not allowed; "
+                    f"gym.make gives a one-world CPU view, so {key}={kwargs[key]!r} is not "
+                    "allowed; "
                     f"use gym.make_vec(id, num_envs=..., device=...) for batched or GPU envs"
                 )
             kwargs[key] = value
@@ -45,11 +52,15 @@ class DiffAeroEnv(gym.Env):
         self.max_episode_steps = self.core.max_steps
         self._needs_reset = True
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+    def reset(
+        self, *, seed: int | None = None, options: dict | None = None
+    ) -> tuple[np.ndarray, dict]:
         """Start a new episode; ``seed`` re-seeds both ``np_random`` and the torch generator."""
         super().reset(seed=seed)
         if options:
-            raise ValueError(f"reset options {sorted(options)} are not supported by the one-world view")
+            raise ValueError(
+                f"reset options {sorted(options)} are not supported by the one-world view"
+            )
         obs, info = self.core.reset(seed=seed)
         self._needs_reset = False
         return _np(obs[0]), {"state": _np(info["state"][0])}

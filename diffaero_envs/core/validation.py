@@ -50,7 +50,10 @@ def validate_action(
             )
         tensor = torch.as_tensor(array, device=device)
     if tuple(tensor.shape) != tuple(shape):
-        raise ValueError(f"action has shape {tuple(tensor.shape)}, expected {tuple(shape)} (num_envs first, then [n_agents,] action_dim)")
+        raise ValueError(
+            f"action has shape {tuple(tensor.shape)}, expected {tuple(shape)} "
+            "(num_envs first, then [n_agents,] action_dim)"
+        )
     if check_finite and not bool(torch.isfinite(tensor.sum())):  # host sync: finiteness check
         bad = ~torch.isfinite(tensor).reshape(shape[0], -1).all(-1)
         rows = torch.nonzero(bad).flatten().tolist()
@@ -74,7 +77,9 @@ def validate_reset_mask(mask: Any, num_envs: int, device: torch.device) -> Tenso
             raise TypeError(f"reset_mask must be a bool tensor, got dtype {mask.dtype}")
         mask = mask.to(device)
     else:
-        raise TypeError(f"reset_mask must be a bool numpy array or torch tensor, got {type(mask).__name__}")
+        raise TypeError(
+            f"reset_mask must be a bool numpy array or torch tensor, got {type(mask).__name__}"
+        )
     if tuple(mask.shape) != (num_envs,):
         raise ValueError(f"reset_mask has shape {tuple(mask.shape)}, expected ({num_envs},)")
     return mask
@@ -82,7 +87,9 @@ def validate_reset_mask(mask: Any, num_envs: int, device: torch.device) -> Tenso
 
 def _as_array(action: Any, shape: tuple[int, ...]) -> np.ndarray:
     if isinstance(action, (str, bytes)):
-        raise TypeError(f"action is a string ({action!r}); pass a float tensor or array of shape {shape}")
+        raise TypeError(
+            f"action is a string ({action!r}); pass a float tensor or array of shape {shape}"
+        )
     try:
         return np.asarray(action)
     except (TypeError, ValueError) as err:
@@ -96,4 +103,6 @@ def _same_device(a: torch.device, b: torch.device) -> bool:
     if a.type != "cuda":
         return a.index == b.index or a.index is None or b.index is None
     current = torch.cuda.current_device()
-    return (a.index if a.index is not None else current) == (b.index if b.index is not None else current)
+    return (a.index if a.index is not None else current) == (
+        b.index if b.index is not None else current
+    )

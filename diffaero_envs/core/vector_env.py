@@ -11,7 +11,11 @@ from torch import Tensor
 
 from diffaero_envs.core.batched_env import BatchedEnv
 from diffaero_envs.core.config import build_config
-from diffaero_envs.core.spaces import single_action_space, single_observation_space, single_state_space
+from diffaero_envs.core.spaces import (
+    single_action_space,
+    single_observation_space,
+    single_state_space,
+)
 from diffaero_envs.tasks.base import Task
 
 

@@ -82,6 +82,36 @@ def apply_param_overrides(
     return merged
 
 
+def param_noise(
+    params_cls: type,
+    generator: torch.Generator,
+    shape: tuple[int, int],
+    device: torch.device,
+    dtype: torch.dtype,
+) -> Tensor:
+    """One full-batch uniform draw ``[P, N, A]`` for the P parameters of ``params_cls``.
+
+    The generator advances by the same amount whether or not randomization is on, and resets
+    stay loop-free (the env merges the rows it resets with ``torch.where``).
+    """
+    n_params = len(dataclasses.fields(params_cls))
+    return torch.rand((n_params, *shape), generator=generator, device=device, dtype=dtype)
+
+
+def params_from_noise(
+    params_cls: type[T], specs: Mapping[str, ParamSpec], randomize: bool, noise: Tensor
+) -> T:
+    """Map uniform noise ``[P, N, A]`` to parameters: ``low + (high − low) u``, or the defaults."""
+    values = {}
+    for i, f in enumerate(dataclasses.fields(params_cls)):
+        spec = specs[f.name]
+        if randomize and spec.high > spec.low:
+            values[f.name] = spec.low + (spec.high - spec.low) * noise[i]
+        else:
+            values[f.name] = torch.full_like(noise[i], spec.default)
+    return params_cls(**values)
+
+
 def sample_params(
     params_cls: type[T],
     specs: Mapping[str, ParamSpec],
@@ -91,22 +121,9 @@ def sample_params(
     device: torch.device,
     dtype: torch.dtype,
 ) -> T:
-    """Draw one value per env and agent for every parameter of ``params_cls``.
-
-    One full-batch uniform draw ``[P, N, A]`` covers all P parameters, so the generator advances
-    by the same amount whether or not randomization is on, and resets stay loop-free (the env
-    merges the rows it resets with ``torch.where``).
-    """
-    names = [f.name for f in dataclasses.fields(params_cls)]
-    u = torch.rand((len(names), *shape), generator=generator, device=device, dtype=dtype)
-    values = {}
-    for i, name in enumerate(names):
-        spec = specs[name]
-        if randomize and spec.high > spec.low:
-            values[name] = spec.low + (spec.high - spec.low) * u[i]
-        else:
-            values[name] = torch.full(shape, spec.default, device=device, dtype=dtype)
-    return params_cls(**values)
+    """Draw one value per env and agent for every parameter of ``params_cls``."""
+    noise = param_noise(params_cls, generator, shape, device, dtype)
+    return params_from_noise(params_cls, specs, randomize, noise)
 
 
 def tree_where(mask: Tensor, new: T, old: T) -> T:
@@ -170,17 +187,18 @@ Derivative = Callable[[State], State]
 def euler_step(f: Derivative, x: State, h: float) -> State:
     """Explicit Euler ``x' = x + h f(x)`` over a tuple of tensors."""
     k = f(x)
-    return tuple(xi + h * ki for xi, ki in zip(x, k, strict=True))
+    return tuple(torch.add(xi, ki, alpha=h) for xi, ki in zip(x, k, strict=True))
 
 
 def rk4_step(f: Derivative, x: State, h: float) -> State:
     """Classical 4-stage Runge-Kutta over a tuple of tensors (SPEC.md 2.3)."""
+    # torch.add(x, k, alpha=c) computes x + c k in one kernel: fewer dispatches per stage.
     k1 = f(x)
-    k2 = f(tuple(xi + (0.5 * h) * ki for xi, ki in zip(x, k1, strict=True)))
-    k3 = f(tuple(xi + (0.5 * h) * ki for xi, ki in zip(x, k2, strict=True)))
-    k4 = f(tuple(xi + h * ki for xi, ki in zip(x, k3, strict=True)))
+    k2 = f(tuple(torch.add(xi, ki, alpha=0.5 * h) for xi, ki in zip(x, k1, strict=True)))
+    k3 = f(tuple(torch.add(xi, ki, alpha=0.5 * h) for xi, ki in zip(x, k2, strict=True)))
+    k4 = f(tuple(torch.add(xi, ki, alpha=h) for xi, ki in zip(x, k3, strict=True)))
     return tuple(
-        xi + (h / 6.0) * (a + 2.0 * (b + c) + d)
+        torch.add(xi, torch.add(a + d, b + c, alpha=2.0), alpha=h / 6.0)
         for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True)
     )
 
@@ -235,7 +253,9 @@ class DynamicsModel:
     def __init__(self, config: DynamicsConfig, specs: Mapping[str, ParamSpec]) -> None:
         _check_foreign_options(self.name, config, self.own_options)
         if config.integrator not in INTEGRATORS:
-            raise ValueError(f"integrator must be one of {sorted(INTEGRATORS)}, got {config.integrator!r}")
+            raise ValueError(
+                f"integrator must be one of {sorted(INTEGRATORS)}, got {config.integrator!r}"
+            )
         if not (isinstance(config.n_substeps, int) and config.n_substeps >= 1):
             raise ValueError(f"n_substeps must be an integer >= 1, got {config.n_substeps!r}")
         if not (config.dt > 0 and math.isfinite(config.dt)):
@@ -257,15 +277,28 @@ class DynamicsModel:
         dtype: torch.dtype,
     ) -> Any:
         """Per-env, per-agent parameters for new episodes (defaults if randomization is off)."""
-        return sample_params(
-            self.params_cls,
-            self.param_specs,
-            self.config.randomize,
-            generator,
-            (num_envs, n_agents),
-            device,
-            dtype,
-        )
+        noise = self.param_noise(generator, num_envs, n_agents, device, dtype)
+        return self.params_from_noise(noise)
+
+    def param_noise(
+        self,
+        generator: torch.Generator,
+        num_envs: int,
+        n_agents: int,
+        device: torch.device,
+        dtype: torch.dtype,
+    ) -> Tensor:
+        """The uniform draw ``[P, N, A]`` behind :meth:`sample_params` (eager, not compiled)."""
+        return param_noise(self.params_cls, generator, (num_envs, n_agents), device, dtype)
+
+    def params_from_noise(self, noise: Tensor) -> Any:
+        """Parameters from the uniform draw of :meth:`param_noise` (pure, compilable)."""
+        return params_from_noise(self.params_cls, self.param_specs, self.config.randomize, noise)
+
+    @property
+    def randomizes(self) -> bool:
+        """Whether any parameter varies between episodes."""
+        return self.config.randomize and any(s.high > s.low for s in self.param_specs.values())
 
     def decay(self, x: Tensor) -> Tensor:
         """Apply this model's gradient decay to one post-step state tensor."""

@@ -15,10 +15,8 @@ from torch import Tensor
 
 from diffaero_envs.dynamics.base import GRAVITY, DynamicsConfig, DynamicsModel, ParamSpec
 from diffaero_envs.math.rotations import (
-    quat_mul,
-    quat_standardize,
-    quat_yaw,
-    rotate_z,
+    quat_yaw_cos_sin,
+    rotate_z_cs,
     soa_zeros,
     stack_last,
 )
@@ -82,7 +80,9 @@ class PointMassBase(DynamicsModel):
         self.action_frame = config.action_frame or "local"
         self.align_yaw = config.align_yaw or "vel_ema"
         if self.action_frame not in ACTION_FRAMES:
-            raise ValueError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
+            raise ValueError(
+                f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}"
+            )
         if self.align_yaw not in ALIGN_YAW_MODES:
             raise ValueError(f"align_yaw must be one of {ALIGN_YAW_MODES}, got {self.align_yaw!r}")
         self.needs_heading = self.align_yaw == "target"
@@ -101,16 +101,17 @@ class PointMassBase(DynamicsModel):
         """Fresh hover state at ``position`` ``[N, A, 3]``: v = 0, a = (0, 0, g), q = identity."""
         shape = position.shape[:-1]
         kw = {"device": position.device, "dtype": position.dtype}
-        zeros = soa_zeros(shape, 3, **kw)
+        # Distinct tensors per field: aliasing would trip torch.compile's guards.
         hover = self.hover_action(params).to(position.dtype)
-        quat = soa_zeros(shape, 4, **kw) + torch.tensor([1.0, 0, 0, 0], **kw)
+        quat = soa_zeros(shape, 4, **kw)
+        quat[..., 0] = 1.0
         return PointMassState(
             position=position.detach().clone(),
-            velocity=zeros,
+            velocity=soa_zeros(shape, 3, **kw),
             thrust_acc=hover,
-            vel_ema=zeros,
-            acc_total=zeros,
-            command=hover,
+            vel_ema=soa_zeros(shape, 3, **kw),
+            acc_total=soa_zeros(shape, 3, **kw),
+            command=hover.clone(),
             quat=quat,
         )
 
@@ -118,7 +119,8 @@ class PointMassBase(DynamicsModel):
         """World thrust command ``u_w = Rz_t u`` with the yaw frozen at the start of the step."""
         if self.action_frame == "world":
             return action
-        return rotate_z(quat_yaw(state.quat), action)
+        c, s = quat_yaw_cos_sin(state.quat)
+        return rotate_z_cs(c, s, action)
 
     def gravity(self, like: Tensor) -> Tensor:
         """Gravity vector ``(0, 0, −g)`` broadcastable to ``like`` ``[N, A, 3]``."""
@@ -219,31 +221,41 @@ def point_mass_attitude(thrust_acc: Tensor, heading: Tensor) -> Tensor:
     """Attitude with body z along the thrust and yaw following ``heading`` (SPEC.md 3.4).
 
     Both inputs are ``[..., 3]`` (world). Returns a unit quaternion (wxyz, w >= 0).
+    ``q = q_yaw(ψ_h) ⊗ q_tilt`` where ``ψ_h = atan2(e_y, e_x)`` and ``q_tilt`` is the minimal
+    rotation taking e3 to the thrust direction seen in the heading frame. Both factors are built
+    with the half-angle identity ``(cos θ/2, sin θ/2 n) ∝ (1 + cos θ, sin θ n)`` instead of
+    trigonometric calls, which halves the cost of this (gradient-free) step at 4096 envs.
     """
     ex, ey, _ = heading.unbind(-1)
-    yaw = torch.atan2(ey, ex)  # atan2(0, 0) = 0
     ax, ay, az = thrust_acc.unbind(-1)
-    a_norm = (ax * ax + ay * ay + az * az).sqrt()
-    inv = 1.0 / a_norm.clamp_min(1e-6)
-    c, s = torch.cos(yaw), torch.sin(yaw)
-    # ẑ' = RotZ(ψ)ᵀ ẑ
-    zx = (c * ax + s * ay) * inv
-    zy = (-s * ax + c * ay) * inv
-    zz = az * inv
-    xy = (zx * zx + zy * zy).sqrt()
-    tilt = torch.atan2(xy, zz)
-    # n = normalize(e3 × ẑ') = (−ẑ'_y, ẑ'_x, 0)/‖ẑ'_xy‖, or e1 when ẑ' is vertical.
-    vertical = xy < 1e-9
-    inv_xy = 1.0 / xy.clamp_min(1e-9)
-    nx = torch.where(vertical, 1.0, -zy * inv_xy)
-    ny = torch.where(vertical, 0.0, zx * inv_xy)
-    half = 0.5 * tilt
-    sh = torch.sin(half)
-    tiny = a_norm < 1e-6
-    tw = torch.where(tiny, 1.0, torch.cos(half))
-    tx = torch.where(tiny, 0.0, sh * nx)
-    ty = torch.where(tiny, 0.0, sh * ny)
-    q_tilt = stack_last((tw, tx, ty, torch.zeros_like(tw)))
-    zero = torch.zeros_like(yaw)
-    q_yaw = stack_last((torch.cos(0.5 * yaw), zero, zero, torch.sin(0.5 * yaw)))
-    return quat_standardize(quat_mul(q_yaw, q_tilt))
+    # Yaw: (cos ψ, sin ψ) of the heading; atan2(0, 0) = 0 -> (1, 0).
+    e_sq = ex * ex + ey * ey
+    e_inv = torch.rsqrt(e_sq.clamp_min(1e-30))
+    no_heading = e_sq < 1e-30
+    c = torch.where(no_heading, 1.0, ex * e_inv)
+    s = torch.where(no_heading, 0.0, ey * e_inv)
+    # ẑ' = RotZ(ψ)ᵀ a/‖a‖ (unnormalized; the half-angle form normalizes at the end).
+    a_sq = ax * ax + ay * ay + az * az
+    a_inv = torch.rsqrt(a_sq.clamp_min(1e-12))
+    zx = (c * ax + s * ay) * a_inv
+    zy = (c * ay - s * ax) * a_inv
+    zz = az * a_inv
+    # q_tilt ∝ (1 + ẑ'_z, −ẑ'_y, ẑ'_x, 0); at ẑ' = −e3 the axis is e1 (SPEC.md 3.4 guard);
+    # at ‖a‖ < 1e-6 the tilt is the identity.
+    flipped = (1.0 + zz) < 1e-9
+    tiny = a_sq < 1e-12
+    tw = torch.where(tiny, 1.0, torch.where(flipped, 0.0, 1.0 + zz))
+    tx = torch.where(tiny | flipped, torch.where(flipped & ~tiny, 1.0, 0.0), -zy)
+    ty = torch.where(tiny | flipped, 0.0, zx)
+    t_inv = torch.rsqrt(tw * tw + tx * tx + ty * ty)
+    tw, tx, ty = tw * t_inv, tx * t_inv, ty * t_inv
+    # q_yaw ∝ (1 + cos ψ, 0, 0, sin ψ); at ψ = π it is (0, 0, 0, 1).
+    back = (1.0 + c) < 1e-9
+    yw = torch.where(back, 0.0, 1.0 + c)
+    yz = torch.where(back, 1.0, s)
+    y_inv = torch.rsqrt(yw * yw + yz * yz)
+    yw, yz = yw * y_inv, yz * y_inv
+    # q_yaw ⊗ q_tilt with q_yaw = (yw, 0, 0, yz), q_tilt = (tw, tx, ty, 0); then w >= 0.
+    qw, qx, qy, qz = yw * tw, yw * tx - yz * ty, yw * ty + yz * tx, yz * tw
+    sign = torch.where(qw < 0, -1.0, 1.0)
+    return stack_last((qw * sign, qx * sign, qy * sign, qz * sign))

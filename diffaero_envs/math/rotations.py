@@ -193,6 +193,23 @@ def quat_yaw(q: Tensor) -> Tensor:
     return torch.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
+def quat_yaw_cos_sin(q: Tensor) -> tuple[Tensor, Tensor]:
+    """``(cos ψ, sin ψ)`` of the ZYX yaw without evaluating ``atan2`` (yaw 0 when undefined)."""
+    w, x, y, z = q.unbind(-1)
+    num = 2.0 * (w * z + x * y)
+    den = 1.0 - 2.0 * (y * y + z * z)
+    sq = num * num + den * den
+    inv = torch.rsqrt(sq.clamp_min(1e-30))
+    undefined = sq < 1e-30
+    return torch.where(undefined, 1.0, den * inv), torch.where(undefined, 0.0, num * inv)
+
+
+def rotate_z_cs(cos: Tensor, sin: Tensor, v: Tensor) -> Tensor:
+    """``RotZ(ψ) v`` given ``cos ψ`` and ``sin ψ`` (pass ``-sin`` for ``RotZ(ψ)ᵀ v``)."""
+    vx, vy, vz = v.unbind(-1)
+    return stack_last((cos * vx - sin * vy, sin * vx + cos * vy, vz))
+
+
 def quat_to_euler_zyx(q: Tensor) -> Tensor:
     """(roll, pitch, yaw) of the ZYX decomposition ``R = Rz(ψ) Ry(θ) Rx(φ)``.
 
@@ -248,9 +265,11 @@ def rotate_z(yaw: Tensor, v: Tensor) -> Tensor:
 
 def world_to_local(q: Tensor, v: Tensor) -> Tensor:
     """``Rzᵀ v``: a world vector in the yaw-only frame of attitude q."""
-    return rotate_z(-quat_yaw(q), v)
+    c, s = quat_yaw_cos_sin(q)
+    return rotate_z_cs(c, -s, v)
 
 
 def local_to_world(q: Tensor, v: Tensor) -> Tensor:
     """``Rz v``: a yaw-frame vector of attitude q expressed in the world frame."""
-    return rotate_z(quat_yaw(q), v)
+    c, s = quat_yaw_cos_sin(q)
+    return rotate_z_cs(c, s, v)

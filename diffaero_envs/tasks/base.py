@@ -50,7 +50,9 @@ class Task:
     obs_dim: int
     state_dim: int
 
-    def __init__(self, config: EnvConfig, model: DynamicsModel, device: torch.device, dtype: torch.dtype) -> None:
+    def __init__(
+        self, config: EnvConfig, model: DynamicsModel, device: torch.device, dtype: torch.dtype
+    ) -> None:
         self.config = config
         self.model = model
         self.device = device
@@ -75,7 +77,15 @@ class Task:
         return -bound, bound
 
     def sample(self, generator: torch.Generator, num_envs: int) -> tuple[Tensor, Any]:
-        """Draw new episodes for all ``num_envs`` rows: start positions ``[N, A, 3]`` and task state."""
+        """Draw episodes for all rows: start positions ``[N, A, 3]`` and the task state."""
+        return self.episodes_from_noise(self.episode_noise(generator, num_envs))
+
+    def episode_noise(self, generator: torch.Generator, num_envs: int) -> Tensor:
+        """The random draws behind :meth:`sample` (drawn eagerly, outside compiled code)."""
+        raise NotImplementedError
+
+    def episodes_from_noise(self, noise: Tensor) -> tuple[Tensor, Any]:
+        """Start positions ``[N, A, 3]`` and task state from :meth:`episode_noise` (pure)."""
         raise NotImplementedError
 
     def heading(self, state: Any, task_state: Any) -> Tensor | None:

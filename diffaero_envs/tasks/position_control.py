@@ -12,8 +12,8 @@ from diffaero_envs.core.config import EnvConfig, check_positive, check_range
 from diffaero_envs.math.rotations import (
     quat_body_z,
     quat_to_euler_zyx,
-    quat_yaw,
-    rotate_z,
+    quat_yaw_cos_sin,
+    rotate_z_cs,
     soa_zeros,
 )
 from diffaero_envs.tasks.base import (
@@ -41,7 +41,9 @@ class PositionControlConfig(EnvConfig):
         super().__post_init__()
         check_positive(self, "half_size")
         if self.half_size <= 0.5:
-            raise ValueError(f"half_size must be > 0.5 m (starts lie in ±(L − 0.5)), got {self.half_size}")
+            raise ValueError(
+                f"half_size must be > 0.5 m (starts lie in ±(L − 0.5)), got {self.half_size}"
+            )
         check_positive(self, "max_time")
         check_range(self, "v_max_range", 1e-3, 1e3)
         check_positive(self, "arrive_radius")
@@ -102,10 +104,15 @@ class PositionControl(Task):
         return -high, high
 
     # -- episodes ---------------------------------------------------------------------------
-    def sample(self, generator: torch.Generator, num_envs: int) -> tuple[Tensor, PositionControlState]:
+    def episode_noise(self, generator: torch.Generator, num_envs: int) -> Tensor:
+        """Uniform draws ``[4, N, A]``: start position (3) and speed cap (1)."""
+        shape = (4, num_envs, self.n_agents)
+        return torch.rand(shape, generator=generator, device=self.device, dtype=self.dtype)
+
+    def episodes_from_noise(self, u: Tensor) -> tuple[Tensor, PositionControlState]:
         """Start ``p ~ U[−L+0.5, L−0.5]³``, target at the origin, ``v_max ~ U[range]``."""
-        kw = {"device": self.device, "dtype": self.dtype}
-        u = torch.rand((4, num_envs, self.n_agents), generator=generator, **kw)
+        num_envs = u.shape[1]
+        kw = {"device": u.device, "dtype": u.dtype}
         span = self.config.half_size - 0.5
         start = (2.0 * span) * u[:3].movedim(0, -1) - span
         lo, hi = self.config.v_max_range
@@ -122,19 +129,17 @@ class PositionControl(Task):
     def observe(self, state, task_state: PositionControlState, last_action: Tensor) -> Tensor:
         """The observation table of SPEC.md 7.2, ``[N, A, D]``."""
         tvel = target_velocity(state.position, task_state.target, task_state.v_max)
-        if self.point_mass:
-            quat = state.quat.detach()
-            if self.local:
-                yaw = quat_yaw(quat)
-                parts = [rotate_z(-yaw, tvel), quat_body_z(quat), rotate_z(-yaw, state.velocity)]
-            else:
-                parts = [tvel, quat, state.velocity]
+        quat = state.quat
+        if self.local:
+            c, s = quat_yaw_cos_sin(quat.detach())
+            tvel, vel = rotate_z_cs(c, -s, tvel), rotate_z_cs(c, -s, state.velocity)
         else:
-            if self.local:
-                yaw = quat_yaw(state.quat.detach())
-                parts = [rotate_z(-yaw, tvel), state.quat, rotate_z(-yaw, state.velocity)]
-            else:
-                parts = [tvel, state.quat, state.velocity]
+            vel = state.velocity
+        if self.point_mass:  # z_B (world) in the local layout, q (no gradient) in the world one
+            middle = quat_body_z(quat.detach()) if self.local else quat.detach()
+        else:
+            middle = quat
+        parts = [tvel, middle, vel]
         if self.config.last_action_in_obs:
             parts.append(last_action)
         return torch.cat(parts, dim=-1)
@@ -164,7 +169,9 @@ class PositionControl(Task):
             terms["att"] = roll * roll + pitch * pitch
         return terms
 
-    def evaluate(self, prev_state, state, task_state: PositionControlState, step_count: Tensor) -> StepOutcome:
+    def evaluate(
+        self, prev_state, state, task_state: PositionControlState, step_count: Tensor
+    ) -> StepOutcome:
         """Termination (out of the box), truncation (time limit, arrival rule), both rewards."""
         p = state.position.detach()
         px, py, pz = p.abs().unbind(-1)
@@ -185,5 +192,6 @@ class PositionControl(Task):
         detached = {k: v.detach() for k, v in terms.items()}
         reward = self.reward_constant - weighted_sum(detached, self.reward_weights)
         new_task_state = PositionControlState(task_state.target, task_state.v_max, arrive_time)
-        return StepOutcome(loss, reward, terms, detached, terminated, truncated, success, new_task_state)
-
+        return StepOutcome(
+            loss, reward, terms, detached, terminated, truncated, success, new_task_state
+        )
