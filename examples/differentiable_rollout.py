@@ -1,0 +1,110 @@
+"""Train a PositionControl policy by backpropagating through the simulator (plain BPTT).
+
+This is the smallest complete use of the differentiable contract (DESIGN.md section 4): the
+policy acts, ``info["diff_reward"]`` carries a graph back through the dynamics to every action
+of the rollout, ``env.detach()`` cuts the graph between rollouts. The full learners (BPTT, SHAC,
+SHA2C) live in ``diffaero_envs.learners``; this script has no critic and no tricks.
+
+    python examples/differentiable_rollout.py --iterations 150
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import torch
+from torch import nn
+
+import diffaero_envs  # noqa: F401  (registers the ids)
+
+
+def make_policy(obs_dim: int, act_dim: int) -> nn.Module:
+    """A small MLP with a tanh output in [-1, 1]."""
+    return nn.Sequential(
+        nn.Linear(obs_dim, 128),
+        nn.ELU(),
+        nn.Linear(128, 128),
+        nn.ELU(),
+        nn.Linear(128, act_dim),
+        nn.Tanh(),
+    )
+
+
+@torch.no_grad()
+def evaluate(policy: nn.Module, env_id: str, num_envs: int, seed: int, **env_kwargs) -> dict[str, float]:
+    """Success rate and mean return over the first episode of ``num_envs`` fresh envs."""
+    env = gym.make_vec(env_id, num_envs=num_envs, seed=seed, **env_kwargs)
+    obs, _ = env.reset(seed=seed)
+    finished = torch.zeros(num_envs, dtype=torch.bool)
+    success = torch.zeros(num_envs, dtype=torch.bool)
+    returns = torch.zeros(num_envs)
+    for _ in range(env.max_episode_steps):
+        obs, _, term, trunc, info = env.step(policy(obs))
+        first = (term | trunc) & ~finished
+        success |= first & info["episode"]["success"]
+        returns = torch.where(first, info["episode"]["return"], returns)
+        finished |= first
+        if bool(finished.all()):
+            break
+    return {"success_rate": success.float().mean().item(), "mean_return": returns.mean().item()}
+
+
+def train(
+    iterations: int = 150,
+    num_envs: int = 256,
+    horizon: int = 32,
+    dynamics: str = "pmc",
+    lr: float = 1e-3,
+    seed: int = 0,
+    log_every: int = 25,
+) -> tuple[nn.Module, list[float]]:
+    """BPTT over ``horizon``-step rollouts; returns the policy and the loss per iteration."""
+    torch.manual_seed(seed)
+    env = gym.make_vec("DiffAero/PositionControl-v0", num_envs=num_envs, dynamics=dynamics, seed=seed)
+    policy = make_policy(env.single_observation_space.shape[0], env.single_action_space.shape[0])
+    optim = torch.optim.Adam(policy.parameters(), lr=lr)
+    obs, _ = env.reset(seed=seed)
+    losses = []
+    start = time.perf_counter()
+    for it in range(iterations):
+        env.detach()  # gradients flow within one rollout only
+        loss = torch.zeros(())
+        for _ in range(horizon):
+            obs, _, _, _, info = env.step(policy(obs))
+            loss = loss - info["diff_reward"].mean()
+        loss = loss / horizon
+        optim.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        optim.step()
+        losses.append(loss.item())
+        if log_every and (it % log_every == 0 or it == iterations - 1):
+            fps = (it + 1) * horizon * num_envs / (time.perf_counter() - start)
+            print(f"iter {it:4d}  loss {loss.item():8.4f}  {fps / 1e3:7.1f} k env-steps/s", flush=True)
+    return policy, losses
+
+
+def main() -> None:
+    """Train, then print the success rate before and after training."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--iterations", type=int, default=150)
+    parser.add_argument("--num-envs", type=int, default=256)
+    parser.add_argument("--horizon", type=int, default=32)
+    parser.add_argument("--dynamics", default="pmc", choices=["pmc", "pmd", "quad", "simple_quad"])
+    parser.add_argument("--eval-envs", type=int, default=256)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    env_id = "DiffAero/PositionControl-v0"
+    untrained = make_policy(9 if args.dynamics in ("pmc", "pmd") else 10, 3 if args.dynamics in ("pmc", "pmd") else 4)
+    before = evaluate(untrained, env_id, args.eval_envs, seed=1000, dynamics=args.dynamics)
+    policy, _ = train(args.iterations, args.num_envs, args.horizon, args.dynamics, seed=args.seed)
+    after = evaluate(policy, env_id, args.eval_envs, seed=1000, dynamics=args.dynamics)
+    print(f"success rate: untrained {before['success_rate']:.3f} -> trained {after['success_rate']:.3f}")
+    print(f"mean return:  untrained {before['mean_return']:.1f} -> trained {after['mean_return']:.1f}")
+
+
+if __name__ == "__main__":
+    main()
