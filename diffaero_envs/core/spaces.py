@@ -8,18 +8,18 @@ from gymnasium import spaces
 from diffaero_envs.core.batched_env import BatchedEnv
 
 
-def single_action_space(env: BatchedEnv) -> spaces.Box:
-    """``Box(-1, 1, (act_dim,), float32)`` (multi-agent: per agent)."""
-    return spaces.Box(-1.0, 1.0, (env.action_dim,), np.float32)
+def single_action_space(env: BatchedEnv, dtype: type = np.float32) -> spaces.Box:
+    """``Box(-1, 1, (act_dim,))`` (multi-agent: per agent)."""
+    return spaces.Box(-1.0, 1.0, (env.action_dim,), dtype)
 
 
-def single_observation_space(env: BatchedEnv) -> spaces.Box:
+def single_observation_space(env: BatchedEnv, dtype: type = np.float32) -> spaces.Box:
     """The observation Box of one env (one agent), with the task's finite bounds."""
     low, high = env.task.observation_bounds()
-    return spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+    return spaces.Box(low.astype(dtype), high.astype(dtype), dtype=dtype)
 
 
-def single_state_space(env: BatchedEnv) -> spaces.Box:
+def single_state_space(env: BatchedEnv, dtype: type = np.float32) -> spaces.Box:
     """The privileged-state Box of one env."""
     low, high = env.task.state_bounds()
-    return spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+    return spaces.Box(low.astype(dtype), high.astype(dtype), dtype=dtype)

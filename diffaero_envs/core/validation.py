@@ -54,16 +54,18 @@ def validate_action(
             f"action has shape {tuple(tensor.shape)}, expected {tuple(shape)} "
             "(num_envs first, then [n_agents,] action_dim)"
         )
+    tensor = tensor.to(dtype)  # check after the cast: float64 beyond float32's range -> inf
     if check_finite and not bool(torch.isfinite(tensor.sum())):  # host sync: finiteness check
         bad = ~torch.isfinite(tensor).reshape(shape[0], -1).all(-1)
         rows = torch.nonzero(bad).flatten().tolist()
         if rows:
             shown = rows[:10] + (["..."] if len(rows) > 10 else [])
             raise ValueError(
-                f"action contains NaN or inf in env rows {shown} ({len(rows)} of {shape[0]}); "
-                f"check the policy output, or pass check_actions=False to skip this check"
+                f"action contains NaN or inf (in {dtype}) in env rows {shown} "
+                f"({len(rows)} of {shape[0]}); check the policy output, or pass "
+                f"check_actions=False to skip this check"
             )
-    return tensor.to(dtype)
+    return tensor
 
 
 def validate_reset_mask(mask: Any, num_envs: int, device: torch.device) -> Tensor:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
@@ -39,9 +40,10 @@ class DiffAeroVectorEnv(VectorEnv):
         self.autoreset_mode = mode
         self.metadata = {"autoreset_mode": mode, "render_modes": [], "torch": True}
         self.render_mode = None
-        self.single_action_space = single_action_space(self.core)
-        self.single_observation_space = single_observation_space(self.core)
-        self.single_state_space = single_state_space(self.core)
+        np_dtype = np.float64 if self.core.dtype == torch.float64 else np.float32
+        self.single_action_space = single_action_space(self.core, np_dtype)
+        self.single_observation_space = single_observation_space(self.core, np_dtype)
+        self.single_state_space = single_state_space(self.core, np_dtype)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.state_space = batch_space(self.single_state_space, self.num_envs)
@@ -50,6 +52,8 @@ class DiffAeroVectorEnv(VectorEnv):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Tensor, dict]:
         """Reset all envs (or ``options["reset_mask"]``); ``seed`` re-seeds the generator."""
+        if isinstance(seed, np.integer):
+            seed = int(seed)
         super().reset(seed=seed)
         return self.core.reset(seed=seed, options=options)
 

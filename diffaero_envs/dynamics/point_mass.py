@@ -132,13 +132,17 @@ class PointMassBase(DynamicsModel):
         p: Tensor,
         v: Tensor,
         a: Tensor,
-        acc_total: Tensor,
         command: Tensor,
         params: PointMassParams,
         heading: Tensor | None,
     ) -> PointMassState:
-        """Gradient decay, velocity EMA and derived attitude after the integration."""
+        """Gradient decay, total acceleration, velocity EMA and derived attitude.
+
+        ``a_total = a + g − D v`` is read from the *decayed* post-step state (SPEC.md 3.1); for
+        ``pmd`` it counts drag twice because drag is folded into ``a`` (parity, SPEC.md 3.3).
+        """
         p, v, a = self.decay(p), self.decay(v), self.decay(a)
+        acc_total = a + self.gravity(a) - params.drag.unsqueeze(-1) * v
         vel_ema = state.vel_ema + params.ema_factor.unsqueeze(-1) * (v - state.vel_ema)
         if self.align_yaw == "vel_ema":
             heading = vel_ema
@@ -181,8 +185,7 @@ class ContinuousPointMass(PointMassBase):
         for _ in range(self.n_substeps):
             x = self.integrate_fn(f, x, self.h)
         p, v, a = x
-        acc_total = a + g - drag * v
-        return self.finish(state, p, v, a, acc_total, u_w, params, heading)
+        return self.finish(state, p, v, a, u_w, params, heading)
 
 
 class DiscretePointMass(PointMassBase):
@@ -213,8 +216,7 @@ class DiscretePointMass(PointMassBase):
             a_next = a + w * (u_w - a) - drag * v
             v_next = v + h * (0.5 * (a + a_next) + g)
             p, v, a = p_next, v_next, a_next
-        acc_total = a + g - drag * v  # counts drag twice; kept for parity (SPEC.md 3.3)
-        return self.finish(state, p, v, a, acc_total, u_w, params, heading)
+        return self.finish(state, p, v, a, u_w, params, heading)
 
 
 def point_mass_attitude(thrust_acc: Tensor, heading: Tensor) -> Tensor:

@@ -79,6 +79,7 @@ class SimpleQuadrotor(DynamicsModel):
     default_alpha = 1.0
     params_cls = SimpleQuadrotorParams
     own_options = ("drag", "rate_tau")
+    needs_heading = False  # the step takes no heading vector (point masses may)
 
     def __init__(self, config: DynamicsConfig) -> None:
         drag = False if config.drag is None else config.drag
@@ -176,7 +177,9 @@ class SimpleQuadrotor(DynamicsModel):
             lag_half = (tau * (1.0 - torch.exp(-0.5 * h / tau))).unsqueeze(-1)
             decay_h = decay_h.unsqueeze(-1)
         else:
-            exp_half, exp_h = quat_exp(theta_half), quat_exp(theta_h)
+            # Constant rate: Exp(θ(h)) = Exp(θ(h)/2)² about one axis (one trigonometric Exp).
+            exp_half = quat_exp(theta_half)
+            exp_h = _square_coaxial(exp_half)
 
         def drive(q: Tensor) -> Tensor:
             return torch.addcmul(gravity, thrust, quat_body_z(q))  # κ_T c g z_B + g_vec
@@ -236,3 +239,11 @@ class SimpleQuadrotor(DynamicsModel):
         if self.drag:
             acc_total = torch.addcmul(acc_total, params.drag.unsqueeze(-1), v, value=-1.0)
         return QuadrotorState(p, q, v, w, vel_ema, acc_total, None)
+
+
+def _square_coaxial(e: Tensor) -> Tensor:
+    """``e ⊗ e = (w² − |v|², 2 w v)`` of a unit quaternion (rotation by twice the angle)."""
+    w, x, y, z = e.unbind(-1)
+    w2 = w + w
+    vv = torch.addcmul(torch.addcmul(x * x, y, y), z, z)
+    return stack_last((torch.addcmul(-vv, w, w), w2 * x, w2 * y, w2 * z))

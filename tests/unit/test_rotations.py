@@ -108,7 +108,7 @@ def same_rotation(p: torch.Tensor, q: torch.Tensor) -> None:
 
 
 def to_soa(x: torch.Tensor, k_dims: int = 1) -> torch.Tensor:
-    """Copy of x stored component-major over its last ``k_dims`` axes (same values, other strides)."""
+    """Copy of x stored component-major over its last ``k_dims`` axes (same values)."""
     nd = x.dim()
     last = list(range(nd - k_dims, nd))
     lead = list(range(nd - k_dims))
@@ -181,8 +181,10 @@ def test_hamilton_product_basis(p, q, expected):
 
 def test_hamilton_product_known_value():
     # (1 + 2i + 3j + 4k)(5 + 6i + 7j + 8k) = -60 + 12i + 30j + 24k
-    torch.testing.assert_close(rot.quat_mul(t(1, 2, 3, 4), t(5, 6, 7, 8)), t(-60, 12, 30, 24), **TOL)
-    torch.testing.assert_close(rot.quat_mul(t(5, 6, 7, 8), t(1, 2, 3, 4)), t(-60, 20, 14, 32), **TOL)
+    p, q = t(1, 2, 3, 4), t(5, 6, 7, 8)
+    torch.testing.assert_close(rot.quat_mul(p, q), t(-60, 12, 30, 24), **TOL)
+    # and it does not commute: (5 + 6i + 7j + 8k)(1 + 2i + 3j + 4k) = -60 + 20i + 14j + 32k
+    torch.testing.assert_close(rot.quat_mul(q, p), t(-60, 20, 14, 32), **TOL)
 
 
 def test_hamilton_product_matches_reference_and_is_associative(gen):
@@ -221,9 +223,7 @@ def test_quat_mul_pure_equals_product_with_pure_quaternion(gen):
 def test_normalize_and_standardize(gen):
     raw = torch.randn(N, A, 4, dtype=DT, generator=gen) * 3.0
     qn = rot.quat_normalize(raw)
-    torch.testing.assert_close(
-        qn, raw / torch.linalg.vector_norm(raw, dim=-1, keepdim=True), **TOL
-    )
+    torch.testing.assert_close(qn, raw / torch.linalg.vector_norm(raw, dim=-1, keepdim=True), **TOL)
     qs = rot.quat_standardize(qn)
     assert bool((qs[..., 0] >= 0).all())
     assert bool((qn[..., 0] < 0).any()), "test data should contain w < 0"

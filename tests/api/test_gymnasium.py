@@ -1,0 +1,191 @@
+"""Gymnasium conformance: ``check_env`` on the one-world view, ``check_vector_env`` on make_vec.
+
+Also checks that :func:`diffaero_envs.testing.check_vector_env` rejects envs that break the
+contract, so a passing check means something.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import pytest
+import torch
+from conftest import DYNAMICS, ENV_ID, make_vec
+from gymnasium.utils.env_checker import check_env
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+from diffaero_envs.core.vector_env import DiffAeroVectorEnv
+from diffaero_envs.testing import check_vector_env
+
+SINGLE_VARIANTS = [{}, {"obs_frame": "world"}, {"last_action_in_obs": True}]
+
+
+@pytest.mark.parametrize("variant", SINGLE_VARIANTS, ids=["default", "world", "last_action"])
+@pytest.mark.parametrize("dynamics", DYNAMICS)
+def test_check_env_without_warnings(dynamics, variant):
+    env = gym.make(ENV_ID, dynamics=dynamics, **variant)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+        obs, _ = env.reset(seed=3)
+        assert env.observation_space.contains(obs)
+    assert [str(w.message) for w in caught] == []
+    env.close()
+
+
+@pytest.mark.parametrize("dynamics", DYNAMICS)
+def test_check_vector_env(dynamics):
+    env = make_vec(dynamics, num_envs=8)
+    check_vector_env(env, seed=0, steps=16)
+
+
+@pytest.mark.parametrize(
+    "variant",
+    [
+        {"max_episode_steps": 5},
+        {"max_episode_steps": 5, "autoreset": False},
+        {"obs_with_grad": True, "obs_frame": "world", "last_action_in_obs": True},
+    ],
+    ids=["short", "disabled", "obs_with_grad"],
+)
+def test_check_vector_env_variants(variant):
+    env = make_vec("pmc", num_envs=6, **variant)
+    check_vector_env(env, seed=1, steps=12)
+
+
+def test_make_vec_returns_our_class_without_warnings():
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        env = gym.make_vec(ENV_ID, num_envs=4, vectorization_mode="vector_entry_point")
+        default = gym.make_vec(ENV_ID, num_envs=4)
+    assert [str(w.message) for w in caught] == []
+    for e in (env, default):
+        assert isinstance(e, DiffAeroVectorEnv)
+        assert isinstance(e, VectorEnv)
+        assert e.num_envs == 4
+        assert e.metadata["autoreset_mode"] is AutoresetMode.SAME_STEP
+        assert e.spec.id == ENV_ID
+        assert e.spec.kwargs["num_envs"] == 4
+    obs, _ = env.reset(seed=0)
+    assert isinstance(obs, torch.Tensor) and obs.shape == (4, env.single_observation_space.shape[0])
+
+
+def test_disabled_autoreset_metadata():
+    env = make_vec("pmc", num_envs=2, autoreset=False)
+    assert env.metadata["autoreset_mode"] is AutoresetMode.DISABLED
+    assert env.autoreset_mode is AutoresetMode.DISABLED
+
+
+def test_make_with_num_envs_points_to_make_vec():
+    with pytest.raises(ValueError, match="make_vec"):
+        gym.make(ENV_ID, num_envs=4)
+    with pytest.raises(ValueError, match="make_vec"):
+        gym.make(ENV_ID, device="meta")
+
+
+# ----------------------------------------------------------------------------------------------
+# check_vector_env catches violations
+# ----------------------------------------------------------------------------------------------
+class _Broken(VectorEnv):
+    """Delegates to a real env and breaks one part of the contract (``flaw``)."""
+
+    def __init__(self, flaw: str, **kwargs):
+        self.inner = make_vec("pmc", num_envs=4, max_episode_steps=5, **kwargs)
+        self.flaw = flaw
+        for name in ("num_envs", "device", "single_observation_space", "single_action_space"):
+            setattr(self, name, getattr(self.inner, name))
+        self.observation_space, self.action_space = (
+            self.inner.observation_space,
+            self.inner.action_space,
+        )
+        self.single_state_space, self.state_space = (
+            self.inner.single_state_space,
+            self.inner.state_space,
+        )
+        self.max_episode_steps = self.inner.max_episode_steps
+        self.metadata = dict(self.inner.metadata)
+        self.autoreset_mode = self.inner.autoreset_mode
+        if flaw == "string_mode":
+            self.metadata["autoreset_mode"] = "SameStep"
+        self._buffer = None
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.inner.reset(
+            seed=None if self.flaw == "ignore_seed" else seed, options=options
+        )
+        if self.flaw == "reset_grad":
+            obs = obs.clone().requires_grad_(True)
+        return obs, info
+
+    def detach(self):
+        if self.flaw != "no_detach":
+            self.inner.detach()
+
+    def step(self, actions):
+        obs, reward, terminated, truncated, info = self.inner.step(actions)
+        info = dict(info)
+        if self.flaw == "reuse":
+            if self._buffer is None:
+                self._buffer = obs.clone()
+            self._buffer.copy_(obs)
+            obs = self._buffer
+        elif self.flaw == "both":
+            terminated = terminated | truncated
+        elif self.flaw == "mask":
+            info["_final_obs"] = torch.zeros_like(info["_final_obs"])
+        elif self.flaw == "out_of_bounds":
+            obs = obs.clone()
+            obs[0, 0] = 1e6
+        elif self.flaw == "stale_obs":  # returns the terminal obs instead of the new episode's
+            obs = info["final_obs"].detach()
+        elif self.flaw == "obs_grad":
+            obs = self.inner.get_obs(with_grad=True)
+        elif self.flaw == "reward_shape":
+            reward = reward[:, None]
+        elif self.flaw == "float_flags":
+            truncated = truncated.float()
+        elif self.flaw == "length":
+            info["episode"] = dict(info["episode"], length=info["episode"]["length"] + 1)
+        return obs, reward, terminated, truncated, info
+
+
+@pytest.mark.parametrize(
+    ("flaw", "message"),
+    [
+        ("string_mode", "AutoresetMode"),
+        ("reuse", "shares its storage"),
+        ("both", "both terminated and truncated"),
+        ("mask", "_final_obs"),
+        ("out_of_bounds", "outside its space"),
+        ("stale_obs", "returned obs equals final_obs"),
+        ("obs_grad", "requires_grad"),
+        ("reset_grad", "reset\\(\\) obs requires grad"),
+        ("reward_shape", "reward has shape"),
+        ("float_flags", "truncated has dtype"),
+        ("length", "episode length"),
+        ("ignore_seed", "different trajectories"),
+        ("no_detach", "after env.detach"),
+    ],
+)
+def test_checker_catches_violations(flaw, message):
+    with pytest.raises(AssertionError, match=message):
+        check_vector_env(_Broken(flaw), seed=0, steps=8)
+
+
+def test_checker_catches_masked_reset_of_all_rows():
+    class AllRows(_Broken):
+        def reset(self, *, seed=None, options=None):
+            return self.inner.reset(seed=seed)  # ignores reset_mask
+
+    with pytest.raises(AssertionError, match="outside the mask"):
+        check_vector_env(AllRows("none", autoreset=False), seed=0, steps=8)
+
+
+def test_checker_rejects_bad_steps_argument():
+    with pytest.raises(ValueError, match="steps"):
+        check_vector_env(make_vec("pmc", num_envs=2), steps=1)
+
+
+def test_check_vector_env_float64():
+    check_vector_env(make_vec("pmc", num_envs=4, dtype="float64"), steps=4)
