@@ -19,6 +19,8 @@ from torch import nn
 
 import diffaero_envs  # noqa: F401  (registers the ids)
 
+ENV_ID = "DiffAero/PositionControl-v0"
+
 
 def make_policy(obs_dim: int, act_dim: int) -> nn.Module:
     """A small MLP with a tanh output in [-1, 1]."""
@@ -33,7 +35,9 @@ def make_policy(obs_dim: int, act_dim: int) -> nn.Module:
 
 
 @torch.no_grad()
-def evaluate(policy: nn.Module, env_id: str, num_envs: int, seed: int, **env_kwargs) -> dict[str, float]:
+def evaluate(
+    policy: nn.Module, env_id: str, num_envs: int, seed: int, **env_kwargs
+) -> dict[str, float]:
     """Success rate and mean return over the first episode of ``num_envs`` fresh envs."""
     env = gym.make_vec(env_id, num_envs=num_envs, seed=seed, **env_kwargs)
     obs, _ = env.reset(seed=seed)
@@ -62,7 +66,7 @@ def train(
 ) -> tuple[nn.Module, list[float]]:
     """BPTT over ``horizon``-step rollouts; returns the policy and the loss per iteration."""
     torch.manual_seed(seed)
-    env = gym.make_vec("DiffAero/PositionControl-v0", num_envs=num_envs, dynamics=dynamics, seed=seed)
+    env = gym.make_vec(ENV_ID, num_envs=num_envs, dynamics=dynamics, seed=seed)
     policy = make_policy(env.single_observation_space.shape[0], env.single_action_space.shape[0])
     optim = torch.optim.Adam(policy.parameters(), lr=lr)
     obs, _ = env.reset(seed=seed)
@@ -82,13 +86,15 @@ def train(
         losses.append(loss.item())
         if log_every and (it % log_every == 0 or it == iterations - 1):
             fps = (it + 1) * horizon * num_envs / (time.perf_counter() - start)
-            print(f"iter {it:4d}  loss {loss.item():8.4f}  {fps / 1e3:7.1f} k env-steps/s", flush=True)
+            print(f"iter {it:4d}  loss {loss.item():8.4f}  {fps / 1e3:7.1f} k env-steps/s")
     return policy, losses
 
 
 def main() -> None:
     """Train, then print the success rate before and after training."""
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--iterations", type=int, default=150)
     parser.add_argument("--num-envs", type=int, default=256)
     parser.add_argument("--horizon", type=int, default=32)
@@ -97,13 +103,15 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
-    env_id = "DiffAero/PositionControl-v0"
-    untrained = make_policy(9 if args.dynamics in ("pmc", "pmd") else 10, 3 if args.dynamics in ("pmc", "pmd") else 4)
-    before = evaluate(untrained, env_id, args.eval_envs, seed=1000, dynamics=args.dynamics)
+    probe = gym.make_vec(ENV_ID, num_envs=1, dynamics=args.dynamics)
+    obs_dim, act_dim = probe.single_observation_space.shape[0], probe.single_action_space.shape[0]
+    torch.manual_seed(args.seed)
+    untrained = make_policy(obs_dim, act_dim)
+    before = evaluate(untrained, ENV_ID, args.eval_envs, seed=1000, dynamics=args.dynamics)
     policy, _ = train(args.iterations, args.num_envs, args.horizon, args.dynamics, seed=args.seed)
-    after = evaluate(policy, env_id, args.eval_envs, seed=1000, dynamics=args.dynamics)
-    print(f"success rate: untrained {before['success_rate']:.3f} -> trained {after['success_rate']:.3f}")
-    print(f"mean return:  untrained {before['mean_return']:.1f} -> trained {after['mean_return']:.1f}")
+    after = evaluate(policy, ENV_ID, args.eval_envs, seed=1000, dynamics=args.dynamics)
+    for key in ("success_rate", "mean_return"):
+        print(f"{key:12s}: untrained {before[key]:8.3f} -> trained {after[key]:8.3f}")
 
 
 if __name__ == "__main__":

@@ -324,7 +324,9 @@ class _RigidBodyRHS:
         if self.lag:
             self.inv_tau = 1.0 / model.motor_tau
         if self.limits:
-            # f_i = ¼ (T + τ_x b_i/ℓ̂ − τ_y a_i/ℓ̂ + τ_z s_i/ĉ_τ), with the ¼ folded in.
+            # f_i = ¼ (T + τ_x b_i/ℓ̂ − τ_y a_i/ℓ̂ + τ_z s_i/ĉ_τ), with the ¼ folded in. Written
+            # per component rather than as a 4x4 matmul: same speed here, and a matmul would
+            # silently drop to TF32 on GPUs where users enable it for their networks.
             self.inv4l, self.inv4c = 0.25 / arm_hat, 0.25 / ctau_hat
             self.thrust4 = self.thrust_cmd * 0.25
             self.arm = params.arm_length * (1.0 / math.sqrt(2.0))
@@ -344,12 +346,10 @@ class _RigidBodyRHS:
         if not (self.limits or self.lag):
             thrust_acc = self.thrust_acc
         elif self.lag:
-            f = rotor.unbind(-1)
-            thrust = f[0] if not self.limits else (f[0] + f[1]) + (f[2] + f[3])
-            thrust_acc = thrust * self.inv_m
+            F = rotor.movedim(-1, 0)
+            thrust_acc = (F.sum(0) if self.limits else F[0]) * self.inv_m
         else:
-            f = self.rotor_cmd(w.movedim(-1, 0), w.unbind(-1)).unbind(0)
-            thrust_acc = ((f[0] + f[1]) + (f[2] + f[3])) * self.inv_m
+            thrust_acc = self.rotor_cmd(w.movedim(-1, 0), w.unbind(-1)).sum(0) * self.inv_m
         return self.lin_acc(q.unbind(-1), v.movedim(-1, 0), thrust_acc).movedim(0, -1)
 
     def lin_acc(self, q: tuple[Tensor, ...], V: Tensor, thrust_acc: Tensor) -> Tensor:
@@ -413,7 +413,12 @@ class _RigidBodyRHS:
         return torch.addcmul(lx, sw, wy), torch.addcmul(ly, sw, wx, value=-1.0), lz
 
     def rotor_cmd(self, W: Tensor, w: tuple[Tensor, ...]) -> Tensor:
-        """Mixed, clamped rotor thrusts ``[4, N, A]`` (nominal ℓ̂, ĉ_τ; zero grad if clamped)."""
+        """Mixed, clamped rotor thrusts ``[4, N, A]`` (nominal ℓ̂, ĉ_τ; zero grad if clamped).
+
+        X configuration (SPEC.md 3.5): rotors FL, BL, BR, FR at ``(ℓ a_i, ℓ b_i, 0)``,
+        ``ℓ = L_arm/√2``, ``a = (1, −1, −1, 1)``, ``b = (1, 1, −1, −1)``, spin signs
+        ``s = (−1, +1, −1, +1)``.
+        """
         tx, ty, tz = self.torque_cmd(W, w)
         x4, y4, z4 = tx * self.inv4l, ty * self.inv4l, tz * self.inv4c
         plus, minus = self.thrust4 + x4, self.thrust4 - x4
