@@ -21,7 +21,7 @@ from torch import Tensor
 from diffaero_envs.core.config import EnvConfig
 from diffaero_envs.core.validation import validate_action, validate_reset_mask
 from diffaero_envs.dynamics import make_dynamics
-from diffaero_envs.dynamics.base import tree_detach, tree_where
+from diffaero_envs.dynamics.base import tree_detach, tree_map, tree_where
 from diffaero_envs.tasks.base import StepOutcome, Task
 
 
@@ -187,7 +187,7 @@ class BatchedEnv:
             new_state = model.step(state, u, params, heading)
             t = step_count + 1
             outcome = task.evaluate(state, new_state, task_state, t)
-            final_obs = task.observe(new_state, outcome.task_state, a)
+            final_obs = task.observe(new_state, outcome.task_state, a, cache=outcome.cache)
             final_state = task.privileged_state(new_state, outcome.task_state)
             return new_state, t, outcome, final_obs, final_state
 
@@ -211,7 +211,7 @@ class BatchedEnv:
             self._masked_reset = torch.compile(masked_reset, dynamic=False)
 
     def _advance(self, u: Tensor, a: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
-        a_obs = a.detach()
+        a_obs = a.detach() if self.config.last_action_in_obs else None
         state, t, outcome, final_obs, final_state = self._transition(
             self.state, self.params, self.task_state, self.counters.step_count, u, a_obs
         )
@@ -262,12 +262,16 @@ class BatchedEnv:
         """
         n, a = self.num_envs, self.n_agents
         task_noise = self.task.episode_noise(self.generator, n)
-        param_noise = self.model.param_noise(self.generator, n, a, self.device, self.dtype)
+        param_noise = None  # constant parameters need no draw
+        if mask is None or self.model.randomizes:
+            param_noise = self.model.param_noise(self.generator, n, a, self.device, self.dtype)
         if mask is None:  # first reset, or reset() of every env: no old state to merge with
             start, self.task_state = self.task.episodes_from_noise(task_noise)
             self.params = self.model.params_from_noise(param_noise)
             self.state = self.model.initial_state(start, self.params)
-            self.counters = _Counters.zeros(n, a, self.action_dim, self.device, self.dtype)
+            self.counters = _Counters.zeros(
+                n, a, self.action_dim, self.device, self.dtype, self.config.last_action_in_obs
+            )
             obs = self.task.observe(self.state, self.task_state, self.counters.last_action)
             priv = self.task.privileged_state(self.state, self.task_state)
         else:
@@ -289,17 +293,7 @@ class BatchedEnv:
         """Detached copies of everything a step may change (for tests and debugging)."""
 
         def copy(tree):
-            return dataclasses.replace(
-                tree,
-                **{
-                    f.name: (
-                        None
-                        if getattr(tree, f.name) is None
-                        else getattr(tree, f.name).detach().clone()
-                    )
-                    for f in dataclasses.fields(tree)
-                },
-            )
+            return tree_map(lambda x: x.detach().clone(), tree)
 
         return {
             "state": copy(self.state),
@@ -316,22 +310,22 @@ class _Counters:
 
     step_count: Tensor  # [N] long, steps taken in the current episode
     episode_return: Tensor  # [N], sum of (team) rewards in the current episode
-    last_action: Tensor  # [N, A, act_dim], last normalized action (zero after reset)
+    last_action: Tensor | None  # [N, A, act_dim] normalized, zero after reset; None if unused
 
     @staticmethod
-    def zeros(n: int, a: int, act_dim: int, device: torch.device, dtype: torch.dtype) -> _Counters:
+    def zeros(
+        n: int, a: int, act_dim: int, device: torch.device, dtype: torch.dtype, with_action: bool
+    ) -> _Counters:
         """Counters of fresh episodes."""
+        last = torch.zeros(n, a, act_dim, dtype=dtype, device=device) if with_action else None
         return _Counters(
             torch.zeros(n, dtype=torch.long, device=device),
             torch.zeros(n, dtype=dtype, device=device),
-            torch.zeros(n, a, act_dim, dtype=dtype, device=device),
+            last,
         )
 
     @staticmethod
     def zeros_like(c: _Counters) -> _Counters:
         """Zeros shaped like ``c``."""
-        return _Counters(
-            torch.zeros_like(c.step_count),
-            torch.zeros_like(c.episode_return),
-            torch.zeros_like(c.last_action),
-        )
+        last = None if c.last_action is None else torch.zeros_like(c.last_action)
+        return _Counters(torch.zeros_like(c.step_count), torch.zeros_like(c.episode_return), last)

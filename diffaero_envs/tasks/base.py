@@ -36,6 +36,7 @@ class StepOutcome:
     truncated: Tensor  # [N] bool, already masked by ~terminated
     success: Tensor  # [N] bool
     task_state: Any  # the task state after this step's events (e.g. arrival time)
+    cache: Any = None  # values of this state that ``observe(..., cache=)`` may reuse
 
 
 class Task:
@@ -92,8 +93,14 @@ class Task:
         """Heading vector for point-mass yaw alignment (``align_yaw='target'``), ``[N, A, 3]``."""
         return None
 
-    def observe(self, state: Any, task_state: Any, last_action: Tensor) -> Tensor:
-        """Observation ``[N, A, D]`` (graph-carrying where SPEC.md says so)."""
+    def observe(
+        self, state: Any, task_state: Any, last_action: Tensor | None, cache: Any = None
+    ) -> Tensor:
+        """Observation ``[N, A, D]`` (graph-carrying where SPEC.md says so).
+
+        ``last_action`` is ``None`` unless ``last_action_in_obs``; ``cache`` is the
+        :attr:`StepOutcome.cache` of the step that produced ``state``, if any.
+        """
         raise NotImplementedError
 
     def privileged_state(self, state: Any, task_state: Any) -> Tensor:

@@ -126,9 +126,14 @@ class PositionControl(Task):
         return target_velocity(state.position, task_state.target, task_state.v_max)
 
     # -- observations -----------------------------------------------------------------------
-    def observe(self, state, task_state: PositionControlState, last_action: Tensor) -> Tensor:
+    def observe(
+        self, state, task_state: PositionControlState, last_action: Tensor | None, cache=None
+    ) -> Tensor:
         """The observation table of SPEC.md 7.2, ``[N, A, D]``."""
-        tvel = target_velocity(state.position, task_state.target, task_state.v_max)
+        if cache is None:
+            tvel = target_velocity(state.position, task_state.target, task_state.v_max)
+        else:
+            tvel = cache["target_vel"]
         quat = state.quat
         if self.local:
             c, s = quat_yaw_cos_sin(quat.detach())
@@ -152,14 +157,15 @@ class PositionControl(Task):
         return out[:, 0]
 
     # -- rewards and events -----------------------------------------------------------------
-    def terms(self, state, task_state: PositionControlState) -> dict[str, Tensor]:
-        """Unweighted loss terms ``[N, A]`` (graph-carrying) of SPEC.md 7.1."""
-        tvel = target_velocity(state.position, task_state.target, task_state.v_max)
+    def terms(
+        self, state, task_state: PositionControlState, dist: Tensor, tvel: Tensor
+    ) -> dict[str, Tensor]:
+        """Unweighted loss terms ``[N, A]`` (graph-carrying) of SPEC.md 7.1.
+
+        ``dist`` is ``‖p − p*‖`` (graph-carrying) and ``tvel`` the target velocity (detached).
+        """
         ebar = state.vel_ema if self.point_mass else state.velocity
-        terms = {
-            "vel": smooth_l1_of_norm(ebar - tvel),
-            "pos": 1.0 - torch.exp(-safe_norm(state.position - task_state.target)),
-        }
+        terms = {"vel": smooth_l1_of_norm(ebar - tvel), "pos": 1.0 - torch.exp(-dist)}
         if self.point_mass:
             terms["jerk"] = squared_norm(state.command - state.thrust_acc.detach())
         else:
@@ -173,11 +179,14 @@ class PositionControl(Task):
         self, prev_state, state, task_state: PositionControlState, step_count: Tensor
     ) -> StepOutcome:
         """Termination (out of the box), truncation (time limit, arrival rule), both rewards."""
-        p = state.position.detach()
-        px, py, pz = p.abs().unbind(-1)
+        offset = state.position - task_state.target  # graph-carrying, shared by every term
+        dist_g = safe_norm(offset)
+        dist = dist_g.detach()
+        # target_vel = (p* − p) / max(‖p* − p‖ / v_max, 1), detached (SPEC.md 7.1)
+        tvel = -offset.detach() / (dist / task_state.v_max).clamp_min(1.0).unsqueeze(-1)
+        px, py, pz = state.position.detach().abs().unbind(-1)
         out_of_box = torch.maximum(torch.maximum(px, py), pz) > self.config.half_size  # [N, A]
         terminated = out_of_box.any(-1)
-        dist = safe_norm(p - task_state.target)
         arrived = (dist < self.config.arrive_radius).all(-1)  # [N]
         now = step_count.to(self.dtype) * self.dt
         first = arrived & (task_state.arrive_time <= 0)
@@ -187,11 +196,19 @@ class PositionControl(Task):
         truncated = (timeout | waited) & ~terminated
         success = arrived & truncated
 
-        terms = self.terms(state, task_state)
+        terms = self.terms(state, task_state, dist_g, tvel)
         loss = weighted_sum(terms, self.loss_weights)
         detached = {k: v.detach() for k, v in terms.items()}
         reward = self.reward_constant - weighted_sum(detached, self.reward_weights)
         new_task_state = PositionControlState(task_state.target, task_state.v_max, arrive_time)
         return StepOutcome(
-            loss, reward, terms, detached, terminated, truncated, success, new_task_state
+            loss,
+            reward,
+            terms,
+            detached,
+            terminated,
+            truncated,
+            success,
+            new_task_state,
+            cache={"target_vel": tvel},
         )

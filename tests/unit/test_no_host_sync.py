@@ -326,8 +326,8 @@ def test_the_core_step_functions_are_scanned():
     # A planted sync in the real step core is caught (reachability reaches it).
     sources = package_sources()
     planted = sources["core/batched_env.py"].replace(
-        "        a_obs = a.detach()\n",
-        "        a_obs = a.detach()\n        a_obs.sum().item()\n",
+        "        done = terminated | truncated\n",
+        "        done = terminated | truncated\n        done.sum().item()\n",
         1,
     )
     assert planted != sources["core/batched_env.py"]
