@@ -12,6 +12,7 @@ skips the reset work when no env finished.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -23,6 +24,19 @@ from diffaero_envs.core.validation import validate_action, validate_reset_mask
 from diffaero_envs.dynamics import make_dynamics
 from diffaero_envs.dynamics.base import tree_detach, tree_map, tree_where
 from diffaero_envs.tasks.base import StepOutcome, Task
+
+Obs = Tensor | dict[str, Tensor]
+
+
+def map_obs(fn: Callable[[Tensor], Tensor], obs: Obs) -> Obs:
+    """Apply ``fn`` to an observation: a tensor, or each entry of a dict observation."""
+    if isinstance(obs, dict):
+        return {k: fn(v) for k, v in obs.items()}
+    return fn(obs)
+
+
+def _squeeze_agent(x: Tensor) -> Tensor:
+    return x.squeeze(1)
 
 
 class BatchedEnv:
@@ -90,7 +104,7 @@ class BatchedEnv:
             self.generator.manual_seed(int(seed))
             self._seed = int(seed)
         obs, priv = self._reset_rows(mask)
-        return self._public(obs).detach(), {"state": priv.detach()}
+        return map_obs(Tensor.detach, self._public(obs)), {"state": priv.detach()}
 
     def step(self, action: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
         """Advance every env by one control period with normalized actions in [-1, 1].
@@ -139,7 +153,7 @@ class BatchedEnv:
         obs = self._public(
             self.task.observe(self.state, self.task_state, self.counters.last_action)
         )
-        return obs if with_grad else obs.detach()
+        return obs if with_grad else map_obs(Tensor.detach, obs)
 
     def get_state(self, with_grad: bool = False) -> Tensor:
         """The current privileged state ``[N, S]`` (detached unless ``with_grad``)."""
@@ -169,9 +183,9 @@ class BatchedEnv:
             return (self.num_envs, self.n_agents, self.action_dim)
         return (self.num_envs, self.action_dim)
 
-    def _public(self, x: Tensor) -> Tensor:
-        """Drop the agent axis for single-agent tasks."""
-        return x if self.multi_agent else x.squeeze(1)
+    def _public(self, x: Obs) -> Obs:
+        """Drop the agent axis for single-agent tasks (tensors or dicts of tensors)."""
+        return x if self.multi_agent else map_obs(_squeeze_agent, x)
 
     def _make_cores(self) -> None:
         """Build the two pure cores (step transition, masked reset), compiled if asked.
@@ -230,7 +244,7 @@ class BatchedEnv:
             obs, priv = final_obs, final_state
         obs = self._public(obs)
         if not self.config.obs_with_grad:
-            obs = obs.detach()
+            obs = map_obs(Tensor.detach, obs)
 
         info = {
             "diff_reward": self._public(-outcome.loss),

@@ -63,7 +63,7 @@ class DiffAeroEnv(gym.Env):
             )
         obs, info = self.core.reset(seed=seed)
         self._needs_reset = False
-        return _np(obs[0]), {"state": _np(info["state"][0])}
+        return _first(obs), {"state": _np(info["state"][0])}
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
         """Step with a normalized action of shape ``(act_dim,)``."""
@@ -80,11 +80,18 @@ class DiffAeroEnv(gym.Env):
             "success": bool(info["success"][0]),
             "reward_terms": {k: float(v[0]) for k, v in info["reward_terms"].items()},
         }
-        return _np(obs[0]), float(reward[0]), term, trunc, out_info
+        return _first(obs), float(reward[0]), term, trunc, out_info
 
     def close(self) -> None:
         """Nothing to release."""
         super().close()
+
+
+def _first(obs: torch.Tensor | dict[str, torch.Tensor]) -> np.ndarray | dict[str, np.ndarray]:
+    """The one world's observation as float32 numpy (dict observations stay dicts)."""
+    if isinstance(obs, dict):
+        return {k: _np(v[0]) for k, v in obs.items()}
+    return _np(obs[0])
 
 
 def _np(x: torch.Tensor) -> np.ndarray:

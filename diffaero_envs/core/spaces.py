@@ -13,9 +13,21 @@ def single_action_space(env: BatchedEnv, dtype: type = np.float32) -> spaces.Box
     return spaces.Box(-1.0, 1.0, (env.action_dim,), dtype)
 
 
-def single_observation_space(env: BatchedEnv, dtype: type = np.float32) -> spaces.Box:
-    """The observation Box of one env (one agent), with the task's finite bounds."""
-    low, high = env.task.observation_bounds()
+def single_observation_space(env: BatchedEnv, dtype: type = np.float32) -> spaces.Space:
+    """The observation space of one env (one agent), with the task's finite bounds.
+
+    ``task.observation_bounds()`` returns ``(low, high)`` arrays for a ``Box`` observation, or a
+    dict ``name -> (low, high)`` for a ``Dict`` observation (e.g. ``{"state", "perception"}``).
+    """
+    bounds = env.task.observation_bounds()
+    if isinstance(bounds, dict):
+        return spaces.Dict(
+            {
+                k: spaces.Box(lo.astype(dtype), hi.astype(dtype), dtype=dtype)
+                for k, (lo, hi) in bounds.items()
+            }
+        )
+    low, high = bounds
     return spaces.Box(low.astype(dtype), high.astype(dtype), dtype=dtype)
 
 

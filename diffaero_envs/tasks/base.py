@@ -68,8 +68,10 @@ class Task:
             return int(self.config.max_episode_steps)
         return int(round(self.max_time / self.dt))
 
-    def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Finite per-entry bounds ``(low, high)`` of one agent's observation vector."""
+    def observation_bounds(
+        self,
+    ) -> tuple[np.ndarray, np.ndarray] | dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Finite ``(low, high)`` bounds of one agent's observation (per key for a dict)."""
         raise NotImplementedError
 
     def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:

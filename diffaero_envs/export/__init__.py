@@ -1,0 +1,1 @@
+"""ONNX export of policies and observation functions, with a deployment contract."""

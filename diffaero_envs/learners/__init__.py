@@ -1,0 +1,1 @@
+"""The differentiable learners (BPTT, SHAC, SHA2C) and their networks."""

@@ -1,0 +1,1 @@
+"""Frames for humans: rgb_array chase-camera renders, depth and LiDAR images."""

@@ -1,0 +1,1 @@
+"""Scenes: obstacle sets (spheres, boxes, cylinders) and their samplers; racing gates."""

@@ -1,0 +1,1 @@
+"""Sensors: batched ray caster, depth camera, LiDAR, relative-position sensor, IMU."""
