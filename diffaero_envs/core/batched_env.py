@@ -232,7 +232,7 @@ class BatchedEnv:
         outcome: StepOutcome
         terminated, truncated = outcome.terminated, outcome.truncated
         done = terminated | truncated
-        team_reward = outcome.reward.sum(-1)
+        team_reward = outcome.reward.sum(-1) if self.multi_agent else outcome.reward[:, 0]
         episode_return = self.counters.episode_return + team_reward
         episode = {"return": episode_return, "length": t, "success": outcome.success}
         self.state, self.task_state = state, outcome.task_state

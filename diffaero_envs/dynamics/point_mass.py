@@ -86,6 +86,7 @@ class PointMassBase(DynamicsModel):
         if self.align_yaw not in ALIGN_YAW_MODES:
             raise ValueError(f"align_yaw must be one of {ALIGN_YAW_MODES}, got {self.align_yaw!r}")
         self.needs_heading = self.align_yaw == "target"
+        self._gravity: dict[tuple[torch.device, torch.dtype], Tensor] = {}
 
     def action_bounds(self, params: PointMassParams) -> tuple[Tensor, Tensor]:
         """Physical bounds ``lo = (−a_xy, −a_xy, 0)``, ``hi = (a_xy, a_xy, a_z)``, ``[N, A, 3]``."""
@@ -123,8 +124,12 @@ class PointMassBase(DynamicsModel):
         return rotate_z_cs(c, s, action)
 
     def gravity(self, like: Tensor) -> Tensor:
-        """Gravity vector ``(0, 0, −g)`` broadcastable to ``like`` ``[N, A, 3]``."""
-        return like.new_tensor([0.0, 0.0, -GRAVITY])
+        """Gravity vector ``(0, 0, −g)`` broadcastable to ``like`` ``[N, A, 3]`` (cached)."""
+        key = (like.device, like.dtype)
+        g = self._gravity.get(key)
+        if g is None:
+            g = self._gravity[key] = like.new_tensor([0.0, 0.0, -GRAVITY])
+        return g
 
     def finish(
         self,
@@ -222,42 +227,35 @@ class DiscretePointMass(PointMassBase):
 def point_mass_attitude(thrust_acc: Tensor, heading: Tensor) -> Tensor:
     """Attitude with body z along the thrust and yaw following ``heading`` (SPEC.md 3.4).
 
-    Both inputs are ``[..., 3]`` (world). Returns a unit quaternion (wxyz, w >= 0).
-    ``q = q_yaw(ψ_h) ⊗ q_tilt`` where ``ψ_h = atan2(e_y, e_x)`` and ``q_tilt`` is the minimal
-    rotation taking e3 to the thrust direction seen in the heading frame. Both factors are built
-    with the half-angle identity ``(cos θ/2, sin θ/2 n) ∝ (1 + cos θ, sin θ n)`` instead of
-    trigonometric calls, which halves the cost of this (gradient-free) step at 4096 envs.
+    Both inputs are ``[..., 3]`` (world). Returns a unit quaternion (wxyz, w >= 0):
+    ``q = q_yaw(ψ_h) ⊗ q_tilt`` with ``ψ_h = atan2(e_y, e_x)`` and ``q_tilt`` the minimal rotation
+    taking e3 to the thrust direction seen in the heading frame. Both factors use the half-angle
+    identity ``(cos θ/2, sin θ/2 n) ∝ (1 + cos θ, sin θ n)`` and one normalization of the
+    product, instead of trigonometric calls: this gradient-free step is then ~60 cheap ops.
+    Both unnormalized factors have ``w >= 0``, so the product does too (no sign flip needed).
     """
     ex, ey, _ = heading.unbind(-1)
     ax, ay, az = thrust_acc.unbind(-1)
-    # Yaw: (cos ψ, sin ψ) of the heading; atan2(0, 0) = 0 -> (1, 0).
+    # (cos ψ, sin ψ) of the heading; atan2(0, 0) = 0 gives (1, 0).
     e_sq = ex * ex + ey * ey
-    e_inv = torch.rsqrt(e_sq.clamp_min(1e-30))
     no_heading = e_sq < 1e-30
-    c = torch.where(no_heading, 1.0, ex * e_inv)
-    s = torch.where(no_heading, 0.0, ey * e_inv)
-    # ẑ' = RotZ(ψ)ᵀ a/‖a‖ (unnormalized; the half-angle form normalizes at the end).
-    a_sq = ax * ax + ay * ay + az * az
-    a_inv = torch.rsqrt(a_sq.clamp_min(1e-12))
-    zx = (c * ax + s * ay) * a_inv
-    zy = (c * ay - s * ax) * a_inv
-    zz = az * a_inv
-    # q_tilt ∝ (1 + ẑ'_z, −ẑ'_y, ẑ'_x, 0); at ẑ' = −e3 the axis is e1 (SPEC.md 3.4 guard);
-    # at ‖a‖ < 1e-6 the tilt is the identity.
-    flipped = (1.0 + zz) < 1e-9
-    tiny = a_sq < 1e-12
-    tw = torch.where(tiny, 1.0, torch.where(flipped, 0.0, 1.0 + zz))
-    tx = torch.where(tiny | flipped, torch.where(flipped & ~tiny, 1.0, 0.0), -zy)
-    ty = torch.where(tiny | flipped, 0.0, zx)
-    t_inv = torch.rsqrt(tw * tw + tx * tx + ty * ty)
-    tw, tx, ty = tw * t_inv, tx * t_inv, ty * t_inv
+    e_inv = torch.rsqrt(e_sq.clamp_min(1e-30))
+    c = (ex * e_inv).masked_fill(no_heading, 1.0)
+    s = (ey * e_inv).masked_fill(no_heading, 0.0)
+    # Thrust in the heading frame, a' = RotZ(ψ)ᵀ a; q_tilt ∝ (‖a‖ + a'_z, −a'_y, a'_x, 0).
+    a_norm = (ax * ax + ay * ay + az * az).sqrt()
+    along = c * ax + s * ay
+    across = c * ay - s * ax
+    tw = a_norm + az
+    flipped = tw <= 1e-7 * a_norm  # thrust straight down: β = π about e1 (SPEC.md 3.4 guard)
+    tiny = a_norm < 1e-6  # no thrust: identity tilt
+    tw = tw.masked_fill(tiny, 1.0)
+    tx = (-across).masked_fill(flipped, 1.0).masked_fill(tiny, 0.0)
+    ty = along.masked_fill(flipped | tiny, 0.0)
     # q_yaw ∝ (1 + cos ψ, 0, 0, sin ψ); at ψ = π it is (0, 0, 0, 1).
-    back = (1.0 + c) < 1e-9
-    yw = torch.where(back, 0.0, 1.0 + c)
-    yz = torch.where(back, 1.0, s)
-    y_inv = torch.rsqrt(yw * yw + yz * yz)
-    yw, yz = yw * y_inv, yz * y_inv
-    # q_yaw ⊗ q_tilt with q_yaw = (yw, 0, 0, yz), q_tilt = (tw, tx, ty, 0); then w >= 0.
+    yw = 1.0 + c
+    yz = s.masked_fill(yw < 1e-9, 1.0)
+    # q_yaw ⊗ q_tilt, then one normalization.
     qw, qx, qy, qz = yw * tw, yw * tx - yz * ty, yw * ty + yz * tx, yz * tw
-    sign = torch.where(qw < 0, -1.0, 1.0)
-    return stack_last((qw * sign, qx * sign, qy * sign, qz * sign))
+    inv = torch.rsqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    return stack_last((qw * inv, qx * inv, qy * inv, qz * inv))

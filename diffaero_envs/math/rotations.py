@@ -201,7 +201,7 @@ def quat_yaw_cos_sin(q: Tensor) -> tuple[Tensor, Tensor]:
     sq = num * num + den * den
     inv = torch.rsqrt(sq.clamp_min(1e-30))
     undefined = sq < 1e-30
-    return torch.where(undefined, 1.0, den * inv), torch.where(undefined, 0.0, num * inv)
+    return (den * inv).masked_fill(undefined, 1.0), (num * inv).masked_fill(undefined, 0.0)
 
 
 def rotate_z_cs(cos: Tensor, sin: Tensor, v: Tensor) -> Tensor:
