@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -188,10 +188,14 @@ class BatchedEnv:
         return x if self.multi_agent else map_obs(_squeeze_agent, x)
 
     def _make_cores(self) -> None:
-        """Build the two pure cores (step transition, masked reset), compiled if asked.
+        """Build the pure cores: the step transition and the masked reset.
 
-        Random draws happen eagerly outside them, so eager and compiled runs consume the
-        generator identically.
+        Random draws happen eagerly outside them. Eager mode runs the reset only when some env
+        finished (one ``done.any()`` host sync) and draws reset noise only then; ``compile=True``
+        fuses transition and masked reset into one compiled graph that always runs the reset
+        (no host sync, CUDA-graph friendly) and therefore draws reset noise every step, so
+        eager and compiled runs of the same seed follow different random streams after the
+        first step.
         """
         model, task = self.model, self.task
         randomizes = model.randomizes
@@ -218,37 +222,52 @@ class BatchedEnv:
             priv = task.privileged_state(state, task_state)
             return state, params, task_state, counters, obs, priv
 
+        autoreset, multi_agent = self.config.autoreset, self.multi_agent
+
+        def fused_step(state, params, task_state, counters, u, a, task_noise, param_noise, bounds):
+            """Transition and the masked reset in one graph: no host sync (``compile=True``)."""
+            state, t, outcome, final_obs, final_state = transition(
+                state, params, task_state, counters.step_count, u, a
+            )
+            done = outcome.terminated | outcome.truncated
+            team_reward = outcome.reward.sum(-1) if multi_agent else outcome.reward[:, 0]
+            episode_return = counters.episode_return + team_reward
+            counters = _Counters(t, episode_return, a)
+            task_state = outcome.task_state
+            obs, priv = final_obs, final_state
+            if autoreset:
+                state, params, task_state, counters, obs, priv = masked_reset(
+                    done, task_noise, param_noise, state, params, task_state, counters
+                )
+                if randomizes:
+                    lo, hi = model.action_bounds(params)
+                    bounds = (lo, 0.5 * (hi - lo))
+            step = _StepResult(
+                outcome, final_obs, final_state, obs, priv, done, team_reward, episode_return, t
+            )
+            return state, params, task_state, counters, bounds, step
+
         self._transition = transition
         self._masked_reset = masked_reset
+        self._fused_step = None
         if self.config.compile:
-            self._transition = torch.compile(transition, dynamic=False)
+            self._fused_step = torch.compile(fused_step, dynamic=False)
             self._masked_reset = torch.compile(masked_reset, dynamic=False)
 
     def _advance(self, u: Tensor, a: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
         a_obs = a.detach() if self.config.last_action_in_obs else None
-        state, t, outcome, final_obs, final_state = self._transition(
-            self.state, self.params, self.task_state, self.counters.step_count, u, a_obs
-        )
-        outcome: StepOutcome
-        terminated, truncated = outcome.terminated, outcome.truncated
-        done = terminated | truncated
-        team_reward = outcome.reward.sum(-1) if self.multi_agent else outcome.reward[:, 0]
-        episode_return = self.counters.episode_return + team_reward
-        episode = {"return": episode_return, "length": t, "success": outcome.success}
-        self.state, self.task_state = state, outcome.task_state
-        self.counters = _Counters(t, episode_return, a_obs)
-
-        if self.config.autoreset and bool(done.any()):  # host sync: skip reset work
-            obs, priv = self._reset_rows(done)
+        if self._fused_step is not None:
+            step = self._advance_fused(u, a_obs)
         else:
-            obs, priv = final_obs, final_state
-        obs = self._public(obs)
+            step = self._advance_eager(u, a_obs)
+        outcome, done, final_obs = step.outcome, step.done, step.final_obs
+        obs = self._public(step.obs)
         if not self.config.obs_with_grad:
             obs = map_obs(Tensor.detach, obs)
-
+        episode = {"return": step.episode_return, "length": step.length, "success": outcome.success}
         info = {
             "diff_reward": self._public(-outcome.loss),
-            "state": priv.detach(),
+            "state": step.priv.detach(),
             "success": outcome.success,
             "reward_terms": {k: self._public(v) for k, v in outcome.reward_terms.items()},
             "diff_reward_terms": {
@@ -256,7 +275,7 @@ class BatchedEnv:
             },
             "final_obs": self._public(final_obs),
             "_final_obs": done,
-            "final_state": final_state,
+            "final_state": step.final_state,
             "episode": episode,
             "_episode": done,
             "final_info": {"success": outcome.success, "episode": episode, "_episode": done},
@@ -264,10 +283,48 @@ class BatchedEnv:
             "reset_mask": done if self.config.autoreset else torch.zeros_like(done),
         }
         if self.multi_agent:
-            info["team_reward"] = team_reward
+            info["team_reward"] = step.team_reward
             info["team_diff_reward"] = -outcome.loss.sum(-1)
         reward = self._public(outcome.reward)
-        return obs, reward, terminated, truncated, info
+        return obs, reward, outcome.terminated, outcome.truncated, info
+
+    def _advance_eager(self, u: Tensor, a_obs: Tensor | None) -> _StepResult:
+        """Eager step: the reset work runs only when some env finished (one host sync)."""
+        state, t, outcome, final_obs, final_state = self._transition(
+            self.state, self.params, self.task_state, self.counters.step_count, u, a_obs
+        )
+        done = outcome.terminated | outcome.truncated
+        team_reward = outcome.reward.sum(-1) if self.multi_agent else outcome.reward[:, 0]
+        episode_return = self.counters.episode_return + team_reward
+        self.state, self.task_state = state, outcome.task_state
+        self.counters = _Counters(t, episode_return, a_obs)
+        if self.config.autoreset and bool(done.any()):  # host sync: skip reset work
+            obs, priv = self._reset_rows(done)
+        else:
+            obs, priv = final_obs, final_state
+        return _StepResult(
+            outcome, final_obs, final_state, obs, priv, done, team_reward, episode_return, t
+        )
+
+    def _advance_fused(self, u: Tensor, a_obs: Tensor | None) -> _StepResult:
+        """Compiled step: reset noise is drawn every step and the masked reset always runs."""
+        task_noise, param_noise = self._draw_reset_noise(force_params=False)
+        bounds = (self.action_low, self.action_scale)
+        self.state, self.params, self.task_state, self.counters, bounds, step = self._fused_step(
+            self.state, self.params, self.task_state, self.counters, u, a_obs,
+            task_noise, param_noise, bounds,
+        )  # fmt: skip
+        self.action_low, self.action_scale = bounds
+        return step
+
+    def _draw_reset_noise(self, force_params: bool) -> tuple[Tensor, Tensor | None]:
+        """Random draws for a reset of every row (parameters only if they vary)."""
+        n, a = self.num_envs, self.n_agents
+        task_noise = self.task.episode_noise(self.generator, n)
+        param_noise = None  # constant parameters need no draw
+        if force_params or self.model.randomizes:
+            param_noise = self.model.param_noise(self.generator, n, a, self.device, self.dtype)
+        return task_noise, param_noise
 
     def _reset_rows(self, mask: Tensor | None) -> tuple[Tensor, Tensor]:
         """Re-sample the episodes of ``mask`` rows (all rows when ``None``) with fresh state.
@@ -275,10 +332,7 @@ class BatchedEnv:
         Returns the new observation ``[N, A, D]`` and privileged state ``[N, S]``.
         """
         n, a = self.num_envs, self.n_agents
-        task_noise = self.task.episode_noise(self.generator, n)
-        param_noise = None  # constant parameters need no draw
-        if mask is None or self.model.randomizes:
-            param_noise = self.model.param_noise(self.generator, n, a, self.device, self.dtype)
+        task_noise, param_noise = self._draw_reset_noise(force_params=mask is None)
         if mask is None:  # first reset, or reset() of every env: no old state to merge with
             start, self.task_state = self.task.episodes_from_noise(task_noise)
             self.params = self.model.params_from_noise(param_noise)
@@ -343,3 +397,17 @@ class _Counters:
         """Zeros shaped like ``c``."""
         last = None if c.last_action is None else torch.zeros_like(c.last_action)
         return _Counters(torch.zeros_like(c.step_count), torch.zeros_like(c.episode_return), last)
+
+
+class _StepResult(NamedTuple):
+    """What one step produced, before the info dict is assembled."""
+
+    outcome: StepOutcome
+    final_obs: Obs  # pre-reset observation, graph-carrying
+    final_state: Tensor  # pre-reset privileged state, graph-carrying
+    obs: Obs  # next observation (new episode for reset rows)
+    priv: Tensor  # next privileged state
+    done: Tensor  # [N] bool
+    team_reward: Tensor  # [N]
+    episode_return: Tensor  # [N], including this step
+    length: Tensor  # [N] long, steps of the episode including this step

@@ -64,8 +64,8 @@ ALLOWED: dict[tuple[str, str, str], tuple[int | None, str]] = {
     ("core/validation.py", "validate_action", "nonzero"): (1, "error path: names env rows"),
     ("core/validation.py", "validate_action", ".tolist()"): (1, "error path: names env rows"),
     # The one `done.any()` per step that skips the reset work (SPEC.md 2.2, eager mode).
-    ("core/batched_env.py", "BatchedEnv._advance", "bool()"): (1, "done.any(), once per step"),
-    ("core/batched_env.py", "BatchedEnv._advance", "if-tensor"): (1, "the same done.any()"),
+    ("core/batched_env.py", "BatchedEnv._advance_eager", "bool()"): (1, "done.any() per step"),
+    ("core/batched_env.py", "BatchedEnv._advance_eager", "if-tensor"): (1, "the same done.any()"),
     # reset(seed=...): the seed is a Python int handed to torch.Generator.manual_seed.
     ("core/batched_env.py", "BatchedEnv.reset", "int()"): (2, "Python seed, not a tensor"),
     ("core/vector_env.py", "DiffAeroVectorEnv.reset", "int()"): (1, "numpy seed -> Python int"),
@@ -326,8 +326,9 @@ def test_the_core_step_functions_are_scanned():
     # A planted sync in the real step core is caught (reachability reaches it).
     sources = package_sources()
     planted = sources["core/batched_env.py"].replace(
-        "        done = terminated | truncated\n",
-        "        done = terminated | truncated\n        done.sum().item()\n",
+        "        outcome, done, final_obs = step.outcome, step.done, step.final_obs\n",
+        "        outcome, done, final_obs = step.outcome, step.done, step.final_obs\n"
+        "        done.sum().item()\n",
         1,
     )
     assert planted != sources["core/batched_env.py"]

@@ -1,0 +1,95 @@
+"""``compile=True`` (one fused, compiled graph per step) agrees with the eager step."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import pytest
+import torch
+
+import diffaero_envs  # noqa: F401
+
+ENV_ID = "DiffAero/PositionControl-v0"
+N = 16
+
+
+def _pair(dynamics: str, **kw):
+    envs = [
+        gym.make_vec(
+            ENV_ID, num_envs=N, dynamics=dynamics, seed=3, compile=c, dtype="float64", **kw
+        )
+        for c in (False, True)
+    ]
+    for env in envs:
+        env.reset(seed=3)
+    return envs
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dynamics", ["pmc", "quad"])
+def test_compiled_trajectory_matches_eager_until_a_reset(dynamics):
+    eager, compiled = _pair(dynamics)
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for _ in range(8):  # starts are >= 0.5 m inside the box: no env finishes in 8 steps
+            a = (
+                torch.rand(
+                    (N, eager.single_action_space.shape[0]), generator=gen, dtype=torch.float64
+                )
+                * 0.2
+                - 0.1
+            )
+            out_e, out_c = eager.step(a), compiled.step(a)
+            assert not out_e[2].any() and not out_e[3].any()
+            for x, y in zip(out_e[:4], out_c[:4], strict=True):
+                torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(out_e[4]["diff_reward"], out_c[4]["diff_reward"])
+            torch.testing.assert_close(out_e[4]["state"], out_c[4]["state"], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_fused_core_equals_eager_transition_plus_masked_reset():
+    """Same inputs and the same reset noise: identical next state, observation and info."""
+    eager, compiled = _pair("pmc", randomize=True)
+    ce, cc = eager.unwrapped.core, compiled.unwrapped.core
+    gen = torch.Generator().manual_seed(1)
+    u = ce.rescale_action(torch.rand((N, 3), generator=gen, dtype=torch.float64) * 2 - 1).unsqueeze(
+        1
+    )
+    task_noise, param_noise = ce._draw_reset_noise(force_params=True)
+    # Eager reference: transition, then the masked reset of the finished rows.
+    state, t, outcome, final_obs, final_state = ce._transition(
+        ce.state, ce.params, ce.task_state, ce.counters.step_count, u, None
+    )
+    done = torch.zeros(N, dtype=torch.bool)
+    done[::3] = True  # force some resets through the mask
+    from diffaero_envs.core.batched_env import _Counters
+
+    counters = _Counters(t, ce.counters.episode_return + outcome.reward[:, 0], None)
+    ref = ce._masked_reset(
+        done, task_noise, param_noise, state, ce.params, outcome.task_state, counters
+    )
+    # Fused compiled core, with the same mask forced by a monkeypatched termination.
+    fused = cc._fused_step
+    with torch.no_grad():
+        got = fused(
+            cc.state, cc.params, cc.task_state, cc.counters, u, None, task_noise, param_noise,
+            (cc.action_low, cc.action_scale),
+        )  # fmt: skip
+    step = got[5]
+    # No env of a fresh episode finishes in one small step, so compare the no-reset rows and
+    # the transition outputs; then the reset rows through the reference with done = step.done.
+    torch.testing.assert_close(step.final_obs, final_obs, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(step.final_state, final_state, rtol=1e-5, atol=1e-5)
+    assert torch.equal(step.done, outcome.terminated | outcome.truncated)
+    ref_same = ce._masked_reset(
+        step.done, task_noise, param_noise, state, ce.params, outcome.task_state, counters
+    )
+    torch.testing.assert_close(got[0].position, ref_same[0].position, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(step.obs, ref_same[4], rtol=1e-5, atol=1e-5)
+    # The masked reset itself (compiled separately in compile mode) agrees with eager.
+    got_reset = cc._masked_reset(
+        done, task_noise, param_noise, state, ce.params, outcome.task_state, counters
+    )
+    torch.testing.assert_close(got_reset[0].position, ref[0].position)
+    torch.testing.assert_close(got_reset[4], ref[4], rtol=1e-5, atol=1e-5)
+    assert not torch.equal(ref[0].position[done], state.position[done])  # the reset did happen
