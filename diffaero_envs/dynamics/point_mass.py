@@ -33,11 +33,17 @@ class PointMassState:
     acc_total: Tensor  # [N, A, 3] m/s^2, world: v̇ at the post-step state
     command: Tensor  # [N, A, 3] m/s^2, world: thrust command u_w applied in the last step
     quat: Tensor  # [N, A, 4] wxyz, body -> world, derived (no gradient)
+    yaw_cs: Tensor  # [N, A, 2] (cos ψ, sin ψ) of the ZYX yaw of quat, derived (no gradient)
 
     @property
     def body_rate(self) -> None:
         """Point masses simulate no body rates."""
         return None
+
+    def yaw_cos_sin(self) -> tuple[Tensor, Tensor]:
+        """``(cos ψ, sin ψ)`` ``[N, A]`` of the local (yaw-only) frame, computed once per step."""
+        c, s = self.yaw_cs.unbind(-1)
+        return c, s
 
 
 @dataclass(frozen=True)
@@ -106,6 +112,8 @@ class PointMassBase(DynamicsModel):
         hover = self.hover_action(params).to(position.dtype)
         quat = soa_zeros(shape, 4, **kw)
         quat[..., 0] = 1.0
+        yaw_cs = soa_zeros(shape, 2, **kw)
+        yaw_cs[..., 0] = 1.0
         return PointMassState(
             position=position.detach().clone(),
             velocity=soa_zeros(shape, 3, **kw),
@@ -114,13 +122,14 @@ class PointMassBase(DynamicsModel):
             acc_total=soa_zeros(shape, 3, **kw),
             command=hover.clone(),
             quat=quat,
+            yaw_cs=yaw_cs,
         )
 
     def command_world(self, state: PointMassState, action: Tensor) -> Tensor:
         """World thrust command ``u_w = Rz_t u`` with the yaw frozen at the start of the step."""
         if self.action_frame == "world":
             return action
-        c, s = quat_yaw_cos_sin(state.quat)
+        c, s = state.yaw_cos_sin()
         return rotate_z_cs(c, s, action)
 
     def gravity(self, like: Tensor) -> Tensor:
@@ -156,7 +165,8 @@ class PointMassBase(DynamicsModel):
         elif heading is None:
             raise ValueError("align_yaw='target' needs the target velocity as `heading`")
         quat = point_mass_attitude(a.detach(), heading.detach())
-        return PointMassState(p, v, a, vel_ema, acc_total, command, quat)
+        yaw_cs = stack_last(quat_yaw_cos_sin(quat))
+        return PointMassState(p, v, a, vel_ema, acc_total, command, quat, yaw_cs)
 
 
 class ContinuousPointMass(PointMassBase):

@@ -26,7 +26,7 @@ from torch import Tensor
 
 from diffaero_envs.dynamics.base import GRAVITY, DynamicsConfig, DynamicsModel
 from diffaero_envs.dynamics.presets import QuadrotorPreset, get_preset
-from diffaero_envs.math.rotations import soa_zeros, stack_last
+from diffaero_envs.math.rotations import quat_yaw_cos_sin, soa_zeros, stack_last
 
 CONTROLLER_PARAMS = ("nominal", "true")
 F_EMA = 0.1  # velocity EMA factor of the quadrotor models (fixed, SPEC.md 3.1)
@@ -45,6 +45,10 @@ class QuadrotorState:
     # [N, A, 4] with motor lag: rotor thrusts f_i [N] (rotor limits on) or the lagged wrench
     # (T [N], τ_x, τ_y, τ_z [N m]) (rotor limits off); None without motor lag.
     rotor_state: Tensor | None = None
+
+    def yaw_cos_sin(self) -> tuple[Tensor, Tensor]:
+        """``(cos ψ, sin ψ)`` ``[N, A]`` of the local (yaw-only) frame (no gradient)."""
+        return quat_yaw_cos_sin(self.quat.detach())
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,6 @@ from diffaero_envs.core.config import EnvConfig, check_positive, check_range
 from diffaero_envs.math.rotations import (
     quat_body_z,
     quat_to_euler_zyx,
-    quat_yaw_cos_sin,
     rotate_z_cs,
     soa_zeros,
 )
@@ -136,7 +135,7 @@ class PositionControl(Task):
             tvel = cache["target_vel"]
         quat = state.quat
         if self.local:
-            c, s = quat_yaw_cos_sin(quat.detach())
+            c, s = state.yaw_cos_sin()
             tvel, vel = rotate_z_cs(c, -s, tvel), rotate_z_cs(c, -s, state.velocity)
         else:
             vel = state.velocity
