@@ -16,9 +16,11 @@ from diffaero_envs.core.single_env import DiffAeroEnv
 from diffaero_envs.core.vector_env import DiffAeroVectorEnv
 from diffaero_envs.tasks.base import Task
 from diffaero_envs.tasks.position_control import PositionControl
+from diffaero_envs.tasks.racing import Racing
 
 ENV_TABLE: dict[str, type[Task]] = {
     "DiffAero/PositionControl-v0": PositionControl,
+    "DiffAero/Racing-v0": Racing,
 }
 
 

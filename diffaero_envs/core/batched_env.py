@@ -265,6 +265,7 @@ class BatchedEnv:
         if not self.config.obs_with_grad:
             obs = map_obs(Tensor.detach, obs)
         episode = {"return": step.episode_return, "length": step.length, "success": outcome.success}
+        episode.update(outcome.episode_stats or {})  # task statistics, e.g. racing gates
         info = {
             "diff_reward": self._public(-outcome.loss),
             "state": step.priv.detach(),

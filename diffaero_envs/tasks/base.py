@@ -37,6 +37,8 @@ class StepOutcome:
     success: Tensor  # [N] bool
     task_state: Any  # the task state after this step's events (e.g. arrival time)
     cache: Any = None  # values of this state that ``observe(..., cache=)`` may reuse
+    # task statistics of the episode so far, name -> [N] (merged into info["episode"])
+    episode_stats: dict[str, Tensor] | None = None
 
 
 class Task:

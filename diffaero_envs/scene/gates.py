@@ -1,0 +1,182 @@
+"""Racing gates (SPEC.md 7.4): course layouts, validation, gate-frame transforms, gate boxes.
+
+A gate is a pose ``(x, y, z, ψ)``: its centre in the world frame [m] and its yaw [rad]; the
+pass direction is the gate's x axis ``(cos ψ, sin ψ, 0)`` and the world -> gate rotation is
+``R_wg = RotZ(ψ)ᵀ``. The opening is the L1 "diamond" ``|y_g| + |z_g| < opening`` in the gate's
+y-z plane.
+
+Per-env courses are stored as a *gate table*: logical shape ``[N, G, 9]`` (a view of a
+component-major ``[9, N, G]`` buffer, see :mod:`diffaero_envs.math.rotations`) with, per gate,
+``(g_x, g_y, g_z, cos ψ, sin ψ, n_x, n_y, n_z, Δψ)`` where ``n = R_wg (g_next − g)`` is the next
+gate's position in this gate's frame and ``Δψ = wrap(ψ_next − ψ)``. Everything the racing task
+needs about its target gate (and the gates after it) is then one ``gather``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from diffaero_envs.math.rotations import stack_last
+
+GATE_FIELDS = ("x", "y", "z", "cos", "sin", "next_x", "next_y", "next_z", "next_dyaw")
+TABLE_WIDTH = len(GATE_FIELDS)
+
+# Gate boxes of the depth variant (SPEC.md 7.4): 4 thin bars tracing the diamond opening.
+BAR_THICKNESS = 0.1  # m, along the gate x axis and across the bar
+
+
+def figure_eight(radius: float = 1.5, height: float = 1.5) -> tuple[tuple[float, ...], ...]:
+    """The 8-gate figure-eight course of SPEC.md 7.4 as ``(x, y, z, yaw)`` poses, track order."""
+    r, h, pi = float(radius), float(height), math.pi
+    return (
+        (r, -r, h, pi / 2),
+        (0.0, 0.0, h, pi),
+        (-r, r, h, pi / 2),
+        (0.0, 2 * r, h, 0.0),
+        (r, r, h, -pi / 2),
+        (0.0, 0.0, h, -pi),
+        (-r, -r, h, -pi / 2),
+        (0.0, -2 * r, h, 0.0),
+    )
+
+
+def validate_gate_poses(poses: object) -> tuple[tuple[float, float, float, float], ...]:
+    """Check a course definition and return it as a tuple of ``(x, y, z, yaw)`` float tuples.
+
+    Accepts any sequence of 4-number sequences or a ``[G, 4]`` array.
+
+    Raises:
+        TypeError: if ``poses`` is not a sequence of ``(x, y, z, yaw)`` numbers.
+        ValueError: for fewer than two gates, a pose that does not have 4 values, or a
+            non-finite value (naming the gate).
+
+    """
+    if isinstance(poses, (str, bytes)) or not isinstance(poses, (Sequence, np.ndarray, Tensor)):
+        raise TypeError(
+            "gates must be a sequence of (x, y, z, yaw) poses (m, m, m, rad), "
+            f"got {type(poses).__name__}"
+        )
+    if isinstance(poses, Tensor):
+        poses = poses.detach().cpu().numpy()
+    out = []
+    for i, pose in enumerate(poses):
+        try:
+            values = np.asarray(pose, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise TypeError(f"gate {i} must be (x, y, z, yaw) numbers, got {pose!r}") from None
+        if values.shape != (4,):
+            raise ValueError(
+                f"gate {i} must have 4 values (x, y, z, yaw), got shape {values.shape}: {pose!r}"
+            )
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"gate {i} has a non-finite pose {tuple(values.tolist())}")
+        out.append(tuple(float(v) for v in values))
+    if len(out) < 2:
+        raise ValueError(f"a racing course needs at least two gates, got {len(out)}")
+    return tuple(out)
+
+
+def wrap_angle(angle: Tensor) -> Tensor:
+    """Wrap angles to ``[−π, π)``."""
+    return torch.remainder(angle + math.pi, 2.0 * math.pi) - math.pi
+
+
+def world_to_gate(vec: Tensor, cos: Tensor, sin: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Components of ``R_wg vec = RotZ(ψ)ᵀ vec`` for a world vector ``[..., 3]``."""
+    vx, vy, vz = vec.unbind(-1)
+    return cos * vx + sin * vy, cos * vy - sin * vx, vz
+
+
+def gate_table(position: Tensor, yaw: Tensor) -> Tensor:
+    """The gate table ``[..., G, 9]`` (component-major) of gates ``position [..., G, 3]``, ``yaw``.
+
+    ``yaw`` is ``[..., G]``; the course is closed (the gate after the last is the first).
+    """
+    gx, gy, gz = position.unbind(-1)
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    nxt = torch.roll(position, -1, dims=-2) - position
+    nx, ny, nz = world_to_gate(nxt, c, s)
+    dyaw = wrap_angle(torch.roll(yaw, -1, dims=-1) - yaw)
+    return stack_last((gx, gy, gz, c, s, nx, ny, nz, dyaw))
+
+
+def gather_gates(table: Tensor, index: Tensor) -> Tensor:
+    """Rows of a per-env gate table ``[N, G, 9]`` at ``index [N, ...]`` (long, in ``[0, G)``).
+
+    Returns ``[9, N, ...]`` (field-major: ``out[k]`` is field ``GATE_FIELDS[k]``).
+    """
+    flat = index.reshape(index.shape[0], -1)
+    rows = table.movedim(-1, 0).gather(-1, flat.unsqueeze(0).expand(TABLE_WIDTH, *flat.shape))
+    return rows.view(TABLE_WIDTH, *index.shape)
+
+
+def random_course(
+    base: Tensor, noise: Tensor, pos_jitter: float, yaw_jitter: float
+) -> tuple[Tensor, Tensor]:
+    """Per-env perturbed courses: each gate moved by ``U[±pos_jitter]³`` and turned by ``U[±yaw]``.
+
+    Args:
+        base: the nominal course ``[G, 4]`` (x, y, z, yaw).
+        noise: uniform draws in [0, 1), ``[4, N, G]``.
+        pos_jitter: half-width of the position perturbation [m].
+        yaw_jitter: half-width of the yaw perturbation [rad].
+
+    Returns:
+        Gate positions ``[N, G, 3]`` and yaws ``[N, G]``.
+
+    """
+    offset = 2.0 * noise - 1.0  # [4, N, G] in [-1, 1)
+    scale = offset.new_tensor([pos_jitter, pos_jitter, pos_jitter, yaw_jitter])
+    pose = base.T.unsqueeze(1) + scale.view(4, 1, 1) * offset
+    return pose[:3].movedim(0, -1), pose[3]
+
+
+def gate_boxes(position: Tensor, yaw: Tensor, opening: float) -> tuple[Tensor, Tensor, Tensor]:
+    """The 4 thin bars of each gate, tracing its diamond opening (SPEC.md 7.4, ``RacingDepth``).
+
+    Bar size ``(0.1, opening·√2 + 0.1, 0.1)``; centre in the gate frame
+    ``(0, σ_y c, σ_z c)`` with ``c = opening/2 + 0.05/√2`` (0.78536 for 1.5); roll
+    ``−σ_y σ_z · 45°`` about the gate x axis, for ``σ_y, σ_z ∈ {±1}``. The inner faces of the
+    bars coincide with the opening's edges.
+
+    Args:
+        position: gate centres ``[..., G, 3]`` (world).
+        yaw: gate yaws ``[..., G]``.
+        opening: the L1 half-diagonal of the opening [m].
+
+    Returns:
+        Box centres ``[..., 4G, 3]``, sizes ``[..., 4G, 3]`` and ZYX angles ``[..., 4G, 3]``
+        (roll, pitch, yaw), gate-major (the bars of gate k are rows ``4k .. 4k + 3``).
+
+    """
+    offset = opening / 2 + BAR_THICKNESS / (2 * math.sqrt(2))
+    signs = position.new_tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])  # [4, 2]
+    sy, sz = signs.unbind(-1)
+    c, s = torch.cos(yaw).unsqueeze(-1), torch.sin(yaw).unsqueeze(-1)  # [..., G, 1]
+    ly, lz = sy * offset, sz * offset  # bar centres in the gate frame (x = 0)
+    gx, gy, gz = (x.unsqueeze(-1) for x in position.unbind(-1))
+    centre = stack_last((gx - s * ly, gy + c * ly, gz + lz))  # RotZ(ψ) (0, l_y, l_z) + g
+    shape = centre.shape
+    roll = (-sy * sz * (math.pi / 4)).expand(shape[:-1])
+    angles = stack_last((roll, torch.zeros_like(roll), yaw.unsqueeze(-1).expand(shape[:-1])))
+    size = position.new_tensor(
+        [BAR_THICKNESS, opening * math.sqrt(2) + BAR_THICKNESS, BAR_THICKNESS]
+    ).expand(shape)
+    return (
+        centre.flatten(-3, -2),
+        size.flatten(-3, -2),
+        angles.flatten(-3, -2),
+    )
+
+
+def gate_outline(position: np.ndarray, yaw: np.ndarray, opening: float) -> np.ndarray:
+    """Top-view segment of each gate: endpoints ``[G, 2, 2]`` (x, y) of its opening's width."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    half = np.stack([-s * opening, c * opening], axis=-1)  # gate y axis times the half width
+    centre = position[..., :2]
+    return np.stack([centre - half, centre + half], axis=-2)

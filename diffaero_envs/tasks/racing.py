@@ -1,0 +1,430 @@
+"""Racing (SPEC.md 7.4): fly through a closed course of gates, in order, as fast as possible.
+
+Description:
+    One drone races through G gates (default: the 8-gate figure-eight of SPEC.md 7.4; any list
+    of gate poses, optionally perturbed per episode with ``random_course=True``). The target
+    gate is passed when the drone crosses its plane forward (pre-step gate-frame x < 0,
+    post-step x > 0) inside the L1 "diamond" opening ``|y_g| + |z_g| < opening``; crossing it
+    forward outside the opening is a gate collision. Crossing backward counts for nothing. On a
+    pass the next gate of the course becomes the target.
+
+Observation (13, ``observation="state"``), all in the target gate's frame ``R_wg = RotZ(ψ_g)ᵀ``:
+
+    ====  =========================================================  =====  =========
+    idx   meaning                                                    unit   gradient
+    ====  =========================================================  =====  =========
+    0:3   ``pos_g = R_wg (g − p)``, target gate relative to drone    m      yes
+    3:6   ``vel_g = R_wg v``                                         m/s    yes
+    6:9   ``rpy_g``: ZYX (roll, pitch, yaw) of ``R_wg R``            rad    no
+    9:12  next gate position in the target gate's frame              m      no
+    12    ``wrap(ψ_next − ψ_g)``                                     rad    no
+    ====  =========================================================  =====  =========
+
+    With ``last_action_in_obs`` the last normalized action is appended.
+
+Privileged state (34): ``[v (3, world), q (4)]`` then ``[pos_g, vel_g, rpy_g]`` of the target
+gate and the two gates after it.
+
+Action: the dynamics model's normalized action (every model of SPEC.md section 3).
+
+Reward terms (SPEC.md 7.4 table): ``vel`` (ρ of the velocity error to the target velocity
+toward the gate; ``ē = vel_ema`` for point masses, ``v`` for quads), ``jerk`` (SPEC.md 7.1),
+``pos`` (``1 − exp(−‖p − g‖)``, quads), ``att`` (``φ² + θ²``, quads), ``progress``
+(``‖p − g‖ − ‖sg(p⁻) − g‖``, g the target after the pass update) and ``coll`` (gate
+collision). ``loss = Σ wᴸ term`` (graph-carrying), ``reward = sg(−Σ wᴿ term)``.
+
+Starting state: target gate ~ U{0..G−1}, hover 1 m (``start_distance``) before it on its axis;
+``v_max ~ U[5, 10]`` m/s.
+
+Episode end: terminated on a gate collision; truncated at the time limit (40 s = 1200 steps)
+or out of bounds (``|p_x| > 5``, ``|p_y| > 5`` or ``p_z > 7``; no floor, parity). Success =
+reached the time limit. ``info["episode"]`` adds ``n_passed_gates`` and ``lap_time`` (time of the
+G-th pass, i.e. every gate passed once; 0 = no full lap).
+
+Gradient notes: the pass/collision test and the target switch are discrete and detached;
+``pos_g``, ``vel_g``, the loss terms and the progress term carry the graph through p and v.
+
+Version history: v0 — first release.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from diffaero_envs.core.config import EnvConfig, check_positive, check_range
+from diffaero_envs.math.rotations import stack_last
+from diffaero_envs.scene.gates import (
+    TABLE_WIDTH,
+    figure_eight,
+    gate_table,
+    gather_gates,
+    random_course,
+    validate_gate_poses,
+)
+from diffaero_envs.tasks.base import (
+    StepOutcome,
+    Task,
+    safe_norm,
+    smooth_l1_of_norm,
+    squared_norm,
+    weighted_sum,
+)
+
+OBSERVATIONS = ("state", "depth")
+
+
+@dataclass(frozen=True)
+class RacingConfig(EnvConfig):
+    """Racing options; the shared options are documented on :class:`EnvConfig`."""
+
+    gates: tuple[tuple[float, float, float, float], ...] | None = None
+    """Course as ``(x [m], y [m], z [m], yaw [rad])`` gate poses in track order (closed loop);
+    ``None``: the figure-eight of SPEC.md 7.4. At least two gates, all values finite."""
+    observation: str = "state"  # "state" (13 values) | "depth" (Dict with a depth image)
+    max_time: float = 40.0  # episode time limit [s] (1200 steps at dt = 1/30)
+    v_max_range: tuple[float, float] = (5.0, 10.0)  # per-episode speed cap of target_vel [m/s]
+    opening: float = 1.5  # L1 half-diagonal of the diamond opening [m]
+    start_distance: float = 1.0  # the drone starts this far before its first gate [m]
+    bound_xy: float = 5.0  # truncate when |p_x| or |p_y| exceeds this [m]
+    ceiling: float = 7.0  # truncate when p_z exceeds this [m]
+    random_course: bool = False  # perturb every gate pose per episode (domain randomization)
+    gate_pos_jitter: float = 0.3  # random course: position offset ~ U[±this]³ per gate [m]
+    gate_yaw_jitter_deg: float = 15.0  # random course: yaw offset ~ U[±this] per gate [deg]
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
+        if self.obs_frame != "local":
+            raise ValueError(
+                "Racing observations are expressed in the target gate's frame; obs_frame does "
+                f"not apply (got obs_frame={self.obs_frame!r})"
+            )
+        for name in ("max_time", "opening", "start_distance", "bound_xy", "ceiling"):
+            check_positive(self, name)
+        check_range(self, "v_max_range", 1e-3, 1e3)
+        if not isinstance(self.random_course, bool):
+            raise TypeError(f"random_course must be True or False, got {self.random_course!r}")
+        for name in ("gate_pos_jitter", "gate_yaw_jitter_deg"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        gates = figure_eight() if self.gates is None else validate_gate_poses(self.gates)
+        object.__setattr__(self, "gates", gates)
+        self._check_course_in_bounds(gates)
+
+    def _check_course_in_bounds(self, gates: tuple[tuple[float, ...], ...]) -> None:
+        """Every gate (with its jitter) and every start point must lie inside the bounds."""
+        margin = self.gate_pos_jitter if self.random_course else 0.0
+        for i, (x, y, z, yaw) in enumerate(gates):
+            d = self.start_distance
+            start = (x - d * math.cos(yaw), y - d * math.sin(yaw))
+            for what, (px, py) in ((f"gate {i}", (x, y)), (f"the start point of gate {i}", start)):
+                if max(abs(px), abs(py)) + margin >= self.bound_xy or z + margin >= self.ceiling:
+                    raise ValueError(
+                        f"{what} at ({px:.3f}, {py:.3f}, {z:.3f}) m lies outside the "
+                        f"arena (|x|, |y| < bound_xy = {self.bound_xy}, z < ceiling = "
+                        f"{self.ceiling}" + (f", jitter {margin} m" if margin else "") + ")"
+                    )
+
+
+@dataclass(frozen=True)
+class RacingState:
+    """Per-episode task state; ``course`` and ``ahead`` are gate-table rows (scene.gates)."""
+
+    course: Tensor  # [N, G, 9] the env's gate table (component-major)
+    target: Tensor  # [N, A] long, index of the target gate
+    ahead: Tensor  # [N, A, 3, 9] table rows of the target gate and the two after it
+    v_max: Tensor  # [N, A] m/s, speed cap of the target velocity
+    n_passed: Tensor  # [N, A] long, gates passed in this episode
+    lap_time: Tensor  # [N] s, time of the G-th pass (0 = no full lap yet)
+
+
+# Weights of SPEC.md 7.4: (loss weights, reward weights, reward constant C).
+WEIGHTS = {
+    "point_mass": (
+        {"vel": 0.5, "jerk": 2e-6, "progress": 0.0},
+        {"progress": 1.0, "coll": 10.0},
+        0.0,
+    ),
+    "quadrotor": (
+        {"vel": 1.0, "jerk": 0.001, "pos": 3.0, "att": 0.1},
+        {"jerk": 0.1, "progress": 10.0, "coll": 10.0},
+        0.0,
+    ),
+}
+
+MAX_ACC = 60.0  # m/s^2, above any model's |thrust + g| (quads 6 g): bounds speed and distance
+
+
+def attitude_parts(quat: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """ZYX roll, pitch and the yaw's ``atan2`` arguments ``(num, den)`` of unit quaternions."""
+    w, x, y, z = quat.unbind(-1)
+    roll = torch.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = torch.asin((2.0 * (w * y - z * x)).clamp(-1.0 + 1e-6, 1.0 - 1e-6))
+    return roll, pitch, 2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)
+
+
+def gate_relative(
+    gate: tuple[Tensor, ...], p: Tensor, v: Tensor, att: tuple[Tensor, ...]
+) -> list[Tensor]:
+    """``[pos_g (3), vel_g (3), rpy_g (3)]`` components of a drone relative to gate rows.
+
+    ``gate`` is the 9 gate-table fields (any shape broadcasting with the drone's ``[N, A]`` or
+    ``[N, A, 1]`` components ``p``, ``v`` (unbound) and ``att`` from :func:`attitude_parts`).
+    The yaw of ``R_wg R = RotZ(ψ − ψ_g) RotY(θ) RotX(φ)`` is ``ψ − ψ_g``, so roll and pitch are
+    the drone's own.
+    """
+    gx, gy, gz, c, s = gate[:5]
+    px, py, pz = p
+    vx, vy, vz = v
+    roll, pitch, num, den = att
+    dx, dy, dz = gx - px, gy - py, gz - pz
+    yaw = torch.atan2(c * num - s * den, c * den + s * num)
+    return [
+        c * dx + s * dy,
+        c * dy - s * dx,
+        dz,
+        c * vx + s * vy,
+        c * vy - s * vx,
+        vz,
+        roll,
+        pitch,
+        yaw,
+    ]
+
+
+class Racing(Task):
+    """Single-agent drone racing with any dynamics model (``DiffAero/Racing-v0``)."""
+
+    config_cls = RacingConfig
+
+    def __init__(self, config: RacingConfig, model, device, dtype) -> None:
+        super().__init__(config, model, device, dtype)
+        self.max_time = config.max_time
+        self.point_mass = model.family == "point_mass"
+        self.loss_weights, self.reward_weights, self.reward_constant = WEIGHTS[model.family]
+        self.act_dim = model.action_dim
+        self.obs_dim = 13 + (self.act_dim if config.last_action_in_obs else 0)
+        self.state_dim = 34
+        self.base_course = torch.tensor(config.gates, device=device, dtype=dtype)  # [G, 4]
+        self.n_gates = self.base_course.shape[0]
+        self.base_table = gate_table(self.base_course[:, :3], self.base_course[:, 3])  # [G, 9]
+        self.offsets = torch.arange(4, device=device)  # target, then the three gates after it
+        self.yaw_jitter = math.radians(config.gate_yaw_jitter_deg)
+
+    # -- spaces -----------------------------------------------------------------------------
+    def _motion_bounds(self) -> tuple[float, float]:
+        """Finite bounds on speed and gate distance over one episode (no floor: free fall)."""
+        horizon = self.max_steps * self.dt
+        speed = MAX_ACC * horizon + 10.0
+        extent = np.abs(np.asarray(self.config.gates)[:, :3]).max()
+        return speed, 0.5 * MAX_ACC * horizon**2 + 2.0 * extent + 20.0
+
+    def _next_gate_bound(self) -> float:
+        """Bound on the next gate's offset ``|R_wg (g_next − g)|``, jitter included."""
+        pos = np.asarray(self.config.gates)[:, :3]
+        gap = np.linalg.norm(np.roll(pos, -1, axis=0) - pos, axis=-1).max()
+        jitter = 2.0 * math.sqrt(3.0) * self.config.gate_pos_jitter
+        return float(gap + (jitter if self.config.random_course else 0.0) + 1e-3)
+
+    def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds: positions, speeds from the episode length; angles ±π; next gate: the course."""
+        speed, dist = self._motion_bounds()
+        pi = math.pi + 1e-3
+        nxt = self._next_gate_bound()
+        high = np.concatenate(
+            [np.full(3, dist), np.full(3, speed), [pi, pi / 2, pi], np.full(3, nxt), [pi]]
+            + ([np.ones(self.act_dim)] if self.config.last_action_in_obs else [])
+        ).astype(np.float32)
+        return -high, high
+
+    def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds of the privileged state, from the same motion bounds."""
+        speed, dist = self._motion_bounds()
+        pi = math.pi + 1e-3
+        gate = [np.full(3, dist), np.full(3, speed), [pi, pi / 2, pi]]
+        high = np.concatenate([np.full(3, speed), np.ones(4), *gate * 3]).astype(np.float32)
+        return -high, high
+
+    # -- episodes ---------------------------------------------------------------------------
+    def episode_noise(self, generator: torch.Generator, num_envs: int) -> Tensor:
+        """Uniform draws ``[2A (+ 4G), N]``: target gate and speed cap (and the course jitter)."""
+        rows = 2 * self.n_agents + (4 * self.n_gates if self.config.random_course else 0)
+        shape = (rows, num_envs)
+        return torch.rand(shape, generator=generator, device=self.device, dtype=self.dtype)
+
+    def episodes_from_noise(self, u: Tensor) -> tuple[Tensor, RacingState]:
+        """Target ``~ U{0..G−1}``, start 1 m before it on its axis, ``v_max ~ U[range]``."""
+        num_envs, a, g = u.shape[1], self.n_agents, self.n_gates
+        draws = u[: 2 * a].view(2, a, num_envs).transpose(1, 2)  # [2, N, A]
+        if self.config.random_course:
+            jitter = u[2 * a :].view(4, g, num_envs).transpose(1, 2)  # [4, N, G]
+            pos, yaw = random_course(
+                self.base_course, jitter, self.config.gate_pos_jitter, self.yaw_jitter
+            )
+            course = gate_table(pos, yaw)
+        else:
+            course = self.base_table.expand(num_envs, g, TABLE_WIDTH)
+        target = (draws[0] * g).long().clamp_max(g - 1)
+        lo, hi = self.config.v_max_range
+        v_max = lo + (hi - lo) * draws[1]
+        state = self.make_state(course, target, v_max)
+        gx, gy, gz, c, s = (f[..., 0] for f in state.ahead.unbind(-1)[:5])
+        d = self.config.start_distance
+        start = stack_last((gx - d * c, gy - d * s, gz))
+        return start, state
+
+    def make_state(self, course: Tensor, target: Tensor, v_max: Tensor) -> RacingState:
+        """A fresh task state (no gate passed) aiming at gate ``target [N, A]`` of ``course``."""
+        rows = gather_gates(course, (target.unsqueeze(-1) + self.offsets[:3]) % self.n_gates)
+        zeros = torch.zeros_like(target)
+        lap = torch.zeros(target.shape[0], device=v_max.device, dtype=v_max.dtype)
+        return RacingState(course, target, rows.movedim(0, -1), v_max, zeros, lap)
+
+    def heading(self, state, task_state: RacingState) -> Tensor:
+        """Target velocity toward the target gate, for ``align_yaw='target'``."""
+        gate = stack_last(tuple(f[..., 0] for f in task_state.ahead.unbind(-1)[:3]))
+        delta = (gate - state.position).detach()
+        scale = (safe_norm(delta) / task_state.v_max).clamp_min(1.0)
+        return delta / scale.unsqueeze(-1)
+
+    # -- observations -----------------------------------------------------------------------
+    def observe(
+        self, state, task_state: RacingState, last_action: Tensor | None, cache=None
+    ) -> Tensor:
+        """The 13-value gate-frame observation of SPEC.md 7.4, ``[N, A, D]``."""
+        fields = tuple(f[..., 0] for f in task_state.ahead.unbind(-1))
+        att = attitude_parts(state.quat.detach())
+        parts = gate_relative(fields, state.position.unbind(-1), state.velocity.unbind(-1), att)
+        parts.extend(fields[5:9])
+        if self.config.last_action_in_obs:
+            parts.extend(last_action.unbind(-1))
+        return torch.stack(parts, dim=-1)
+
+    def privileged_state(self, state, task_state: RacingState) -> Tensor:
+        """``[v, q]`` + ``[pos_g, vel_g, rpy_g]`` of the target gate and the next two (34)."""
+        fields = task_state.ahead.unbind(-1)  # 9 x [N, A, 3]
+        quat = state.quat.detach()
+        att = tuple(x.unsqueeze(-1) for x in attitude_parts(quat))
+        p = tuple(x.unsqueeze(-1) for x in state.position.unbind(-1))
+        v = tuple(x.unsqueeze(-1) for x in state.velocity.unbind(-1))
+        parts = gate_relative(fields, p, v, att)
+        parts[6:9] = [x.detach() for x in parts[6:9]]
+        gates = torch.stack(torch.broadcast_tensors(*parts), dim=-1)  # [N, A, 3 gates, 9]
+        gates = gates.flatten(-2)  # [N, A, 27], gate-major
+        return torch.cat([state.velocity, quat, gates], dim=-1)[:, 0]
+
+    # -- rewards and events -----------------------------------------------------------------
+    def terms(
+        self,
+        state,
+        offset: Tensor,
+        dist_g: Tensor,
+        prev_dist: Tensor,
+        tvel: Tensor,
+        collided: Tensor,
+    ) -> dict[str, Tensor]:
+        """Unweighted terms ``[N, A]`` (graph-carrying except ``coll``) of SPEC.md 7.1 / 7.4.
+
+        ``offset = p − g`` and ``dist_g = ‖p − g‖`` carry the graph; ``prev_dist`` is the
+        pre-step distance ``‖sg(p⁻) − g‖`` and ``tvel`` the detached target velocity.
+        """
+        ebar = state.vel_ema if self.point_mass else state.velocity
+        terms = {
+            "vel": smooth_l1_of_norm(ebar - tvel),
+            "progress": dist_g - prev_dist,
+            "coll": collided.to(dist_g.dtype),
+        }
+        if self.point_mass:
+            terms["jerk"] = squared_norm(state.command - state.thrust_acc.detach())
+        else:
+            terms["jerk"] = safe_norm(state.body_rate)
+            terms["pos"] = 1.0 - torch.exp(-dist_g)
+            roll, pitch, _, _ = attitude_parts(state.quat)
+            terms["att"] = roll * roll + pitch * pitch
+        return terms
+
+    def gate_events(
+        self, prev_position: Tensor, position: Tensor, task_state: RacingState
+    ) -> tuple[Tensor, Tensor, RacingState]:
+        """Pass and collision tests on the target gate (detached positions).
+
+        Returns ``passed``, ``collided`` (``[N, A]`` bool) and the task state after the pass
+        update (target, gate rows, pass count; the lap time is set by :meth:`evaluate`).
+        """
+        n_gates = self.n_gates
+        rows = gather_gates(
+            task_state.course, (task_state.target.unsqueeze(-1) + self.offsets) % n_gates
+        )  # [9, N, A, 4]: target gate, then the three after it
+        gx, gy, gz, c, s = (f[..., 0] for f in rows[:5])
+        qx, qy, _ = prev_position.unbind(-1)
+        px, py, pz = position.unbind(-1)
+        x_prev = c * (qx - gx) + s * (qy - gy)
+        dx, dy = px - gx, py - gy
+        x_now = c * dx + s * dy
+        crossed = (x_prev < 0) & (x_now > 0)
+        inside = (c * dy - s * dx).abs() + (pz - gz).abs() < self.config.opening
+        passed = crossed & inside
+        step = passed.long()
+        target = (task_state.target + step) % n_gates
+        ahead = torch.where(passed.unsqueeze(-1), rows[..., 1:], rows[..., :3]).movedim(0, -1)
+        new_state = RacingState(
+            task_state.course,
+            target,
+            ahead,
+            task_state.v_max,
+            task_state.n_passed + step,
+            task_state.lap_time,
+        )
+        return passed, crossed & ~inside, new_state
+
+    def evaluate(
+        self, prev_state, state, task_state: RacingState, step_count: Tensor
+    ) -> StepOutcome:
+        """Gate events, termination (collision), truncation (time, bounds), both rewards."""
+        prev_p = prev_state.position.detach()
+        p_det = state.position.detach()
+        passed, collided, ts = self.gate_events(prev_p, p_det, task_state)
+        gate = stack_last(tuple(f[..., 0] for f in ts.ahead.unbind(-1)[:3]))  # new target
+        offset = state.position - gate  # graph-carrying, shared by every term
+        dist_g = safe_norm(offset)
+        dist = dist_g.detach()
+        prev_dist = safe_norm(prev_p - gate)
+        # target_vel = (g − p) / max(‖g − p‖ / v_max, 1), detached (SPEC.md 7.1)
+        tvel = -offset.detach() / (dist / ts.v_max).clamp_min(1.0).unsqueeze(-1)
+
+        px, py, pz = p_det.unbind(-1)
+        bound = self.config.bound_xy
+        out = (torch.maximum(px.abs(), py.abs()) > bound) | (pz > self.config.ceiling)
+        terminated = collided.any(-1)
+        timeout = step_count >= self.max_steps
+        out_of_bounds = out.any(-1)
+        truncated = (timeout | out_of_bounds) & ~terminated
+        success = timeout & ~terminated & ~out_of_bounds
+        lapped = (ts.n_passed >= self.n_gates).all(-1) & (ts.lap_time <= 0)
+        now = step_count.to(self.dtype) * self.dt
+        lap_time = torch.where(lapped, now, ts.lap_time)
+        ts = RacingState(ts.course, ts.target, ts.ahead, ts.v_max, ts.n_passed, lap_time)
+
+        terms = self.terms(state, offset, dist_g, prev_dist, tvel, collided)
+        loss = weighted_sum(terms, self.loss_weights)
+        detached = {k: v.detach() for k, v in terms.items()}
+        reward = self.reward_constant - weighted_sum(detached, self.reward_weights)
+        return StepOutcome(
+            loss,
+            reward,
+            terms,
+            detached,
+            terminated,
+            truncated,
+            success,
+            ts,
+            cache=None,
+            episode_stats={"n_passed_gates": ts.n_passed.sum(-1), "lap_time": lap_time},
+        )

@@ -1,0 +1,160 @@
+"""Racing through the public interfaces: ``check_env``, ``check_vector_env``, a scripted lap.
+
+The scripted controller flies toward the centre of each next gate; completing a full lap from
+every start gate shows that the course is flyable and that passes and target switches work.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import pytest
+import torch
+from conftest import DYNAMICS
+from gymnasium.utils.env_checker import check_env
+
+from diffaero_envs.core.vector_env import DiffAeroVectorEnv
+from diffaero_envs.math.rotations import cross, quat_body_z, quat_rotate_inverse, quat_yaw
+from diffaero_envs.testing import check_vector_env
+
+ENV_ID = "DiffAero/Racing-v0"
+G = 9.81
+
+
+def make_vec(dynamics: str, num_envs: int = 8, **kwargs):
+    return gym.make_vec(
+        ENV_ID,
+        num_envs=num_envs,
+        vectorization_mode="vector_entry_point",
+        dynamics=dynamics,
+        **kwargs,
+    )
+
+
+@pytest.mark.parametrize(
+    "variant", [{}, {"last_action_in_obs": True}, {"random_course": True}], ids=str
+)
+@pytest.mark.parametrize("dynamics", DYNAMICS)
+def test_check_env_without_warnings(dynamics, variant):
+    env = gym.make(ENV_ID, dynamics=dynamics, **variant)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+        obs, _ = env.reset(seed=3)
+        extra = env.unwrapped.core.action_dim if variant.get("last_action_in_obs") else 0
+        assert obs.shape == (13 + extra,) and env.observation_space.contains(obs)
+    assert [str(w.message) for w in caught] == []
+    env.close()
+
+
+@pytest.mark.parametrize("dynamics", DYNAMICS)
+def test_check_vector_env(dynamics):
+    env = make_vec(dynamics)
+    assert isinstance(env, DiffAeroVectorEnv) and env.spec.id == ENV_ID
+    assert env.single_observation_space.shape == (13,)
+    assert env.single_state_space.shape == (34,)
+    check_vector_env(env, seed=0, steps=16)
+
+
+def test_check_vector_env_random_course_float64():
+    check_vector_env(make_vec("pmc", num_envs=6, random_course=True, dtype="float64"), steps=12)
+
+
+def test_random_actions_stay_inside_the_spaces():
+    env = make_vec("simple_quad", num_envs=64)
+    obs, info = env.reset(seed=0)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(60):
+        action = 2 * torch.rand(env.action_space.shape, generator=gen) - 1
+        obs, _, _, _, info = env.step(action)
+        assert env.observation_space.contains(obs.numpy())
+        assert env.state_space.contains(info["state"].numpy())
+
+
+# ----------------------------------------------------------------------------------------------
+# a scripted controller flies laps
+# ----------------------------------------------------------------------------------------------
+def gate_controller(core, speed: float = 2.5, kv: float = 3.0, kr: float = 6.0) -> torch.Tensor:
+    """Normalized actions that fly each env toward the centre of its target gate.
+
+    Velocity reference ``speed · (g − p)/‖g − p‖``, acceleration ``kv (v_ref − v) + g e3``;
+    point masses (world action frame) command it directly (plus drag); quadrotors get the
+    collective ``a·z_B / g`` and body rates ``kr · Rᵀ(z_B × a/‖a‖)`` with the yaw held at 0.
+    """
+    state, ts = core.state, core.task_state
+    gate = torch.stack([f[..., 0] for f in ts.ahead.unbind(-1)[:3]], -1)[:, 0]
+    p, v = state.position[:, 0], state.velocity[:, 0]
+    d = gate - p
+    v_ref = speed * d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+    acc = kv * (v_ref - v) + torch.tensor([0.0, 0.0, G], dtype=p.dtype)
+    if core.model.family == "point_mass":
+        u = acc + core.params.drag[:, 0, None] * v
+    else:
+        q = state.quat[:, 0]
+        z_b = quat_body_z(q)
+        rate = kr * quat_rotate_inverse(q, cross(z_b, acc / acc.norm(dim=-1, keepdim=True)))
+        yaw_rate = -2.0 * quat_yaw(q)
+        u = torch.stack([(acc * z_b).sum(-1) / G, rate[:, 0], rate[:, 1], yaw_rate], -1)
+    low, high = core.action_low[:, 0], core.action_high[:, 0]
+    return (2 * (u - low) / (high - low) - 1).clamp(-1, 1)
+
+
+@pytest.mark.parametrize(
+    ("dynamics", "options"),
+    [
+        ("pmc", {"action_frame": "world"}),
+        ("pmd", {"action_frame": "world"}),
+        ("simple_quad", {}),
+        # The default quad's rate loop (K = 1/s) is too slow for this simple cascade.
+        ("quad", {"dynamics_preset": "crazyflie2"}),
+    ],
+)
+def test_scripted_controller_completes_a_lap(dynamics, options):
+    env = make_vec(dynamics, num_envs=8, randomize=False, **options)
+    env.reset(seed=0)
+    core = env.core
+    start = core.task_state.target[:, 0].clone()
+    assert len(set(start.tolist())) >= 4  # laps from several start gates
+    target_changes = 0
+    with torch.no_grad():
+        for _ in range(900):
+            before = core.task_state.target.clone()
+            obs, _, terminated, truncated, info = env.step(gate_controller(core))
+            assert not (terminated | truncated).any(), "no gate collision, no leaving the arena"
+            changed = core.task_state.target != before
+            target_changes += int(changed.sum())
+            # The target only ever advances by one gate, and the observation follows it.
+            assert torch.all(~changed | (core.task_state.target == (before + 1) % 8))
+            if (core.task_state.lap_time > 0).all():
+                break
+    ts = core.task_state
+    assert torch.all(ts.n_passed[:, 0] >= 8) and torch.all(ts.lap_time > 0)
+    assert target_changes == int(ts.n_passed.sum())
+    assert torch.equal(ts.target[:, 0], (start + ts.n_passed[:, 0]) % 8)
+    assert torch.all(ts.lap_time < 20.0)
+
+
+def test_episode_statistics_report_gates_and_lap_time():
+    kw = {"randomize": False, "action_frame": "world", "max_episode_steps": 400}
+    env = make_vec("pmc", num_envs=4, autoreset=False, **kw)
+    env.reset(seed=0)
+    with torch.no_grad():
+        for _ in range(400):
+            _, _, terminated, truncated, info = env.step(gate_controller(env.core))
+            if (terminated | truncated).any():
+                break
+    episode, ts = info["episode"], env.core.task_state
+    assert set(episode) == {"return", "length", "success", "n_passed_gates", "lap_time"}
+    assert torch.all(info["_episode"]) and torch.all(episode["length"] == 400)
+    assert torch.all(episode["success"])  # reached the time limit without a collision
+    assert torch.equal(episode["n_passed_gates"], ts.n_passed[:, 0])
+    assert torch.equal(episode["lap_time"], ts.lap_time)
+    assert torch.all(ts.n_passed >= 8) and torch.all(ts.lap_time > 0)
+    # lap_time is the time of the 8th pass: a multiple of dt within the episode.
+    steps = ts.lap_time * 30
+    assert torch.allclose(steps, steps.round(), atol=1e-3) and torch.all(steps < 400)
+    env.reset(options={"reset_mask": torch.tensor([True, False, True, False])})
+    ts = env.core.task_state
+    assert ts.n_passed[:, 0].tolist()[::2] == [0, 0] and ts.lap_time[::2].tolist() == [0, 0]
+    assert torch.all(ts.n_passed[1::2] >= 8)
