@@ -41,11 +41,19 @@ class DiffAeroEnv(gym.Env):
                     f"use gym.make_vec(id, num_envs=..., device=...) for batched or GPU envs"
                 )
             kwargs[key] = value
-        if render_mode is not None:
-            raise ValueError(f"render_mode {render_mode!r} is not supported yet; use None")
+        modes = list(task_cls.render_modes)
+        if render_mode is not None and render_mode not in modes:
+            raise ValueError(
+                f"render_mode {render_mode!r} is not supported by {env_id or task_cls.__name__}; "
+                f"use None{' or one of ' + str(modes) if modes else ''}"
+            )
         self.render_mode = render_mode
         config = build_config(task_cls.config_cls, kwargs, env_id)
         self.core = BatchedEnv(task_cls, config)
+        self.metadata = {"render_modes": modes, "render_fps": round(1.0 / self.core.dt)}
+        self._renderer = None
+        if render_mode is not None:
+            self._renderer = self.core.task.make_renderer(self.core, render_mode)
         self.action_space = single_action_space(self.core)
         self.observation_space = single_observation_space(self.core)
         self.state_space = single_state_space(self.core)
@@ -63,6 +71,8 @@ class DiffAeroEnv(gym.Env):
             )
         obs, info = self.core.reset(seed=seed)
         self._needs_reset = False
+        if self._renderer is not None:
+            self._renderer.record()
         return _first(obs), {"state": _np(info["state"][0])}
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
@@ -74,6 +84,8 @@ class DiffAeroEnv(gym.Env):
             obs, reward, terminated, truncated, info = self.core.step(batched)
         term, trunc = bool(terminated[0]), bool(truncated[0])
         self._needs_reset = term or trunc
+        if self._renderer is not None:
+            self._renderer.record()
         out_info = {
             "diff_reward": float(info["diff_reward"][0]),
             "state": _np(info["state"][0]),
@@ -81,6 +93,10 @@ class DiffAeroEnv(gym.Env):
             "reward_terms": {k: float(v[0]) for k, v in info["reward_terms"].items()},
         }
         return _first(obs), float(reward[0]), term, trunc, out_info
+
+    def render(self) -> np.ndarray | None:
+        """The current frame (``render_mode="rgb_array"``: ``[H, W, 3]`` uint8), else None."""
+        return None if self._renderer is None else self._renderer.render()
 
     def close(self) -> None:
         """Nothing to release."""

@@ -9,7 +9,7 @@ Per-env courses are stored as a *gate table*: logical shape ``[N, G, 9]`` (a vie
 component-major ``[9, N, G]`` buffer, see :mod:`diffaero_envs.math.rotations`) with, per gate,
 ``(g_x, g_y, g_z, cos ψ, sin ψ, n_x, n_y, n_z, Δψ)`` where ``n = R_wg (g_next − g)`` is the next
 gate's position in this gate's frame and ``Δψ = wrap(ψ_next − ψ)``. Everything the racing task
-needs about its target gate (and the gates after it) is then one ``gather``.
+needs about its target gate (and the gates after it) is then one ``index_select``.
 """
 
 from __future__ import annotations
@@ -105,14 +105,30 @@ def gate_table(position: Tensor, yaw: Tensor) -> Tensor:
     return stack_last((gx, gy, gz, c, s, nx, ny, nz, dyaw))
 
 
-def gather_gates(table: Tensor, index: Tensor) -> Tensor:
-    """Rows of a per-env gate table ``[N, G, 9]`` at ``index [N, ...]`` (long, in ``[0, G)``).
+def row_index(n_gates: int, rows: int, device: torch.device | None = None) -> Tensor:
+    """``[rows, G]`` long: ``(t + j) mod G`` at ``[j, t]``, the gates ``j`` places after ``t``."""
+    gates = torch.arange(n_gates, device=device)
+    return (gates.unsqueeze(0) + torch.arange(rows, device=device).unsqueeze(1)) % n_gates
 
-    Returns ``[9, N, ...]`` (field-major: ``out[k]`` is field ``GATE_FIELDS[k]``).
+
+def ahead_table(table: Tensor, rows: int) -> Tensor:
+    """Field-major rows ahead of every target of one course: ``[9, rows, G]``.
+
+    ``out[k, j, t]`` is field ``GATE_FIELDS[k]`` of gate ``(t + j) mod G`` of ``table [G, 9]``.
     """
-    flat = index.reshape(index.shape[0], -1)
-    rows = table.movedim(-1, 0).gather(-1, flat.unsqueeze(0).expand(TABLE_WIDTH, *flat.shape))
-    return rows.view(TABLE_WIDTH, *index.shape)
+    return table.movedim(-1, 0)[:, row_index(table.shape[-2], rows, table.device)]
+
+
+def gates_ahead(lookup: Tensor, index: Tensor) -> Tensor:
+    """Columns ``index`` of a field-major table ``[9, R, M]``: ``[9, R, *index.shape]``.
+
+    With ``lookup = ahead_table(...)`` and ``index`` the target gates this gives the target's
+    rows and the rows after it in one ``index_select`` (a contiguous ``[N, A]`` per field and
+    row).
+    """
+    k, r, m = lookup.shape
+    flat = lookup.reshape(k * r, m).index_select(1, index.reshape(-1))
+    return flat.view(k, r, *index.shape)
 
 
 def random_course(

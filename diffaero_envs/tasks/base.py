@@ -49,6 +49,7 @@ class Task:
     """
 
     config_cls: ClassVar[type[EnvConfig]]
+    render_modes: ClassVar[tuple[str, ...]] = ()  # modes :meth:`make_renderer` supports
     max_time: float  # seconds until the time limit
     obs_dim: int
     state_dim: int
@@ -69,6 +70,13 @@ class Task:
         if self.config.max_episode_steps is not None:
             return int(self.config.max_episode_steps)
         return int(round(self.max_time / self.dt))
+
+    def make_renderer(self, core: Any, render_mode: str) -> Any:
+        """A renderer of one world of ``core`` (a :class:`BatchedEnv`) for ``render_mode``.
+
+        It has ``record()`` (called after every reset and step) and ``render()`` (the frame).
+        """
+        raise NotImplementedError(f"{type(self).__name__} has no renderer")
 
     def observation_bounds(
         self,

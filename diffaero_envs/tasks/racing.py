@@ -60,10 +60,12 @@ from diffaero_envs.core.config import EnvConfig, check_positive, check_range
 from diffaero_envs.math.rotations import stack_last
 from diffaero_envs.scene.gates import (
     TABLE_WIDTH,
+    ahead_table,
     figure_eight,
     gate_table,
-    gather_gates,
+    gates_ahead,
     random_course,
+    row_index,
     validate_gate_poses,
 )
 from diffaero_envs.tasks.base import (
@@ -135,14 +137,21 @@ class RacingConfig(EnvConfig):
 
 @dataclass(frozen=True)
 class RacingState:
-    """Per-episode task state; ``course`` and ``ahead`` are gate-table rows (scene.gates)."""
+    """Per-episode task state; ``course`` and ``ahead`` hold gate-table fields (scene.gates)."""
 
-    course: Tensor  # [N, G, 9] the env's gate table (component-major)
+    course: Tensor | None  # [N, G, 9] per-env gate table (random_course), else None (shared)
     target: Tensor  # [N, A] long, index of the target gate
-    ahead: Tensor  # [N, A, 3, 9] table rows of the target gate and the two after it
+    # [N, A, 9, 3] fields of the target gate and the two after it, a view of a [9, 3, N, A]
+    # buffer (``fields(ahead)``): every (field, gate) slice is a contiguous [N, A]
+    ahead: Tensor
     v_max: Tensor  # [N, A] m/s, speed cap of the target velocity
     n_passed: Tensor  # [N, A] long, gates passed in this episode
     lap_time: Tensor  # [N] s, time of the G-th pass (0 = no full lap yet)
+
+
+def fields(ahead: Tensor) -> Tensor:
+    """The ``[9, 3, N, A]`` field-major view of :attr:`RacingState.ahead`."""
+    return ahead.permute(2, 3, 0, 1)
 
 
 # Weights of SPEC.md 7.4: (loss weights, reward weights, reward constant C).
@@ -203,6 +212,7 @@ class Racing(Task):
     """Single-agent drone racing with any dynamics model (``DiffAero/Racing-v0``)."""
 
     config_cls = RacingConfig
+    render_modes = ("rgb_array",)
 
     def __init__(self, config: RacingConfig, model, device, dtype) -> None:
         super().__init__(config, model, device, dtype)
@@ -215,8 +225,16 @@ class Racing(Task):
         self.base_course = torch.tensor(config.gates, device=device, dtype=dtype)  # [G, 4]
         self.n_gates = self.base_course.shape[0]
         self.base_table = gate_table(self.base_course[:, :3], self.base_course[:, 3])  # [G, 9]
-        self.offsets = torch.arange(4, device=device)  # target, then the three gates after it
+        self.lookup = ahead_table(self.base_table, 3)  # [9, 3, G]: rows ahead of each target
+        self.rows = row_index(self.n_gates, 3, device)  # [3, G]: (t + j) mod G
+        self.next_gate = self.rows[1]  # [G]: the gate after each gate
         self.yaw_jitter = math.radians(config.gate_yaw_jitter_deg)
+
+    def make_renderer(self, core, render_mode: str):
+        """Top-view frames of env 0: gates, target gate and the drone's path."""
+        from diffaero_envs.render.racing import RacingRenderer
+
+        return RacingRenderer(core)
 
     # -- spaces -----------------------------------------------------------------------------
     def _motion_bounds(self) -> tuple[float, float]:
@@ -263,33 +281,50 @@ class Racing(Task):
         """Target ``~ U{0..G−1}``, start 1 m before it on its axis, ``v_max ~ U[range]``."""
         num_envs, a, g = u.shape[1], self.n_agents, self.n_gates
         draws = u[: 2 * a].view(2, a, num_envs).transpose(1, 2)  # [2, N, A]
+        course = None
         if self.config.random_course:
             jitter = u[2 * a :].view(4, g, num_envs).transpose(1, 2)  # [4, N, G]
             pos, yaw = random_course(
                 self.base_course, jitter, self.config.gate_pos_jitter, self.yaw_jitter
             )
             course = gate_table(pos, yaw)
-        else:
-            course = self.base_table.expand(num_envs, g, TABLE_WIDTH)
         target = (draws[0] * g).long().clamp_max(g - 1)
         lo, hi = self.config.v_max_range
         v_max = lo + (hi - lo) * draws[1]
         state = self.make_state(course, target, v_max)
-        gx, gy, gz, c, s = (f[..., 0] for f in state.ahead.unbind(-1)[:5])
+        gx, gy, gz, c, s = fields(state.ahead)[:5, 0].unbind(0)
         d = self.config.start_distance
         start = stack_last((gx - d * c, gy - d * s, gz))
         return start, state
 
-    def make_state(self, course: Tensor, target: Tensor, v_max: Tensor) -> RacingState:
-        """A fresh task state (no gate passed) aiming at gate ``target [N, A]`` of ``course``."""
-        rows = gather_gates(course, (target.unsqueeze(-1) + self.offsets[:3]) % self.n_gates)
+    def make_state(self, course: Tensor | None, target: Tensor, v_max: Tensor) -> RacingState:
+        """A fresh task state (no gate passed) aiming at gate ``target [N, A]``.
+
+        ``course`` is the per-env gate table ``[N, G, 9]`` (random courses) or ``None``.
+        """
         zeros = torch.zeros_like(target)
         lap = torch.zeros(target.shape[0], device=v_max.device, dtype=v_max.dtype)
-        return RacingState(course, target, rows.movedim(0, -1), v_max, zeros, lap)
+        ahead = self.gates_ahead(course, target)
+        return RacingState(course, target, ahead, v_max, zeros, lap)
+
+    def gates_ahead(self, course: Tensor | None, target: Tensor) -> Tensor:
+        """:attr:`RacingState.ahead` for target gates ``[N, A]`` (one ``index_select``)."""
+        if course is None:
+            rows = gates_ahead(self.lookup, target)  # [9, 3, N, A]
+        else:  # per-env tables: flat column index env * G + (t + j) mod G
+            num_envs, g = course.shape[0], self.n_gates
+            env = torch.arange(num_envs, device=target.device).view(num_envs, 1) * g
+            flat = course.permute(2, 0, 1).reshape(TABLE_WIDTH, 1, num_envs * g)
+            rows = gates_ahead(flat, self.rows[:, target] + env).squeeze(1)
+        return rows.permute(2, 3, 0, 1)
+
+    def course_table(self, task_state: RacingState, index: int) -> Tensor:
+        """Gate table ``[G, 9]`` of env ``index`` (for rendering)."""
+        return self.base_table if task_state.course is None else task_state.course[index]
 
     def heading(self, state, task_state: RacingState) -> Tensor:
         """Target velocity toward the target gate, for ``align_yaw='target'``."""
-        gate = stack_last(tuple(f[..., 0] for f in task_state.ahead.unbind(-1)[:3]))
+        gate = stack_last(fields(task_state.ahead)[:3, 0].unbind(0))
         delta = (gate - state.position).detach()
         scale = (safe_norm(delta) / task_state.v_max).clamp_min(1.0)
         return delta / scale.unsqueeze(-1)
@@ -299,26 +334,29 @@ class Racing(Task):
         self, state, task_state: RacingState, last_action: Tensor | None, cache=None
     ) -> Tensor:
         """The 13-value gate-frame observation of SPEC.md 7.4, ``[N, A, D]``."""
-        fields = tuple(f[..., 0] for f in task_state.ahead.unbind(-1))
+        row = fields(task_state.ahead)[:, 0].unbind(0)  # 9 x [N, A]: the target gate
         att = attitude_parts(state.quat.detach())
-        parts = gate_relative(fields, state.position.unbind(-1), state.velocity.unbind(-1), att)
-        parts.extend(fields[5:9])
+        parts = gate_relative(row, state.position.unbind(-1), state.velocity.unbind(-1), att)
+        parts.extend(row[5:9])
         if self.config.last_action_in_obs:
             parts.extend(last_action.unbind(-1))
-        return torch.stack(parts, dim=-1)
+        # Stacking contiguous components on a leading axis, then one transposing copy, is
+        # several times faster on the CPU than stacking on the last axis.
+        return torch.stack(parts, dim=0).movedim(0, -1).contiguous()
 
     def privileged_state(self, state, task_state: RacingState) -> Tensor:
         """``[v, q]`` + ``[pos_g, vel_g, rpy_g]`` of the target gate and the next two (34)."""
-        fields = task_state.ahead.unbind(-1)  # 9 x [N, A, 3]
+        rows = fields(task_state.ahead).unbind(0)  # 9 x [3, N, A]
         quat = state.quat.detach()
-        att = tuple(x.unsqueeze(-1) for x in attitude_parts(quat))
-        p = tuple(x.unsqueeze(-1) for x in state.position.unbind(-1))
-        v = tuple(x.unsqueeze(-1) for x in state.velocity.unbind(-1))
-        parts = gate_relative(fields, p, v, att)
+        v = state.velocity.unbind(-1)
+        att = attitude_parts(quat)
+        parts = [
+            x.expand_as(rows[0]) for x in gate_relative(rows, state.position.unbind(-1), v, att)
+        ]
         parts[6:9] = [x.detach() for x in parts[6:9]]
-        gates = torch.stack(torch.broadcast_tensors(*parts), dim=-1)  # [N, A, 3 gates, 9]
-        gates = gates.flatten(-2)  # [N, A, 27], gate-major
-        return torch.cat([state.velocity, quat, gates], dim=-1)[:, 0]
+        gates = [part[j] for j in range(3) for part in parts]  # gate-major
+        out = torch.stack([*v, *quat.unbind(-1), *gates], dim=0)  # [34, N, A]
+        return out.movedim(0, -1)[:, 0].contiguous()
 
     # -- rewards and events -----------------------------------------------------------------
     def terms(
@@ -358,11 +396,7 @@ class Racing(Task):
         Returns ``passed``, ``collided`` (``[N, A]`` bool) and the task state after the pass
         update (target, gate rows, pass count; the lap time is set by :meth:`evaluate`).
         """
-        n_gates = self.n_gates
-        rows = gather_gates(
-            task_state.course, (task_state.target.unsqueeze(-1) + self.offsets) % n_gates
-        )  # [9, N, A, 4]: target gate, then the three after it
-        gx, gy, gz, c, s = (f[..., 0] for f in rows[:5])
+        gx, gy, gz, c, s = fields(task_state.ahead)[:5, 0].unbind(0)
         qx, qy, _ = prev_position.unbind(-1)
         px, py, pz = position.unbind(-1)
         x_prev = c * (qx - gx) + s * (qy - gy)
@@ -371,15 +405,13 @@ class Racing(Task):
         crossed = (x_prev < 0) & (x_now > 0)
         inside = (c * dy - s * dx).abs() + (pz - gz).abs() < self.config.opening
         passed = crossed & inside
-        step = passed.long()
-        target = (task_state.target + step) % n_gates
-        ahead = torch.where(passed.unsqueeze(-1), rows[..., 1:], rows[..., :3]).movedim(0, -1)
+        target = torch.where(passed, self.next_gate[task_state.target], task_state.target)
         new_state = RacingState(
             task_state.course,
             target,
-            ahead,
+            self.gates_ahead(task_state.course, target),
             task_state.v_max,
-            task_state.n_passed + step,
+            task_state.n_passed + passed.long(),
             task_state.lap_time,
         )
         return passed, crossed & ~inside, new_state
@@ -391,7 +423,7 @@ class Racing(Task):
         prev_p = prev_state.position.detach()
         p_det = state.position.detach()
         passed, collided, ts = self.gate_events(prev_p, p_det, task_state)
-        gate = stack_last(tuple(f[..., 0] for f in ts.ahead.unbind(-1)[:3]))  # new target
+        gate = stack_last(fields(ts.ahead)[:3, 0].unbind(0))  # the target after the pass update
         offset = state.position - gate  # graph-carrying, shared by every term
         dist_g = safe_norm(offset)
         dist = dist_g.detach()

@@ -9,6 +9,7 @@ from __future__ import annotations
 import warnings
 
 import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 from conftest import DYNAMICS
@@ -83,7 +84,7 @@ def gate_controller(core, speed: float = 2.5, kv: float = 3.0, kr: float = 6.0) 
     collective ``a·z_B / g`` and body rates ``kr · Rᵀ(z_B × a/‖a‖)`` with the yaw held at 0.
     """
     state, ts = core.state, core.task_state
-    gate = torch.stack([f[..., 0] for f in ts.ahead.unbind(-1)[:3]], -1)[:, 0]
+    gate = ts.ahead[:, 0, :3, 0]  # [N, 3]: position of the target gate
     p, v = state.position[:, 0], state.velocity[:, 0]
     d = gate - p
     v_ref = speed * d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
@@ -158,3 +159,45 @@ def test_episode_statistics_report_gates_and_lap_time():
     ts = env.core.task_state
     assert ts.n_passed[:, 0].tolist()[::2] == [0, 0] and ts.lap_time[::2].tolist() == [0, 0]
     assert torch.all(ts.n_passed[1::2] >= 8)
+
+
+# ----------------------------------------------------------------------------------------------
+# render_mode="rgb_array"
+# ----------------------------------------------------------------------------------------------
+def _pixel(bound: float, size: int, x: float, y: float) -> tuple[int, int]:
+    """(row, column) of the world point (x, y) in a square top view of half width ``bound``."""
+    return round((0.5 - y / (2 * bound)) * (size - 1)), round((0.5 + x / (2 * bound)) * (size - 1))
+
+
+def test_rgb_array_frames_show_gates_target_and_path():
+    env = gym.make(ENV_ID, render_mode="rgb_array", dynamics="pmc", action_frame="world")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+    assert [str(w.message) for w in caught] == []
+    assert env.metadata["render_modes"] == ["rgb_array"] and env.metadata["render_fps"] == 30
+    env.reset(seed=0)
+    core = env.unwrapped.core
+    frame = env.render()
+    assert frame.shape == (400, 400, 3) and frame.dtype == np.uint8
+    target = int(core.task_state.target[0, 0])
+    gx, gy = core.task.course_table(core.task_state, 0)[target, :2].tolist()
+    assert tuple(frame[_pixel(5.0, 400, gx, gy)]) == (245, 140, 20)  # the target gate, orange
+    x, y = core.state.position[0, 0, :2].tolist()
+    assert tuple(frame[_pixel(5.0, 400, x, y)]) == (220, 30, 30)  # the drone, red
+    with torch.no_grad():
+        for _ in range(30):
+            env.step(gate_controller(core)[0].numpy())
+    later = env.render()
+    assert tuple(later[_pixel(5.0, 400, x, y)]) == (70, 70, 70)  # the path from the start
+    assert len(env.unwrapped._renderer.path) == 31
+    env.reset(seed=1)
+    assert len(env.unwrapped._renderer.path) == 1  # a new episode starts a new path
+
+
+def test_render_mode_errors_name_the_supported_modes():
+    with pytest.raises(ValueError, match="one of \\['rgb_array'\\]"):
+        gym.make(ENV_ID, render_mode="human")
+    with pytest.raises(ValueError, match="not supported by DiffAero/PositionControl-v0"):
+        gym.make("DiffAero/PositionControl-v0", render_mode="rgb_array")
+    assert gym.make(ENV_ID).unwrapped.render() is None

@@ -206,8 +206,8 @@ def test_pass_counts_exactly_once_and_the_next_gate_becomes_the_target():
         assert not out.terminated.item()
         core.task_state = out.task_state
     # The next target's rows: gate 3 and the two after it.
-    ahead = core.task_state.ahead[0, 0]  # [3, 9]
-    np.testing.assert_allclose(ahead[:, :3], torch.tensor(COURSE)[[3, 4, 5], :3], atol=1e-12)
+    ahead = core.task_state.ahead[0, 0]  # [9 fields, 3 gates]
+    np.testing.assert_allclose(ahead[:3].T, torch.tensor(COURSE)[[3, 4, 5], :3], atol=1e-12)
 
 
 def test_target_wraps_from_the_last_gate_to_the_first():
