@@ -17,10 +17,12 @@ from diffaero_envs.core.vector_env import DiffAeroVectorEnv
 from diffaero_envs.tasks.base import Task
 from diffaero_envs.tasks.position_control import PositionControl
 from diffaero_envs.tasks.racing import Racing
+from diffaero_envs.tasks.racing_depth import RacingDepth
 
 ENV_TABLE: dict[str, type[Task]] = {
     "DiffAero/PositionControl-v0": PositionControl,
     "DiffAero/Racing-v0": Racing,
+    "DiffAero/RacingDepth-v0": RacingDepth,
 }
 
 

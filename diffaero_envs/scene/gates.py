@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -90,6 +91,43 @@ def world_to_gate(vec: Tensor, cos: Tensor, sin: Tensor) -> tuple[Tensor, Tensor
     """Components of ``R_wg vec = RotZ(ψ)ᵀ vec`` for a world vector ``[..., 3]``."""
     vx, vy, vz = vec.unbind(-1)
     return cos * vx + sin * vy, cos * vy - sin * vx, vz
+
+
+def attitude_parts(quat: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """ZYX roll, pitch and the yaw's ``atan2`` arguments ``(num, den)`` of unit quaternions."""
+    w, x, y, z = quat.unbind(-1)
+    roll = torch.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = torch.asin((2.0 * (w * y - z * x)).clamp(-1.0 + 1e-6, 1.0 - 1e-6))
+    return roll, pitch, 2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)
+
+
+def gate_relative(
+    gate: tuple[Tensor, ...], p: Tensor, v: Tensor, att: tuple[Tensor, ...]
+) -> list[Tensor]:
+    """``[pos_g (3), vel_g (3), rpy_g (3)]`` components of a drone relative to gate rows.
+
+    ``gate`` is the 9 gate-table fields (any shape broadcasting with the drone's ``[N, A]`` or
+    ``[N, A, 1]`` components ``p``, ``v`` (unbound) and ``att`` from :func:`attitude_parts`).
+    The yaw of ``R_wg R = RotZ(ψ − ψ_g) RotY(θ) RotX(φ)`` is ``ψ − ψ_g``, so roll and pitch are
+    the drone's own.
+    """
+    gx, gy, gz, c, s = gate[:5]
+    px, py, pz = p
+    vx, vy, vz = v
+    roll, pitch, num, den = att
+    dx, dy, dz = gx - px, gy - py, gz - pz
+    yaw = torch.atan2(c * num - s * den, c * den + s * num)
+    return [
+        c * dx + s * dy,
+        c * dy - s * dx,
+        dz,
+        c * vx + s * vy,
+        c * vy - s * vx,
+        vz,
+        roll,
+        pitch,
+        yaw,
+    ]
 
 
 def gate_table(position: Tensor, yaw: Tensor) -> Tensor:
@@ -190,9 +228,28 @@ def gate_boxes(position: Tensor, yaw: Tensor, opening: float) -> tuple[Tensor, T
     )
 
 
-def gate_outline(position: np.ndarray, yaw: np.ndarray, opening: float) -> np.ndarray:
-    """Top-view segment of each gate: endpoints ``[G, 2, 2]`` (x, y) of its opening's width."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    half = np.stack([-s * opening, c * opening], axis=-1)  # gate y axis times the half width
-    centre = position[..., :2]
-    return np.stack([centre - half, centre + half], axis=-2)
+def gate_scene(position: Tensor, yaw: Tensor, opening: float, ground_z: float = 0.0) -> Any:
+    """A ray-castable :class:`~diffaero_envs.scene.obstacles.Scene` of the gates' bars.
+
+    ``position [N, G, 3]`` and ``yaw [N, G]`` per env; the scene has the ``4G`` bars of
+    :func:`gate_boxes`, a ground plane at ``ground_z`` and no ceiling, spheres or cylinders.
+    """
+    from diffaero_envs.scene.obstacles import build_scene, rotation_zyx
+
+    centre, size, rpy = gate_boxes(position, yaw, opening)
+    roll, pitch, yaw_box = rpy.unbind(-1)
+    n = position.shape[0]
+    kw = {"device": position.device, "dtype": position.dtype}
+    none3, none = torch.zeros(n, 0, 3, **kw), torch.zeros(n, 0, **kw)
+    return build_scene(
+        sphere_center=none3,
+        sphere_radius=none,
+        box_center=centre,
+        box_half=0.5 * size,
+        box_rot=rotation_zyx(roll, pitch, yaw_box),
+        cyl_center=none3,
+        cyl_radius=none,
+        cyl_half_height=none,
+        ground_z=torch.full((n,), ground_z, **kw),
+        ceiling_z=torch.full((n,), math.inf, **kw),
+    )

@@ -20,10 +20,12 @@ Observation (13, ``observation="state"``), all in the target gate's frame ``R_wg
     12    ``wrap(ψ_next − ψ_g)``                                     rad    no
     ====  =========================================================  =====  =========
 
-    With ``last_action_in_obs`` the last normalized action is appended.
+    With ``last_action_in_obs`` the last normalized action is appended. ``observation="depth"``
+    (``DiffAero/RacingDepth-v0``) gives ``{"state", "perception"}`` instead: see
+    :mod:`diffaero_envs.tasks.racing_depth`.
 
 Privileged state (34): ``[v (3, world), q (4)]`` then ``[pos_g, vel_g, rpy_g]`` of the target
-gate and the two gates after it.
+gate and the two gates after it (depth variant: followed by the flattened depth image).
 
 Action: the dynamics model's normalized action (every model of SPEC.md section 3).
 
@@ -37,7 +39,8 @@ Starting state: target gate ~ U{0..G−1}, hover 1 m (``start_distance``) before
 ``v_max ~ U[5, 10]`` m/s.
 
 Episode end: terminated on a gate collision; truncated at the time limit (40 s = 1200 steps)
-or out of bounds (``|p_x| > 5``, ``|p_y| > 5`` or ``p_z > 7``; no floor, parity). Success =
+or out of bounds (``|p_x| > 5``, ``|p_y| > 5`` or ``p_z > 7``; no floor, parity; the depth
+variant terminates on ``p_z − 0.1 < 0``, the rendered ground). Success =
 reached the time limit. ``info["episode"]`` adds ``n_passed_gates`` and ``lap_time`` (time of the
 G-th pass, i.e. every gate passed once; 0 = no full lap).
 
@@ -49,8 +52,10 @@ Version history: v0 — first release.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -61,7 +66,9 @@ from diffaero_envs.math.rotations import stack_last
 from diffaero_envs.scene.gates import (
     TABLE_WIDTH,
     ahead_table,
+    attitude_parts,
     figure_eight,
+    gate_relative,
     gate_table,
     gates_ahead,
     random_course,
@@ -97,6 +104,13 @@ class RacingConfig(EnvConfig):
     random_course: bool = False  # perturb every gate pose per episode (domain randomization)
     gate_pos_jitter: float = 0.3  # random course: position offset ~ U[±this]³ per gate [m]
     gate_yaw_jitter_deg: float = 15.0  # random course: yaw offset ~ U[±this] per gate [deg]
+    camera_height: int = 9  # depth observation: image rows H
+    camera_width: int = 16  # depth observation: image columns W
+    camera_hfov_deg: float = 86.0  # depth observation: horizontal field of view [deg]
+    camera_max_range: float = 10.0  # depth observation: range [m]
+    camera_mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # nominal mount [deg]
+    camera_mount_randomization_deg: tuple[float, float, float] = (3.0, 5.0, 3.0)  # ± [deg]
+    camera_strategy: str = "auto"  # ray caster: "auto" | "ragged" | "dense" (static shapes)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -119,6 +133,22 @@ class RacingConfig(EnvConfig):
         gates = figure_eight() if self.gates is None else validate_gate_poses(self.gates)
         object.__setattr__(self, "gates", gates)
         self._check_course_in_bounds(gates)
+        if self.observation == "depth":
+            self.camera_config()  # validates the camera_* options
+
+    def camera_config(self) -> Any:
+        """The depth camera's ``diffaero_envs.sensors.camera.CameraConfig``."""
+        from diffaero_envs.sensors.camera import CameraConfig
+
+        return CameraConfig(
+            height=self.camera_height,
+            width=self.camera_width,
+            hfov_deg=self.camera_hfov_deg,
+            max_range=self.camera_max_range,
+            mount_rpy_deg=self.camera_mount_rpy_deg,
+            mount_randomization_deg=self.camera_mount_randomization_deg,
+            strategy=self.camera_strategy,
+        )
 
     def _check_course_in_bounds(self, gates: tuple[tuple[float, ...], ...]) -> None:
         """Every gate (with its jitter) and every start point must lie inside the bounds."""
@@ -147,6 +177,8 @@ class RacingState:
     v_max: Tensor  # [N, A] m/s, speed cap of the target velocity
     n_passed: Tensor  # [N, A] long, gates passed in this episode
     lap_time: Tensor  # [N] s, time of the G-th pass (0 = no full lap yet)
+    mount: Tensor | None = None  # [N, A, 3, 3] camera mount rotation (depth observation)
+    depth: Tensor | None = None  # [N, A, H, W] depth image of the current state (depth obs)
 
 
 def fields(ahead: Tensor) -> Tensor:
@@ -168,44 +200,8 @@ WEIGHTS = {
     ),
 }
 
+DRONE_RADIUS = 0.1  # m: the depth variant's ground collision is p_z − r_drone < 0
 MAX_ACC = 60.0  # m/s^2, above any model's |thrust + g| (quads 6 g): bounds speed and distance
-
-
-def attitude_parts(quat: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """ZYX roll, pitch and the yaw's ``atan2`` arguments ``(num, den)`` of unit quaternions."""
-    w, x, y, z = quat.unbind(-1)
-    roll = torch.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = torch.asin((2.0 * (w * y - z * x)).clamp(-1.0 + 1e-6, 1.0 - 1e-6))
-    return roll, pitch, 2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)
-
-
-def gate_relative(
-    gate: tuple[Tensor, ...], p: Tensor, v: Tensor, att: tuple[Tensor, ...]
-) -> list[Tensor]:
-    """``[pos_g (3), vel_g (3), rpy_g (3)]`` components of a drone relative to gate rows.
-
-    ``gate`` is the 9 gate-table fields (any shape broadcasting with the drone's ``[N, A]`` or
-    ``[N, A, 1]`` components ``p``, ``v`` (unbound) and ``att`` from :func:`attitude_parts`).
-    The yaw of ``R_wg R = RotZ(ψ − ψ_g) RotY(θ) RotX(φ)`` is ``ψ − ψ_g``, so roll and pitch are
-    the drone's own.
-    """
-    gx, gy, gz, c, s = gate[:5]
-    px, py, pz = p
-    vx, vy, vz = v
-    roll, pitch, num, den = att
-    dx, dy, dz = gx - px, gy - py, gz - pz
-    yaw = torch.atan2(c * num - s * den, c * den + s * num)
-    return [
-        c * dx + s * dy,
-        c * dy - s * dx,
-        dz,
-        c * vx + s * vy,
-        c * vy - s * vx,
-        vz,
-        roll,
-        pitch,
-        yaw,
-    ]
 
 
 class Racing(Task):
@@ -220,9 +216,25 @@ class Racing(Task):
         self.point_mass = model.family == "point_mass"
         self.loss_weights, self.reward_weights, self.reward_constant = WEIGHTS[model.family]
         self.act_dim = model.action_dim
-        self.obs_dim = 13 + (self.act_dim if config.last_action_in_obs else 0)
-        self.state_dim = 34
         self.base_course = torch.tensor(config.gates, device=device, dtype=dtype)  # [G, 4]
+        self.perception = None
+        extra = self.act_dim if config.last_action_in_obs else 0
+        self.obs_dim, self.state_dim = 13 + extra, 34
+        if config.observation == "depth":
+            from diffaero_envs.tasks.racing_depth import GatePerception
+
+            self.perception = GatePerception(
+                config.camera_config(),
+                self.base_course,
+                config.opening,
+                config.num_envs,
+                config.random_course,
+                config.randomize,
+                self.point_mass,
+                config.compile,
+            )
+            self.obs_dim = self.perception.state_dim + extra
+            self.state_dim = 34 + self.perception.pixels
         self.n_gates = self.base_course.shape[0]
         self.base_table = gate_table(self.base_course[:, :3], self.base_course[:, 3])  # [G, 9]
         self.lookup = ahead_table(self.base_table, 3)  # [9, 3, G]: rows ahead of each target
@@ -251,9 +263,12 @@ class Racing(Task):
         jitter = 2.0 * math.sqrt(3.0) * self.config.gate_pos_jitter
         return float(gap + (jitter if self.config.random_course else 0.0) + 1e-3)
 
-    def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+    def observation_bounds(self) -> tuple[np.ndarray, np.ndarray] | dict:
         """Bounds: positions, speeds from the episode length; angles ±π; next gate: the course."""
         speed, dist = self._motion_bounds()
+        if self.perception is not None:
+            extra = self.act_dim if self.config.last_action_in_obs else 0
+            return self.perception.bounds(speed, extra)
         pi = math.pi + 1e-3
         nxt = self._next_gate_bound()
         high = np.concatenate(
@@ -268,12 +283,18 @@ class Racing(Task):
         pi = math.pi + 1e-3
         gate = [np.full(3, dist), np.full(3, speed), [pi, pi / 2, pi]]
         high = np.concatenate([np.full(3, speed), np.ones(4), *gate * 3]).astype(np.float32)
-        return -high, high
+        if self.perception is None:
+            return -high, high
+        pixels = self.perception.pixels
+        return np.concatenate([-high, np.zeros(pixels, np.float32)]), np.concatenate(
+            [high, np.ones(pixels, np.float32)]
+        )
 
     # -- episodes ---------------------------------------------------------------------------
     def episode_noise(self, generator: torch.Generator, num_envs: int) -> Tensor:
-        """Uniform draws ``[2A (+ 4G), N]``: target gate and speed cap (and the course jitter)."""
+        """Uniform draws ``[2A (+ 4G) (+ 3A), N]``: target, speed cap (jitter, camera mount)."""
         rows = 2 * self.n_agents + (4 * self.n_gates if self.config.random_course else 0)
+        rows += 3 * self.n_agents if self.perception is not None else 0
         shape = (rows, num_envs)
         return torch.rand(shape, generator=generator, device=self.device, dtype=self.dtype)
 
@@ -281,9 +302,11 @@ class Racing(Task):
         """Target ``~ U{0..G−1}``, start 1 m before it on its axis, ``v_max ~ U[range]``."""
         num_envs, a, g = u.shape[1], self.n_agents, self.n_gates
         draws = u[: 2 * a].view(2, a, num_envs).transpose(1, 2)  # [2, N, A]
+        rest = u[2 * a :]
         course = None
         if self.config.random_course:
-            jitter = u[2 * a :].view(4, g, num_envs).transpose(1, 2)  # [4, N, G]
+            jitter = rest[: 4 * g].view(4, g, num_envs).transpose(1, 2)  # [4, N, G]
+            rest = rest[4 * g :]
             pos, yaw = random_course(
                 self.base_course, jitter, self.config.gate_pos_jitter, self.yaw_jitter
             )
@@ -295,6 +318,11 @@ class Racing(Task):
         gx, gy, gz, c, s = fields(state.ahead)[:5, 0].unbind(0)
         d = self.config.start_distance
         start = stack_last((gx - d * c, gy - d * s, gz))
+        if self.perception is not None:  # the first image, at the (level) start pose
+            mount = self.perception.mount_from_noise(rest.view(3, a, num_envs).transpose(1, 2))
+            level = stack_last((torch.ones_like(gx), *(torch.zeros_like(gx),) * 3))
+            depth = self.perception.render(start, level, course, mount)
+            state = dataclasses.replace(state, mount=mount, depth=depth)
         return start, state
 
     def make_state(self, course: Tensor | None, target: Tensor, v_max: Tensor) -> RacingState:
@@ -333,7 +361,12 @@ class Racing(Task):
     def observe(
         self, state, task_state: RacingState, last_action: Tensor | None, cache=None
     ) -> Tensor:
-        """The 13-value gate-frame observation of SPEC.md 7.4, ``[N, A, D]``."""
+        """The 13-value gate-frame observation of SPEC.md 7.4, ``[N, A, D]``.
+
+        With ``observation="depth"``: the dict of :mod:`~diffaero_envs.tasks.racing_depth`.
+        """
+        if self.perception is not None:
+            return self.perception.observe(state, task_state.depth, last_action)
         row = fields(task_state.ahead)[:, 0].unbind(0)  # 9 x [N, A]: the target gate
         att = attitude_parts(state.quat.detach())
         parts = gate_relative(row, state.position.unbind(-1), state.velocity.unbind(-1), att)
@@ -356,7 +389,10 @@ class Racing(Task):
         parts[6:9] = [x.detach() for x in parts[6:9]]
         gates = [part[j] for j in range(3) for part in parts]  # gate-major
         out = torch.stack([*v, *quat.unbind(-1), *gates], dim=0)  # [34, N, A]
-        return out.movedim(0, -1)[:, 0].contiguous()
+        out = out.movedim(0, -1)[:, 0].contiguous()
+        if self.perception is None:
+            return out
+        return torch.cat([out, task_state.depth[:, 0].flatten(-2)], dim=-1)
 
     # -- rewards and events -----------------------------------------------------------------
     def terms(
@@ -406,13 +442,11 @@ class Racing(Task):
         inside = (c * dy - s * dx).abs() + (pz - gz).abs() < self.config.opening
         passed = crossed & inside
         target = torch.where(passed, self.next_gate[task_state.target], task_state.target)
-        new_state = RacingState(
-            task_state.course,
-            target,
-            self.gates_ahead(task_state.course, target),
-            task_state.v_max,
-            task_state.n_passed + passed.long(),
-            task_state.lap_time,
+        new_state = dataclasses.replace(
+            task_state,
+            target=target,
+            ahead=self.gates_ahead(task_state.course, target),
+            n_passed=task_state.n_passed + passed.long(),
         )
         return passed, crossed & ~inside, new_state
 
@@ -434,6 +468,8 @@ class Racing(Task):
         px, py, pz = p_det.unbind(-1)
         bound = self.config.bound_xy
         out = (torch.maximum(px.abs(), py.abs()) > bound) | (pz > self.config.ceiling)
+        if self.perception is not None:  # the ground is solid in the depth variant
+            collided = collided | (pz - DRONE_RADIUS < 0)
         terminated = collided.any(-1)
         timeout = step_count >= self.max_steps
         out_of_bounds = out.any(-1)
@@ -442,7 +478,10 @@ class Racing(Task):
         lapped = (ts.n_passed >= self.n_gates).all(-1) & (ts.lap_time <= 0)
         now = step_count.to(self.dtype) * self.dt
         lap_time = torch.where(lapped, now, ts.lap_time)
-        ts = RacingState(ts.course, ts.target, ts.ahead, ts.v_max, ts.n_passed, lap_time)
+        depth = ts.depth
+        if self.perception is not None:
+            depth = self.perception.render(p_det, state.quat, ts.course, ts.mount)
+        ts = dataclasses.replace(ts, lap_time=lap_time, depth=depth)
 
         terms = self.terms(state, offset, dist_g, prev_dist, tvel, collided)
         loss = weighted_sum(terms, self.loss_weights)

@@ -201,3 +201,29 @@ def test_render_mode_errors_name_the_supported_modes():
     with pytest.raises(ValueError, match="not supported by DiffAero/PositionControl-v0"):
         gym.make("DiffAero/PositionControl-v0", render_mode="rgb_array")
     assert gym.make(ENV_ID).unwrapped.render() is None
+
+
+# ----------------------------------------------------------------------------------------------
+# the depth variant
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("dynamics", DYNAMICS)
+def test_depth_variant_conforms(dynamics):
+    pytest.importorskip("diffaero_envs.sensors.camera")
+    # The default ("ragged") ray caster for pmc; the static-shape one (faster at tiny batches).
+    strategy = {"camera_strategy": "auto" if dynamics == "pmc" else "dense"}
+    env = gym.make("DiffAero/RacingDepth-v0", dynamics=dynamics, **strategy)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+        obs, _ = env.reset(seed=3)
+        assert env.observation_space.contains(obs) and obs["perception"].shape == (1, 9, 16)
+    assert [str(w.message) for w in caught] == []
+    venv = gym.make_vec(
+        "DiffAero/RacingDepth-v0",
+        num_envs=4,
+        vectorization_mode="vector_entry_point",
+        dynamics=dynamics,
+        random_course=dynamics == "pmd",
+        **strategy,
+    )
+    check_vector_env(venv, seed=0, steps=8)
