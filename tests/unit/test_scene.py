@@ -1,0 +1,235 @@
+"""Scenes (SPEC.md 5.1, 7.3): samplers, nearest surface points, culling capsules, bad configs."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from diffaero_envs.math.rotations import stack_last
+from diffaero_envs.scene.obstacles import (
+    MAX_OBSTACLES,
+    OUTDOOR,
+    PRESETS,
+    ROOM,
+    SceneSpec,
+    build_scene,
+    nearest_points,
+    obstacle_counts,
+    rotation_zyx,
+    sample_episode,
+    sample_start_target,
+    scene_noise,
+)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: one intra-op thread avoids OpenMP stalls on a shared 2-core CPU."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def episode(preset: str, n: int, seed: int = 0, randomize: bool = True):
+    spec = PRESETS[preset]
+    g = torch.Generator().manual_seed(seed)
+    return spec, *sample_episode(spec, scene_noise(spec, g, n), randomize)
+
+
+def test_counts_and_sizes_of_the_presets():
+    assert obstacle_counts(30, 0.33, 0.0) == (9, 21, 0)
+    assert obstacle_counts(12, 0.4, 0.0) == (4, 8, 0)
+    assert obstacle_counts(30, 1 / 3, 1 / 3) == (10, 10, 10)
+    assert OUTDOOR.n_obstacles == 30
+    assert ROOM.n_obstacles == 4 + 12 + 1  # spheres, walls + boxes, ceiling (SPEC.md 7.3: 17)
+    _, start, target, L, scene = episode("room", 64)
+    assert scene.counts == (4, 12, 0)
+    assert ((L >= 3.0) & (L <= 7.0)).all() and L.std() > 0.5
+    walls = scene.box_half[:, :4]
+    assert torch.allclose(walls[:, 0], torch.stack((L, 0.05 + 0 * L, L / 4), -1))
+    assert torch.isfinite(scene.ceiling_z).all() and torch.allclose(scene.ceiling_z, L / 4)
+    _, _, _, L_fixed, _ = episode("room", 8, randomize=False)
+    assert torch.all(L_fixed == 5.0)
+    _, _, _, _, out = episode("outdoor", 256)
+    radii = set(out.sphere_radius.flatten().unique().tolist())
+    assert torch.allclose(torch.tensor(sorted(radii)), torch.tensor([0.6, 1.0, 1.4, 1.8]))
+    assert set((2 * out.box_half[..., 2]).flatten().tolist()) == {10.0, 11.0, 12.0, 13.0, 14.0}
+    assert torch.all(out.ground_z == -6.25) and torch.all(torch.isinf(out.ceiling_z))
+
+
+def test_box_attitude_ranges():
+    _, _, _, _, scene = episode("outdoor", 512)
+    rot = scene.box_rot
+    pitch = torch.asin(-rot[..., 2, 0])
+    roll = torch.atan2(rot[..., 2, 1], rot[..., 2, 2])
+    assert (
+        pitch.abs().max() <= math.radians(15) + 1e-5 and roll.abs().max() <= math.radians(15) + 1e-5
+    )
+    eye = torch.eye(3).expand_as(rot)
+    assert torch.allclose(rot @ rot.transpose(-1, -2), eye, atol=1e-5)
+    _, _, _, _, room = episode("room", 16)
+    assert torch.allclose(room.box_rot[:, :4], torch.eye(3).expand(16, 4, 3, 3))  # walls
+
+
+def test_target_is_far_on_the_lattice_and_uniform():
+    spec, start, target, L, _ = episode("outdoor", 2048)
+    d_min = math.sqrt(2 * 24**2 + 5.25**2)
+    assert d_min == pytest.approx(34.34476, abs=1e-5)
+    assert ((target - start).norm(dim=-1) > d_min - 1e-4).all()
+    lattice = torch.linspace(-24.5, 24.5, 10)
+    assert torch.isclose(target[:, :2].unsqueeze(-1), lattice).any(-1).all()
+    # Fixed start: every valid lattice point is equally likely, invalid ones never appear.
+    n = 60000
+    g = torch.Generator().manual_seed(1)
+    corner = torch.tensor([[0.95, 0.9, 0.5]]).T.expand(3, n)  # start near a corner
+    s, t = sample_start_target(spec, torch.full((n,), 25.0), corner, torch.rand(n, generator=g))
+    axes = [torch.linspace(-24.5, 24.5, 10)] * 2 + [torch.linspace(-5.75, 5.75, 10)]
+    grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    valid = (grid - s[0]).norm(dim=-1) > d_min
+    ij = ((t[:, :2] + 24.5) / (49 / 9)).round().long()
+    k = ((t[:, 2] + 5.75) / (11.5 / 9)).round().long()
+    idx = (ij[:, 0] * 10 + ij[:, 1]) * 10 + k
+    counts = torch.bincount(idx, minlength=1000).float()
+    assert counts[~valid].sum() == 0
+    expected = n / valid.sum()
+    assert (counts[valid] - expected).abs().max() < 5 * expected.sqrt()
+
+
+def test_no_obstacle_overlaps_the_start_or_target():
+    for preset in ("outdoor", "room", "outdoor_mixed"):
+        spec, start, target, _, scene = episode(preset, 512, seed=3)
+        ends = torch.stack((start, target), dim=1)
+        _, dist = nearest_points(scene, ends, include_ceiling=spec.room)
+        assert dist.min() >= min(spec.clearance, 0.45) - 1e-6, preset  # walls keep 0.45 m
+        random = slice(0, spec.n_spheres)
+        assert dist[..., random].min() >= spec.clearance
+
+
+def test_room_encloses_its_drones():
+    spec, start, target, L, scene = episode("room", 512, seed=4)
+    H = spec.height_scale * L
+    for p in (start, target):
+        inner = L.unsqueeze(-1) - 0.05  # inner wall faces
+        assert (p[:, :2].abs() < inner).all()
+        assert (p[:, 2] > scene.ground_z).all() and (p[:, 2] < scene.ceiling_z).all()
+    # Every horizontal ray from the start hits a wall within the room's diagonal.
+    from diffaero_envs.sensors.raycast import RayCaster, ray_pattern
+
+    walls = build_scene(
+        scene.sphere_center[:, :0],
+        scene.sphere_radius[:, :0],
+        scene.box_center[:, :4],
+        scene.box_half[:, :4],
+        scene.box_rot[:, :4],
+        scene.cyl_center,
+        scene.cyl_radius,
+        scene.cyl_half_height,
+        scene.ground_z - 1e9,
+        scene.ceiling_z + 1e9,
+    )
+    a = torch.linspace(0, 6.2, 24)
+    caster = RayCaster(ray_pattern(torch.stack([a.cos(), a.sin(), 0 * a], -1), 20.0))
+    t = caster.cast(walls, start.unsqueeze(1), torch.eye(3).expand(512, 1, 3, 3)).flatten(1)
+    assert torch.isfinite(t).all() and (t <= (2 * 2**0.5 * L).unsqueeze(-1)).all()
+    assert torch.allclose(-scene.ground_z, H)
+
+
+def _brute_nearest(points: torch.Tensor, samples: torch.Tensor) -> torch.Tensor:
+    """Smallest distance from each query point to a dense sample of the solid."""
+    return torch.cdist(points, samples).amin(-1)
+
+
+def test_nearest_points_against_brute_force():
+    torch.manual_seed(0)
+    rot = rotation_zyx(torch.tensor([0.2]), torch.tensor([-0.15]), torch.tensor([1.1]))
+    scene = build_scene(
+        torch.tensor([[[1.0, 2.0, 0.5]]]),
+        torch.tensor([[0.8]]),
+        torch.tensor([[[-2.0, 0.0, 0.0]]]),
+        torch.tensor([[[0.5, 0.3, 2.0]]]),
+        rot.view(1, 1, 3, 3),
+        torch.tensor([[[0.0, -2.5, 0.0]]]),
+        torch.tensor([[0.6]]),
+        torch.tensor([[1.5]]),
+        torch.tensor([-3.0]),
+        torch.tensor([2.5]),
+    )
+    p = (torch.rand(1, 400, 3) - 0.5) * torch.tensor([8.0, 8.0, 6.0])
+    points, dist = nearest_points(scene, p, include_ceiling=True)
+    assert points.shape == (1, 400, 4, 3) and dist.shape == (1, 400, 4)
+    assert torch.allclose((points - p.unsqueeze(2)).norm(dim=-1), dist, atol=1e-6)
+    # Dense samples of each solid (grids in its own frame).
+    u = torch.linspace(-1, 1, 41)
+    cube = torch.stack(torch.meshgrid(u, u, u, indexing="ij"), -1).reshape(-1, 3)
+    ball = cube[cube.norm(dim=-1) <= 1] * 0.8 + torch.tensor([1.0, 2.0, 0.5])
+    box = (cube * torch.tensor([0.5, 0.3, 2.0])) @ rot[0].T + torch.tensor([-2.0, 0.0, 0.0])
+    disk = cube[cube[:, :2].norm(dim=-1) <= 1] * torch.tensor([0.6, 0.6, 1.5])
+    cyl = disk + torch.tensor([0.0, -2.5, 0.0])
+    steps = (0.8 / 20 * 3**0.5, (0.5**2 + 0.3**2 + 2**2) ** 0.5 / 20, 1.5 / 20 * 3**0.5)
+    for j, (solid, h) in enumerate(zip((ball, box, cyl), steps, strict=True)):
+        brute = _brute_nearest(p[0], solid)
+        assert (dist[0, :, j] <= brute + 1e-5).all()  # never farther than any solid point
+        assert (dist[0, :, j] >= brute - h).all()  # and as close as the sampling allows
+    # Ceiling: vertical distance, 0 above it.
+    want = (2.5 - p[0, :, 2]).clamp_min(0)
+    assert torch.allclose(dist[0, :, 3], want, atol=1e-6)
+    # Inside points are their own nearest point.
+    inside = torch.tensor([[[1.0, 2.0, 0.6], [-2.0, 0.1, 1.0], [0.2, -2.4, 1.0]]])
+    pts, d = nearest_points(scene, inside, include_ceiling=False)
+    assert torch.all(d.diagonal(dim1=1, dim2=2) == 0)
+
+
+def test_culling_capsules_contain_their_primitives():
+    _, _, _, _, scene = episode("outdoor_mixed", 8, seed=2)
+    u = torch.rand(2000, 3) * 2 - 1
+    S, B, C = scene.counts
+    for env in range(8):
+        pts = []
+        for j in range(S):
+            pts.append(
+                scene.sphere_center[env, j]
+                + u / u.norm(dim=-1, keepdim=True) * scene.sphere_radius[env, j]
+            )
+        for j in range(B):
+            pts.append(
+                scene.box_center[env, j] + (u * scene.box_half[env, j]) @ scene.box_rot[env, j].T
+            )
+        for j in range(C):
+            r, hh = scene.cyl_radius[env, j], scene.cyl_half_height[env, j]
+            xy = u[:, :2] / u[:, :2].norm(dim=-1, keepdim=True).clamp_min(1.0)
+            pts.append(
+                scene.cyl_center[env, j] + stack_last((xy[:, 0] * r, xy[:, 1] * r, u[:, 2] * hh))
+            )
+        for j, x in enumerate(pts):
+            c, s = scene.cull_center[env, j], scene.cull_axis[env, j]
+            mu = (((x - c) @ s) / (s @ s).clamp_min(1e-12)).clamp(-1, 1)
+            gap = (x - c - mu.unsqueeze(-1) * s).norm(dim=-1)
+            assert gap.max() <= scene.cull_radius[env, j] + 1e-5
+
+
+def test_sampling_is_deterministic_and_vectorized():
+    a = episode("outdoor_mixed", 16, seed=9)
+    b = episode("outdoor_mixed", 16, seed=9)
+    c = episode("outdoor_mixed", 16, seed=10)
+    assert torch.equal(a[1], b[1]) and torch.equal(a[4].box_center, b[4].box_center)
+    assert not torch.equal(a[4].box_center, c[4].box_center)
+    # Rows are independent draws: env 0 of a batch of 16 differs from env 1.
+    assert not torch.equal(a[4].sphere_center[0], a[4].sphere_center[1])
+
+
+def test_bad_scene_configs_raise():
+    with pytest.raises(ValueError, match="do not fit"):
+        obstacle_counts(10, 0.7, 0.5)
+    with pytest.raises(ValueError, match="more obstacles than fit"):
+        dataclasses.replace(OUTDOOR, n_boxes=MAX_OBSTACLES + 1)
+    with pytest.raises(ValueError, match="n_spheres"):
+        dataclasses.replace(OUTDOOR, n_spheres=-1)
+    with pytest.raises(ValueError, match="half_size"):
+        dataclasses.replace(ROOM, half_size=(0.4, 7.0))
+    with pytest.raises(ValueError, match="sphere_radii"):
+        dataclasses.replace(OUTDOOR, sphere_radii=(0.0, 1.0))
+    assert isinstance(OUTDOOR, SceneSpec)
