@@ -1,5 +1,38 @@
 """Thin adapters to RL libraries (installed as ``diffaero_envs.wrappers``).
 
-Each adapter lives in its own module and imports its library lazily, so importing this package
-never requires Stable-Baselines3, rsl_rl or TorchRL.
+Each adapter lives in its own module and imports its library when that module is imported, so
+importing this package never requires Stable-Baselines3, rsl_rl or TorchRL:
+
+=================================  ================  ===============================
+module                             adapter           install with
+=================================  ================  ===============================
+``diffaero_envs.wrappers.sb3``     ``Sb3VecEnv``     ``pip install "diffaero-envs[sb3]"``
+``diffaero_envs.wrappers.rsl_rl``  ``RslRlVecEnv``   ``pip install "diffaero-envs[rsl_rl]"``
+``diffaero_envs.wrappers.torchrl`` ``TorchRLEnv``    ``pip install "diffaero-envs[torchrl]"``
+=================================  ================  ===============================
+
+The adapters convert formats only: no algorithm code and no task knowledge. The names above are
+also reachable lazily from this package (``from diffaero_envs.wrappers import Sb3VecEnv``).
 """
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_LAZY = {
+    "Sb3VecEnv": "sb3",
+    "RslRlVecEnv": "rsl_rl",
+    "TorchRLEnv": "torchrl",
+    "make_torchrl_env": "torchrl",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str) -> Any:
+    """Import an adapter's module on first access of its class."""
+    if name in _LAZY:
+        module = importlib.import_module(f"{__name__}.{_LAZY[name]}")
+        return getattr(module, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

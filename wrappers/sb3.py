@@ -1,0 +1,203 @@
+"""Stable-Baselines3 adapter: the batched torch env as an SB3 ``VecEnv`` (ECOSYSTEM.md section 3).
+
+This is the package's one numpy boundary: observations leave as float32 arrays (a dict of them for
+``Dict`` observation spaces, for ``MultiInputPolicy``), rewards as float32, ``dones`` as bool, and
+``infos`` as one dict per env. For an env whose episode ended in this step the info holds
+
+* ``"terminal_observation"``: the **pre-reset** observation (``info["final_obs"]`` of the env;
+  the returned observation is already the first one of the next episode, SB3's same-step
+  autoreset);
+* ``"TimeLimit.truncated"``: ``truncated and not terminated`` (SB3 bootstraps only then);
+* ``"episode"``: ``{"r": return, "l": length, "t": seconds since construction}`` (what SB3's
+  ``Monitor`` writes) and ``"is_success"``: the episode's success flag.
+
+Because the adapter writes Monitor's episode statistics itself, from the env's own undiscounted
+rewards (below any ``VecNormalize``), ``env_is_wrapped(Monitor)`` answers ``True``, so
+``evaluate_policy`` reads them and does not warn.
+
+Every step runs under ``torch.no_grad()``, so no autograd graph grows across SB3 rollouts; the env
+is detached once at construction. Install the library with ``pip install "diffaero-envs[sb3]"``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode
+from torch import Tensor
+
+from diffaero_envs.wrappers._deps import require
+
+_vec_env = require(
+    "stable_baselines3.common.vec_env", "sb3", "diffaero_envs.wrappers.sb3 (Stable-Baselines3)"
+)
+_monitor = require("stable_baselines3.common.monitor", "sb3", "diffaero_envs.wrappers.sb3")
+
+VecEnv = _vec_env.VecEnv
+VecEnvIndices = None | int | Sequence[int]
+
+__all__ = ["Sb3VecEnv"]
+
+
+def _float32_space(space: spaces.Space) -> spaces.Space:
+    """The same Box (or Dict of Boxes) with float32 dtype, as SB3's buffers store observations."""
+    if isinstance(space, spaces.Dict):
+        return spaces.Dict({k: _float32_space(v) for k, v in space.spaces.items()})
+    if isinstance(space, spaces.Box):
+        return spaces.Box(
+            space.low.astype(np.float32), space.high.astype(np.float32), dtype=np.float32
+        )
+    raise TypeError(f"only Box and Dict observation spaces are supported, got {space}")
+
+
+def _to_numpy(obs: Tensor | dict[str, Tensor]) -> np.ndarray | dict[str, np.ndarray]:
+    """A batched torch observation as float32 numpy (one host transfer per entry)."""
+    if isinstance(obs, dict):
+        return {k: _to_numpy(v) for k, v in obs.items()}
+    return obs.detach().to("cpu", torch.float32).numpy()
+
+
+def _row(obs: np.ndarray | dict[str, np.ndarray], i: int) -> np.ndarray | dict[str, np.ndarray]:
+    """Row ``i`` of a batched numpy observation, copied (SB3 keeps terminal observations)."""
+    if isinstance(obs, dict):
+        return {k: v[i].copy() for k, v in obs.items()}
+    return obs[i].copy()
+
+
+class Sb3VecEnv(VecEnv):
+    """An SB3 ``VecEnv`` over a batched torch vector env with same-step autoreset.
+
+    Args:
+        env: a ``gym.make_vec("DiffAero/...", num_envs=N, device=...)`` env (any torch
+            ``VectorEnv`` with ``AutoresetMode.SAME_STEP``, ``info["final_obs"]`` and
+            ``info["episode"]`` of this package's contract).
+
+    The ``num_envs`` SB3 slots are the rows of one batched env, so ``get_attr`` returns the
+    batched env's attribute once per requested index, ``env_method`` calls the method **once** and
+    repeats its result per index, and ``set_attr`` sets the attribute on the batched env (all
+    indices at once; a subset raises). ``seed(s)`` seeds the env's generator with ``s`` at the next
+    ``reset()`` (one generator serves all rows).
+
+    Example::
+
+        env = Sb3VecEnv(gym.make_vec("DiffAero/PositionControl-v0", num_envs=64))
+        PPO("MlpPolicy", env).learn(100_000)
+
+    """
+
+    def __init__(self, env: Any) -> None:
+        mode = getattr(env, "metadata", {}).get("autoreset_mode")
+        if mode != AutoresetMode.SAME_STEP:
+            raise ValueError(
+                f"Sb3VecEnv needs a same-step autoreset env (AutoresetMode.SAME_STEP), got {mode}; "
+                "build it without autoreset=False"
+            )
+        self.env = env
+        self.device = torch.device(getattr(env, "device", "cpu"))
+        self.render_mode = getattr(env, "render_mode", None)  # read by VecEnv.__init__
+        super().__init__(
+            env.num_envs,
+            _float32_space(env.single_observation_space),
+            env.single_action_space,
+        )
+        self._actions: Tensor | None = None
+        self._t_start = time.time()
+        if hasattr(env, "detach"):
+            env.detach()  # a graph left by earlier differentiable use must not leak in
+
+    # -- reset and step --------------------------------------------------------------------------
+    def reset(self) -> np.ndarray | dict[str, np.ndarray]:
+        """Reset every env; a seed from :meth:`seed` (first slot's) re-seeds the generator."""
+        seed = self._seeds[0]
+        options = self._options[0] or None
+        with torch.no_grad():
+            obs, _ = self.env.reset(seed=seed, options=options)
+        self._reset_seeds()
+        self._reset_options()
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return _to_numpy(obs)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        """Queue normalized actions ``(num_envs, act_dim)`` for :meth:`step_wait`."""
+        self._actions = torch.as_tensor(np.asarray(actions, dtype=np.float32), device=self.device)
+
+    def step_wait(self) -> tuple[Any, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+        """Step the batched env; see the module docstring for the returned ``infos``."""
+        if self._actions is None:
+            raise RuntimeError("step_wait() called without step_async(actions)")
+        with torch.no_grad():
+            obs, reward, terminated, truncated, info = self.env.step(self._actions)
+        self._actions = None
+        episode = info["episode"]
+        # One host transfer for every per-env scalar.
+        packed = torch.stack(
+            [
+                reward.to(torch.float32),
+                terminated.to(torch.float32),
+                truncated.to(torch.float32),
+                episode["return"].to(torch.float32),
+                episode["length"].to(torch.float32),
+                episode["success"].to(torch.float32),
+            ]
+        ).cpu()
+        rew, term, trunc, ep_ret, ep_len, ep_succ = packed.numpy()
+        term, trunc = term > 0.5, trunc > 0.5
+        dones = term | trunc
+        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        done_idx = np.flatnonzero(dones)
+        if done_idx.size:
+            final = _to_numpy(info["final_obs"])
+            elapsed = round(time.time() - self._t_start, 6)
+            for i in done_idx:
+                infos[i] = {
+                    "terminal_observation": _row(final, i),
+                    "TimeLimit.truncated": bool(trunc[i] and not term[i]),
+                    "episode": {"r": float(ep_ret[i]), "l": int(ep_len[i]), "t": elapsed},
+                    "is_success": bool(ep_succ[i] > 0.5),
+                }
+        return _to_numpy(obs), rew.copy(), dones, infos
+
+    # -- VecEnv plumbing -------------------------------------------------------------------------
+    def close(self) -> None:
+        """Close the batched env."""
+        self.env.close()
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        """The batched env's attribute, once per requested index."""
+        value = getattr(self.env, attr_name)
+        return [value for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Set an attribute of the batched env (it is shared by all indices)."""
+        chosen = list(self._get_indices(indices))
+        if sorted(chosen) != list(range(self.num_envs)):
+            raise ValueError(
+                f"the {self.num_envs} SB3 slots are rows of one batched env, so set_attr applies "
+                f"to all of them; got indices {chosen}"
+            )
+        setattr(self.env, attr_name, value)
+
+    def env_method(
+        self,
+        method_name: str,
+        *method_args: Any,
+        indices: VecEnvIndices = None,
+        **method_kwargs: Any,
+    ) -> list[Any]:
+        """Call a method of the batched env once; its result is repeated per index."""
+        result = getattr(self.env, method_name)(*method_args, **method_kwargs)
+        return [result for _ in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        """True for SB3's ``Monitor`` (the adapter writes Monitor's episode infos), else False."""
+        answer = wrapper_class is _monitor.Monitor
+        return [answer for _ in self._get_indices(indices)]
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        """Rendering is not supported by the batched env."""
+        raise NotImplementedError("the batched env does not render images")
