@@ -62,6 +62,7 @@ import torch
 from torch import Tensor
 
 from diffaero_envs.core.config import EnvConfig, check_positive, check_range
+from diffaero_envs.dynamics.base import DynamicsModel
 from diffaero_envs.math.rotations import stack_last
 from diffaero_envs.scene.gates import (
     TABLE_WIDTH,
@@ -201,7 +202,9 @@ WEIGHTS = {
 }
 
 DRONE_RADIUS = 0.1  # m: the depth variant's ground collision is p_z − r_drone < 0
-MAX_ACC = 60.0  # m/s^2, above any model's |thrust + g| (quads 6 g): bounds speed and distance
+# m/s^2, above |thrust + g| of every model and preset with randomization (largest: 5 g of
+# collective with κ_T = 1.25 or m̂/m = 1.25, plus g: 71 m/s²): bounds speed and distance
+MAX_ACC = 100.0
 
 
 class Racing(Task):
@@ -210,7 +213,13 @@ class Racing(Task):
     config_cls = RacingConfig
     render_modes = ("rgb_array",)
 
-    def __init__(self, config: RacingConfig, model, device, dtype) -> None:
+    def __init__(
+        self,
+        config: RacingConfig,
+        model: DynamicsModel,
+        device: torch.device,
+        dtype: torch.dtype,
+    ) -> None:
         super().__init__(config, model, device, dtype)
         self.max_time = config.max_time
         self.point_mass = model.family == "point_mass"
@@ -242,7 +251,7 @@ class Racing(Task):
         self.next_gate = self.rows[1]  # [G]: the gate after each gate
         self.yaw_jitter = math.radians(config.gate_yaw_jitter_deg)
 
-    def make_renderer(self, core, render_mode: str):
+    def make_renderer(self, core: Any, render_mode: str) -> Any:
         """Top-view frames of env 0: gates, target gate and the drone's path."""
         from diffaero_envs.render.racing import RacingRenderer
 
@@ -350,7 +359,7 @@ class Racing(Task):
         """Gate table ``[G, 9]`` of env ``index`` (for rendering)."""
         return self.base_table if task_state.course is None else task_state.course[index]
 
-    def heading(self, state, task_state: RacingState) -> Tensor:
+    def heading(self, state: Any, task_state: RacingState) -> Tensor:
         """Target velocity toward the target gate, for ``align_yaw='target'``."""
         gate = stack_last(fields(task_state.ahead)[:3, 0].unbind(0))
         delta = (gate - state.position).detach()
@@ -359,8 +368,12 @@ class Racing(Task):
 
     # -- observations -----------------------------------------------------------------------
     def observe(
-        self, state, task_state: RacingState, last_action: Tensor | None, cache=None
-    ) -> Tensor:
+        self,
+        state: Any,
+        task_state: RacingState,
+        last_action: Tensor | None,
+        cache: Any = None,
+    ) -> Tensor | dict[str, Tensor]:
         """The 13-value gate-frame observation of SPEC.md 7.4, ``[N, A, D]``.
 
         With ``observation="depth"``: the dict of :mod:`~diffaero_envs.tasks.racing_depth`.
@@ -377,7 +390,7 @@ class Racing(Task):
         # several times faster on the CPU than stacking on the last axis.
         return torch.stack(parts, dim=0).movedim(0, -1).contiguous()
 
-    def privileged_state(self, state, task_state: RacingState) -> Tensor:
+    def privileged_state(self, state: Any, task_state: RacingState) -> Tensor:
         """``[v, q]`` + ``[pos_g, vel_g, rpy_g]`` of the target gate and the next two (34)."""
         rows = fields(task_state.ahead).unbind(0)  # 9 x [3, N, A]
         quat = state.quat.detach()
@@ -397,8 +410,7 @@ class Racing(Task):
     # -- rewards and events -----------------------------------------------------------------
     def terms(
         self,
-        state,
-        offset: Tensor,
+        state: Any,
         dist_g: Tensor,
         prev_dist: Tensor,
         tvel: Tensor,
@@ -406,7 +418,7 @@ class Racing(Task):
     ) -> dict[str, Tensor]:
         """Unweighted terms ``[N, A]`` (graph-carrying except ``coll``) of SPEC.md 7.1 / 7.4.
 
-        ``offset = p − g`` and ``dist_g = ‖p − g‖`` carry the graph; ``prev_dist`` is the
+        ``dist_g = ‖p − g‖`` carries the graph; ``prev_dist`` is the
         pre-step distance ``‖sg(p⁻) − g‖`` and ``tvel`` the detached target velocity.
         """
         ebar = state.vel_ema if self.point_mass else state.velocity
@@ -451,7 +463,7 @@ class Racing(Task):
         return passed, crossed & ~inside, new_state
 
     def evaluate(
-        self, prev_state, state, task_state: RacingState, step_count: Tensor
+        self, prev_state: Any, state: Any, task_state: RacingState, step_count: Tensor
     ) -> StepOutcome:
         """Gate events, termination (collision), truncation (time, bounds), both rewards."""
         prev_p = prev_state.position.detach()
@@ -483,7 +495,7 @@ class Racing(Task):
             depth = self.perception.render(p_det, state.quat, ts.course, ts.mount)
         ts = dataclasses.replace(ts, lap_time=lap_time, depth=depth)
 
-        terms = self.terms(state, offset, dist_g, prev_dist, tvel, collided)
+        terms = self.terms(state, dist_g, prev_dist, tvel, collided)
         loss = weighted_sum(terms, self.loss_weights)
         detached = {k: v.detach() for k, v in terms.items()}
         reward = self.reward_constant - weighted_sum(detached, self.reward_weights)

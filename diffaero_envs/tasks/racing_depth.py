@@ -100,7 +100,7 @@ class GatePerception:
         rotation = quat_to_rotmat(quat.detach())
         return self.camera.render(scene, position.detach(), rotation, mount)
 
-    def observe(self, state, depth: Tensor, last_action: Tensor | None) -> dict[str, Tensor]:
+    def observe(self, state: Any, depth: Tensor, last_action: Tensor | None) -> dict[str, Tensor]:
         """``{"state": [N, A, D], "perception": [N, A, 1, H, W]}``."""
         c, s = state.yaw_cos_sin()
         velocity = rotate_z_cs(c, -s, state.velocity)
