@@ -24,6 +24,7 @@ from diffaero_envs.core.validation import validate_action, validate_reset_mask
 from diffaero_envs.dynamics import make_dynamics
 from diffaero_envs.dynamics.base import tree_detach, tree_map, tree_where
 from diffaero_envs.tasks.base import StepOutcome, Task
+from diffaero_envs.tasks.with_imu import WithImu
 
 Obs = Tensor | dict[str, Tensor]
 
@@ -63,6 +64,8 @@ class BatchedEnv:
         self.num_envs = int(config.num_envs)
         self.model = make_dynamics(config.dynamics, config.dynamics_config())
         self.task = task_cls(config, self.model, self.device, self.dtype)
+        if config.imu_in_obs:  # the IMU is simulated only when observed (tasks/with_imu.py)
+            self.task = WithImu(self.task)
         self.n_agents = self.task.n_agents
         self.multi_agent = getattr(self.task, "multi_agent", False)
         self.action_dim = self.model.action_dim
@@ -217,6 +220,7 @@ class BatchedEnv:
                 params = tree_where(mask, new_params, params)
             state = tree_where(mask, new_state, state)
             task_state = tree_where(mask, new_task_state, task_state)
+            task_state = task.after_reset(state, task_state, mask)  # e.g. first images
             counters = tree_where(mask, _Counters.zeros_like(counters), counters)
             obs = task.observe(state, task_state, counters.last_action)
             priv = task.privileged_state(state, task_state)
@@ -256,6 +260,8 @@ class BatchedEnv:
 
     def _advance(self, u: Tensor, a: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
         a_obs = a.detach() if self.config.last_action_in_obs else None
+        # Per-step noise of the task's sensors (none for most tasks), drawn eagerly.
+        self.task_state = self.task.prepare_step(self.task_state, self.generator)
         if self._fused_step is not None:
             step = self._advance_fused(u, a_obs)
         else:
@@ -338,6 +344,7 @@ class BatchedEnv:
             start, self.task_state = self.task.episodes_from_noise(task_noise)
             self.params = self.model.params_from_noise(param_noise)
             self.state = self.model.initial_state(start, self.params)
+            self.task_state = self.task.after_reset(self.state, self.task_state, None)
             self.counters = _Counters.zeros(
                 n, a, self.action_dim, self.device, self.dtype, self.config.last_action_in_obs
             )

@@ -17,6 +17,7 @@ from typing import Any, TypeVar
 import torch
 
 from diffaero_envs.dynamics.base import DynamicsConfig
+from diffaero_envs.sensors.imu import ImuConfig
 
 C = TypeVar("C", bound="EnvConfig")
 
@@ -61,6 +62,15 @@ class EnvConfig:
     autoreset: bool = True  # same-step autoreset; False: caller resets with reset_mask
     compile: bool = False  # torch.compile the step core
     max_episode_steps: int | None = None  # None: the task's max_time / dt
+    # IMU (SPEC.md 5.6; simulated only when the observation reads it, see tasks/with_imu.py)
+    imu_in_obs: bool = False  # append [acc (3), gyro (3)] to the (state) observation
+    imu_noise: bool = True  # white measurement noise
+    imu_bias_walk: bool = True  # bias random walk
+    imu_acc_noise_std: float = 0.15691  # σ_n [m/s² √s]
+    imu_acc_bias_walk_std: float = 0.13565  # σ_bw [m/s² / √s]
+    imu_gyro_noise_std: float = 0.024435  # σ_n [rad/s √s]
+    imu_gyro_bias_walk_std: float = 1.4353e-3  # σ_bw [rad/s / √s]
+    imu_mount_error_deg: float = 2.0  # mounting roll, pitch, yaw ~ U[±this] per episode
 
     def __post_init__(self) -> None:
         _check_int(self, "num_envs", 1)
@@ -79,6 +89,7 @@ class EnvConfig:
             _check_int(self, "max_episode_steps", 1)
         if self.seed is not None and not isinstance(self.seed, int):
             raise TypeError(f"seed must be an int or None, got {type(self.seed).__name__}")
+        ImuConfig.from_env(self)  # validates the imu_* values
         if self.dynamics_params is not None and not isinstance(self.dynamics_params, Mapping):
             raise TypeError("dynamics_params must be a dict: parameter name -> value or (min, max)")
         dtype = self.torch_dtype  # validates

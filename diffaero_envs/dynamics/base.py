@@ -129,7 +129,8 @@ def sample_params(
 def tree_where(mask: Tensor, new: T, old: T) -> T:
     """Field-wise ``torch.where(mask, new, old)`` over a dataclass of ``[N, ...]`` tensors.
 
-    ``mask`` is ``[N]`` bool; fields that are ``None`` stay ``None``.
+    ``mask`` is ``[N]`` bool; fields that are ``None`` stay ``None``; nested dataclasses (e.g. a
+    scene inside a task state) are merged field by field.
     """
     out = {}
     for f in dataclasses.fields(old):
@@ -137,19 +138,26 @@ def tree_where(mask: Tensor, new: T, old: T) -> T:
         if b is None:
             out[f.name] = None
             continue
+        if dataclasses.is_dataclass(b):
+            out[f.name] = tree_where(mask, a, b)
+            continue
         m = mask.view(mask.shape[0], *([1] * (b.dim() - 1)))
         out[f.name] = torch.where(m, a, b)
     return type(old)(**out)
 
 
 def tree_map(fn: Callable[[Tensor], Tensor], tree: T) -> T:
-    """Apply ``fn`` to every tensor field of a dataclass (``None`` fields stay ``None``)."""
-    return type(tree)(
-        **{
-            f.name: (None if getattr(tree, f.name) is None else fn(getattr(tree, f.name)))
-            for f in dataclasses.fields(tree)
-        }
-    )
+    """Apply ``fn`` to every tensor field of a dataclass (``None`` fields stay ``None``).
+
+    Nested dataclasses are mapped recursively.
+    """
+
+    def leaf(x: Any) -> Any:
+        if x is None:
+            return None
+        return tree_map(fn, x) if dataclasses.is_dataclass(x) else fn(x)
+
+    return type(tree)(**{f.name: leaf(getattr(tree, f.name)) for f in dataclasses.fields(tree)})
 
 
 def tree_detach(tree: T) -> T:

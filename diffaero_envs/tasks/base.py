@@ -101,6 +101,22 @@ class Task:
         """Start positions ``[N, A, 3]`` and task state from :meth:`episode_noise` (pure)."""
         raise NotImplementedError
 
+    def prepare_step(self, task_state: Any, generator: torch.Generator) -> Any:
+        """Per-step random draws (sensor and IMU noise), stored in the returned task state.
+
+        Called eagerly before every step (outside compiled code), after the action was
+        validated. The default draws nothing.
+        """
+        return task_state
+
+    def after_reset(self, state: Any, task_state: Any, mask: Tensor | None) -> Any:
+        """Task state after the rows ``mask`` (all rows if ``None``) started new episodes.
+
+        Called with the merged state; a task with exteroceptive sensors renders the first
+        image of the new episodes here (only the reset rows). The default changes nothing.
+        """
+        return task_state
+
     def heading(self, state: Any, task_state: Any) -> Tensor | None:
         """Heading vector for point-mass yaw alignment (``align_yaw='target'``), ``[N, A, 3]``."""
         return None

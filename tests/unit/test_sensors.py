@@ -1,0 +1,296 @@
+"""Sensor models (SPEC.md 5.3-5.6): camera geometry and depth modes, LiDAR layout, IMU."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import pytest
+import torch
+from conftest import DYNAMICS, POINT_MASS, hover_physical, normalized
+
+import diffaero_envs  # noqa: F401
+from diffaero_envs.math.rotations import quat_from_euler_zyx, quat_to_rotmat
+from diffaero_envs.scene.obstacles import build_scene
+from diffaero_envs.sensors.camera import CameraConfig, DepthCamera, camera_pattern
+from diffaero_envs.sensors.imu import ImuConfig, ImuState, imu_step, initial_imu_state
+from diffaero_envs.sensors.lidar import Lidar, LidarConfig, lidar_pattern
+from diffaero_envs.testing import check_vector_env
+
+F64 = torch.float64
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: one intra-op thread avoids OpenMP stalls on a shared 2-core CPU."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def wall_scene(x: float = 3.0, n: int = 1, extra_spheres=()) -> object:
+    """A large box whose face lies at ``x`` (normal −e1), no ground; optional spheres."""
+    s_c = torch.tensor([s[0] for s in extra_spheres], dtype=F64).reshape(1, -1, 3)
+    s_r = torch.tensor([s[1] for s in extra_spheres], dtype=F64).reshape(1, -1)
+    return build_scene(
+        s_c.expand(n, -1, -1),
+        s_r.expand(n, -1),
+        torch.tensor([[[x + 50.0, 0.0, 0.0]]], dtype=F64).expand(n, 1, 3),
+        torch.tensor([[[50.0, 500.0, 500.0]]], dtype=F64).expand(n, 1, 3),
+        torch.eye(3, dtype=F64).expand(n, 1, 3, 3),
+        torch.zeros(n, 0, 3, dtype=F64),
+        torch.zeros(n, 0, dtype=F64),
+        torch.zeros(n, 0, dtype=F64),
+        torch.full((n,), -math.inf, dtype=F64),
+        torch.full((n,), math.inf, dtype=F64),
+    )
+
+
+def render(sensor, scene, rpy=(0.0, 0.0, 0.0), mount=None, p=(0.0, 0.0, 0.0)) -> torch.Tensor:
+    n = scene.num_envs
+    q = quat_from_euler_zyx(torch.tensor(rpy, dtype=F64)).expand(n, 1, 4)
+    mount = torch.eye(3, dtype=F64).expand(n, 1, 3, 3) if mount is None else mount
+    pos = torch.tensor(p, dtype=F64).expand(n, 1, 3)
+    return sensor.render(scene, pos, quat_to_rotmat(q), mount)[:, 0]
+
+
+# ----------------------------------------------------------------------------------------------
+# camera (SPEC.md 5.3, 12.9)
+# ----------------------------------------------------------------------------------------------
+def test_camera_fov_and_corner_rays():
+    cfg = CameraConfig()
+    assert cfg.vfov_deg == pytest.approx(55.35759, abs=1e-5)
+    assert CameraConfig(height=64, width=64).vfov_deg == pytest.approx(86.0)
+    pattern, cos_gamma = camera_pattern(cfg)
+    image = pattern.to_image(pattern.directions.movedim(-1, 0))  # [3, H, W]
+    top_left = image[:, 0, 0]
+    want = torch.tensor([1.0, 0.932515, 0.524540], dtype=F64)
+    assert torch.allclose(top_left, want / want.norm(), atol=1e-6)
+    # Outermost rays lie exactly on the FOV edges; row 0 is the top, column 0 the left.
+    h = math.degrees(math.atan2(image[1, 4, 0], image[0, 4, 0]))
+    v = math.degrees(math.atan2(image[2, 0, 7], image[0, 0, 7]))
+    assert h == pytest.approx(43.0, abs=1e-9) and image[1, 4, -1] < 0
+    assert v == pytest.approx(55.35759 / 2, abs=1e-5) and image[2, -1, 7] < 0
+    assert pattern.to_image(cos_gamma)[0, 0].item() == pytest.approx(0.6828323, abs=1e-7)
+
+
+def test_depth_modes_normalization_and_cosine():
+    scene = wall_scene(3.0)
+    rng = DepthCamera(CameraConfig(normalize=False), "cpu", F64)
+    z = DepthCamera(CameraConfig(normalize=False, depth_mode="z"), "cpu", F64)
+    range_img, z_img = render(rng, scene), render(z, scene)
+    assert torch.allclose(z_img, torch.full_like(z_img, 3.0), atol=1e-9)  # a plane at x = 3
+    _, cos_gamma = camera_pattern(CameraConfig())
+    cos_img = rng.pattern.to_image(cos_gamma)
+    assert torch.allclose(range_img * cos_img, z_img, atol=1e-9)  # z = t cos γ
+    assert range_img[0, 0, 0].item() == pytest.approx(4.39346, abs=1e-5)  # SPEC.md 12.9
+    # Farther wall: the corners leave the range in range mode, not in z mode.
+    far_range, far_z = render(rng, wall_scene(4.0)), render(z, wall_scene(4.0))
+    assert far_range[0, 0, 0] == 5.0 and (far_range < 5.0).sum() > 0
+    assert torch.allclose(far_z, torch.full_like(far_z, 4.0), atol=1e-9)
+    # Normalization: a hit at 2 m -> 0.6, nothing -> 0.0.
+    norm = DepthCamera(CameraConfig(), "cpu", F64)
+    img = render(norm, wall_scene(2.0), p=(0.0, 0.0, 0.0))
+    centre = img[0, 4, 7].item()
+    assert centre == pytest.approx(1.0 - 2.0 / cos_img[4, 7].item() / 5.0, abs=1e-9)
+    assert render(norm, wall_scene(50.0)).max().item() == 0.0
+
+
+def test_mount_rotation_moves_the_image():
+    cam = DepthCamera(CameraConfig(normalize=False, max_range=10.0), "cpu", F64)
+    scene = wall_scene(50.0, extra_spheres=[((4.0, 0.0, 0.0), 0.3)])
+
+    def column(img):
+        return (img[0] < 10.0).nonzero()[:, 1].double().mean().item()
+
+    def row(img):
+        return (img[0] < 10.0).nonzero()[:, 0].double().mean().item()
+
+    base = render(cam, scene)
+    assert column(base) == pytest.approx(7.5) and row(base) == pytest.approx(4.0)
+    yaw_left = quat_to_rotmat(quat_from_euler_zyx(torch.tensor([0.0, 0.0, 0.3], dtype=F64)))
+    left = render(cam, scene, mount=yaw_left.view(1, 1, 3, 3))
+    assert column(left) > column(base) + 1  # camera turned left: the object moves right
+    down = quat_to_rotmat(quat_from_euler_zyx(torch.tensor([0.0, 0.3, 0.0], dtype=F64)))
+    pitched = render(cam, scene, mount=down.view(1, 1, 3, 3))
+    assert row(pitched) < row(base) - 1  # nose-down mount: the object moves up
+    # The body attitude acts the same way as the mount.
+    assert torch.equal(render(cam, scene, rpy=(0.0, 0.0, 0.3)), left)
+
+
+def test_mount_randomization_ranges():
+    cam = DepthCamera(CameraConfig(), "cpu", F64)
+    u = torch.rand(3, 4000, 1, dtype=F64)
+    rot = cam.mount_from_noise(u, randomize=True)
+    pitch = torch.asin(-rot[..., 2, 0])
+    yaw = torch.atan2(rot[..., 1, 0], rot[..., 0, 0])
+    roll = torch.atan2(rot[..., 2, 1], rot[..., 2, 2])
+    for angle, limit in ((roll, 3.0), (pitch, 5.0), (yaw, 3.0)):
+        assert angle.abs().max().item() <= math.radians(limit) + 1e-9
+        assert angle.abs().max().item() > math.radians(limit) * 0.95
+    fixed = cam.mount_from_noise(u, randomize=False)
+    assert torch.allclose(fixed, torch.eye(3, dtype=F64).expand_as(fixed))
+
+
+def test_depth_noise_and_dropout():
+    cam = DepthCamera(
+        CameraConfig(normalize=False, noise_std=0.05, dropout=0.2, height=32, width=32),
+        "cpu",
+        F64,
+    )
+    scene = wall_scene(3.0)
+    clean = render(cam, scene)
+    noise = torch.stack((torch.randn(1, 1, 32, 32, dtype=F64), torch.rand(1, 1, 32, 32)))
+    q = torch.zeros(1, 1, 4, dtype=F64)
+    q[..., 0] = 1
+    noisy = cam.render(
+        scene,
+        torch.zeros(1, 1, 3, dtype=F64),
+        quat_to_rotmat(q),
+        torch.eye(3, dtype=F64).view(1, 1, 3, 3),
+        noise,
+    )[:, 0]
+    dropped = noise[1, :, 0] < 0.2
+    assert torch.all(noisy[dropped] == 5.0)
+    keep = ~dropped & (clean < 5.0)
+    resid = (noisy - clean)[keep] / 0.05
+    assert resid.std().item() == pytest.approx(1.0, abs=0.15)
+    assert noisy.min() >= 0 and noisy.max() <= 5.0
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"height": 0}, "camera_height"),
+        ({"width": 0}, "camera_width"),
+        ({"hfov_deg": 180.0}, "camera_hfov_deg"),
+        ({"hfov_deg": 0.0}, "camera_hfov_deg"),
+        ({"max_range": -1.0}, "camera_max_range"),
+        ({"depth_mode": "disparity"}, "camera_depth_mode"),
+        ({"dropout": 1.0}, "camera_dropout"),
+        ({"tile": (4, 4)}, "camera_tile"),
+        ({"mount_randomization_deg": (-1, 0, 0)}, "randomization"),
+    ],
+)
+def test_bad_camera_configs(kwargs, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        CameraConfig(**kwargs)
+
+
+def test_bad_lidar_configs():
+    for kwargs, match in (
+        ({"height": 0}, "lidar_height"),
+        ({"max_range": -5.0}, "lidar_max_range"),
+        ({"elevation_min_deg": 30.0}, "lidar_elevation_min_deg"),
+    ):
+        with pytest.raises((ValueError, TypeError), match=match):
+            LidarConfig(**kwargs)
+
+
+# ----------------------------------------------------------------------------------------------
+# LiDAR (SPEC.md 5.4, 12.9)
+# ----------------------------------------------------------------------------------------------
+def test_lidar_layout():
+    pattern = lidar_pattern(LidarConfig())
+    image = pattern.to_image(pattern.directions.movedim(-1, 0))  # [3, 5, 36]
+    assert torch.allclose(image[:, 2, 0], torch.tensor([1.0, 0.0, 0.0], dtype=F64))
+    assert torch.allclose(image[:, 2, 9], torch.tensor([0.0, 1.0, 0.0], dtype=F64), atol=1e-12)
+    assert math.degrees(math.asin(image[2, 0, 0])) == pytest.approx(20.0)
+    assert math.degrees(math.asin(image[2, 4, 0])) == pytest.approx(-20.0)
+    lidar = Lidar(LidarConfig(normalize=False), "cpu", F64)
+    scan = render(lidar, wall_scene(3.0))
+    assert scan[0, 2, 0].item() == pytest.approx(3.0)
+    assert scan[0, 2, 18].item() == 20.0  # looking backwards: nothing
+
+
+# ----------------------------------------------------------------------------------------------
+# IMU (SPEC.md 5.6)
+# ----------------------------------------------------------------------------------------------
+def test_imu_defaults_per_step():
+    cfg = ImuConfig()
+    dt = 1.0 / 30.0
+    assert cfg.acc_noise_std / math.sqrt(dt) == pytest.approx(0.8594, abs=1e-4)
+    assert cfg.acc_bias_walk_std * math.sqrt(dt) == pytest.approx(0.02477, abs=1e-5)
+    assert cfg.gyro_noise_std / math.sqrt(dt) == pytest.approx(0.13384, abs=1e-5)
+    assert cfg.gyro_bias_walk_std * math.sqrt(dt) == pytest.approx(2.620e-4, abs=1e-7)
+    with pytest.raises(ValueError, match="imu_acc_noise_std"):
+        ImuConfig(acc_noise_std=-1.0)
+
+
+@pytest.mark.parametrize("dynamics", DYNAMICS)
+def test_imu_reads_specific_force_at_hover(dynamics):
+    env = gym.make_vec(
+        "DiffAero/PositionControl-v0",
+        num_envs=4,
+        dynamics=dynamics,
+        randomize=False,
+        imu_in_obs=True,
+        imu_noise=False,
+        imu_bias_walk=False,
+        imu_mount_error_deg=0.0,
+    )
+    obs, _ = env.reset(seed=0)
+    assert obs.shape[-1] == env.unwrapped.core.task.inner.obs_dim + 6
+    assert torch.allclose(obs[:, -6:], torch.tensor([0, 0, 9.81, 0, 0, 0.0]), atol=1e-5)
+    action = normalized(env.unwrapped, hover_physical(env.unwrapped))
+    for _ in range(3):
+        obs, *_ = env.step(action)
+    assert torch.allclose(obs[:, -6:], torch.tensor([0, 0, 9.81, 0, 0, 0.0]), atol=1e-3)
+
+
+def test_imu_noise_bias_and_mount():
+    cfg = ImuConfig()
+    n, dt = 20000, 1.0 / 30.0
+    u = torch.rand(3, n, 1, dtype=F64)
+    imu = initial_imu_state(cfg, u, randomize=True)
+    assert torch.all(imu.acc_bias == 0) and torch.all(imu.gyro_bias == 0)
+    # Mounting error: the hover reading is R_mᵀ (0, 0, g), tilted by at most 2°.
+    tilt = torch.acos(imu.reading[..., 2] / 9.81)
+    assert tilt.max() <= math.radians(2.0) * 2**0.5 + 1e-9 and tilt.max() > math.radians(1.0)
+
+    class S:  # a level drone at rest
+        def __init__(self):
+            self.velocity = torch.zeros(n, 1, 3, dtype=F64)
+            self.acc_total = torch.zeros(n, 1, 3, dtype=F64)
+            self.quat = torch.tensor([1.0, 0, 0, 0], dtype=F64).expand(n, 1, 4)
+            self.body_rate = torch.zeros(n, 1, 3, dtype=F64)
+
+    level = ImuState(imu.acc_bias, imu.gyro_bias, torch.eye(3, dtype=F64).expand(n, 1, 3, 3),
+                     imu.reading, torch.randn(n, 1, 12, dtype=F64))  # fmt: skip
+    out = imu_step(cfg, level, S(), S(), dt, finite_diff_acc=False)
+    acc_noise = out.reading[..., :3] - torch.tensor([0, 0, 9.81], dtype=F64) - out.acc_bias
+    assert acc_noise.std().item() == pytest.approx(0.8594, rel=0.03)
+    assert out.acc_bias.std().item() == pytest.approx(0.02477, rel=0.03)
+    assert (out.reading[..., 3:] - out.gyro_bias).std().item() == pytest.approx(0.13384, rel=0.03)
+
+
+@pytest.mark.parametrize("dynamics", POINT_MASS)
+def test_point_mass_gyro_is_the_attitude_rate(dynamics):
+    env = gym.make_vec(
+        "DiffAero/PositionControl-v0",
+        num_envs=2,
+        dynamics=dynamics,
+        imu_in_obs=True,
+        imu_noise=False,
+        imu_bias_walk=False,
+        imu_mount_error_deg=0.0,
+    )
+    env.reset(seed=1)
+    core = env.unwrapped.core
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        q0 = core.state.quat.clone()
+        obs, *_ = env.step(torch.rand(2, 3, generator=gen) * 2 - 1)
+        q1 = core.state.quat
+        # Rotating q0 by the measured rate over dt gives q1 (small steps: first order).
+        from diffaero_envs.math.rotations import quat_exp, quat_mul
+
+        pred = quat_mul(q0, quat_exp(obs[:, None, -3:] * core.dt))
+        assert torch.allclose(pred.abs(), q1.abs(), atol=1e-5)
+
+
+def test_imu_env_passes_the_vector_checker():
+    env = gym.make_vec("DiffAero/PositionControl-v0", num_envs=4, imu_in_obs=True, dynamics="quad")
+    check_vector_env(env, seed=0, steps=8)
+    assert env.single_observation_space.shape == (16,)
