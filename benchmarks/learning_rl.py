@@ -1,0 +1,180 @@
+"""PPO on PositionControl (``pmc``) with SB3, rsl_rl and TorchRL: success vs env-steps and time.
+
+Each library is trained by its example script (``examples/train_<lib>_ppo.py``, default
+hyperparameters unless overridden here) for ``--time-budget`` seconds of training wall-clock;
+every ``--eval-every-steps`` env steps the deterministic policy is evaluated on ``--eval-envs``
+fresh episodes (success rate = share of first episodes that end in success, SPEC.md 7.1). The
+evaluation time is excluded from the clock. Results: ``results/learning_rl.json`` (machine, torch
+version, git SHA, options, one curve per library) and ``results/learning_rl.png``.
+
+Usage::
+
+    python benchmarks/learning_rl.py                       # 20 min per library (issue target)
+    python benchmarks/learning_rl.py --time-budget 120     # a short run
+    python benchmarks/learning_rl.py --libraries rsl_rl --time-budget 300
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import time
+import traceback
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = Path(__file__).resolve().parent / "results"
+LIBRARIES = ("sb3", "rsl_rl", "torchrl")
+
+
+def machine_name() -> str:
+    """CPU model, core count and torch version (as in ``benchmarks/fps.py``)."""
+    import platform
+
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}"
+
+
+def _example(library: str) -> ModuleType:
+    path = ROOT / "examples" / f"train_{library}_ppo.py"
+    spec = importlib.util.spec_from_file_location(f"train_{library}_ppo", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def example_argv(library: str, args: argparse.Namespace, logdir: Path) -> list[str]:
+    """Command-line options of the example for this benchmark's budget and evaluation cadence."""
+    common = [
+        "--time-budget", str(args.time_budget), "--seed", str(args.seed),
+        "--eval-envs", str(args.eval_envs), "--logdir", str(logdir / library), "--no-progress",
+    ]  # fmt: skip
+    every = args.eval_every_steps
+    big = str(10**12)
+    if library == "sb3":
+        return [*common, "--total-steps", big, "--eval-every", str(every)]
+    per_iter = 1024 * 32  # the rsl_rl and TorchRL examples' default num_envs * steps_per_env
+    n = str(max(1, round(every / per_iter)))
+    if library == "rsl_rl":
+        return [*common, "--iterations", str(10**7), "--eval-every", n]
+    return [*common, "--total-steps", big, "--eval-every", n]
+
+
+def run_library(library: str, args: argparse.Namespace, logdir: Path) -> dict[str, Any]:
+    """Train one library through its example; the example's result dict (or the error)."""
+    start = time.perf_counter()
+    try:
+        module = _example(library)
+        result = module.train(module.parse_args(example_argv(library, args, logdir)))
+    except Exception as err:  # keep the other libraries' results
+        return {"library": library, "error": f"{err!r}", "traceback": traceback.format_exc()}
+    result["total_s"] = time.perf_counter() - start
+    return result
+
+
+def plot(payload: dict[str, Any], path: Path) -> None:
+    """Success rate vs env steps and vs training wall-clock, one line per library."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    for res in payload["results"]:
+        if "curve" not in res:
+            continue
+        steps = [0] + [p["env_steps"] for p in res["curve"]]
+        wall = [0.0] + [p["wall_s"] for p in res["curve"]]
+        succ = [res["before"]["success_rate"]] + [p["success_rate"] for p in res["curve"]]
+        axes[0].plot(steps, succ, marker="o", label=res["library"])
+        axes[1].plot(wall, succ, marker="o", label=res["library"])
+    axes[0].set_xlabel("env steps")
+    axes[1].set_xlabel("training wall-clock [s]")
+    axes[0].set_ylabel("success rate (deterministic policy)")
+    for ax in axes:
+        ax.axhline(0.95, color="grey", ls="--", lw=0.8)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(f"PPO on PositionControl (pmc) — {payload['machine']}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the selected libraries, write JSON and PNG, print a summary."""
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--libraries", nargs="+", default=list(LIBRARIES), choices=LIBRARIES)
+    p.add_argument("--time-budget", type=float, default=1200.0, help="training s per library")
+    p.add_argument("--eval-every-steps", type=int, default=500_000)
+    p.add_argument("--eval-envs", type=int, default=256)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    p.add_argument("--out", default=str(RESULTS / "learning_rl"), help="output path stem")
+    p.add_argument("--logdir", default="runs/learning_rl")
+    args = p.parse_args(argv)
+
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
+        ).stdout.strip()
+    except OSError:
+        sha = ""
+    results = []
+    for library in args.libraries:
+        print(f"== {library}: {args.time_budget:.0f} s of training", flush=True)
+        res = run_library(library, args, Path(args.logdir))
+        results.append(res)
+        if "error" in res:
+            print(f"   failed: {res['error']}", flush=True)
+        else:
+            print(
+                f"   {res['env_steps']} env steps in {res['train_s']:.0f} s: success "
+                f"{res['before']['success_rate']:.3f} -> {res['after']['success_rate']:.3f}, "
+                f"return {res['before']['return']:.1f} -> {res['after']['return']:.1f}",
+                flush=True,
+            )
+    payload = {
+        "benchmark": "learning_rl",
+        "task": "DiffAero/PositionControl-v0",
+        "dynamics": "pmc",
+        "machine": machine_name(),
+        "torch_threads": torch.get_num_threads(),
+        "python": sys.version.split()[0],
+        "git_sha": sha,
+        "options": vars(args),
+        "target": "success rate >= 0.95 within 20 min of training per library",
+        "results": results,
+    }
+    stem = Path(args.out)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    stem.with_suffix(".json").write_text(json.dumps(payload, indent=2))
+    plot(payload, stem.with_suffix(".png"))
+    print(f"wrote {stem.with_suffix('.json')} and {stem.with_suffix('.png')}")
+    return payload
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,259 @@
+"""Train PositionControl with TorchRL's PPO through ``diffaero_envs.wrappers.torchrl``.
+
+The batched torch env is a native TorchRL ``EnvBase`` (TorchRL resets finished envs itself, so the
+terminal observation is in ``("next", "observation")`` and GAE bootstraps at truncations). The
+standard TorchRL recipe: ``ObservationNorm`` (statistics from a random rollout), a ``TanhNormal``
+actor, a critic on the observation and the privileged state, ``Collector``, ``GAE`` and
+``ClipPPOLoss``. TensorBoard logs and the checkpoint go to ``--logdir``; the success rate of the
+untrained and the trained (deterministic) policy on fresh episodes is printed at the end. Needs
+``pip install "diffaero-envs[torchrl]" tensorboard tqdm``.
+
+    python examples/train_torchrl_ppo.py --total-steps 10000000
+    tensorboard --logdir runs
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import torch
+from torch import nn
+
+import diffaero_envs  # noqa: F401  (registers the ids)
+
+ENV_ID = "DiffAero/PositionControl-v0"
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """Command-line options (every one has a default)."""
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--total-steps", type=int, default=10_000_000, help="env steps to train")
+    p.add_argument("--time-budget", type=float, default=None, help="stop after this many s")
+    p.add_argument("--num-envs", type=int, default=1024)
+    p.add_argument("--steps-per-env", type=int, default=32, help="rollout length per batch")
+    p.add_argument("--hidden", type=int, default=128)
+    p.add_argument("--epochs", type=int, default=5)
+    p.add_argument("--minibatches", type=int, default=4)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--gamma", type=float, default=0.99)
+    p.add_argument("--lmbda", type=float, default=0.95)
+    p.add_argument("--entropy-coef", type=float, default=0.0)
+    p.add_argument("--dynamics", default="pmc", choices=["pmc", "pmd", "quad", "simple_quad"])
+    p.add_argument("--device", default="cpu", help="env and training device")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--eval-envs", type=int, default=256)
+    p.add_argument("--eval-every", type=int, default=0, help="evaluate every N batches")
+    p.add_argument("--logdir", default="runs/torchrl_ppo")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return p.parse_args(argv)
+
+
+@torch.no_grad()
+def evaluate(
+    act: Callable[[torch.Tensor], torch.Tensor], num_envs: int, seed: int, **env_kwargs: Any
+) -> dict[str, float]:
+    """Success rate, mean return and mean length of the first episode of ``num_envs`` envs."""
+    env = gym.make_vec(ENV_ID, num_envs=num_envs, seed=seed, **env_kwargs)
+    obs, _ = env.reset(seed=seed)
+    done = torch.zeros(num_envs, dtype=torch.bool, device=env.device)
+    success, ret = torch.zeros_like(done), torch.zeros(num_envs, device=env.device)
+    length = torch.zeros(num_envs, device=env.device)
+    for _ in range(env.max_episode_steps):
+        obs, _, term, trunc, info = env.step(act(obs))
+        first = (term | trunc) & ~done
+        success |= first & info["episode"]["success"]
+        ret = torch.where(first, info["episode"]["return"].to(ret.dtype), ret)
+        length = torch.where(first, info["episode"]["length"].to(ret.dtype), length)
+        done |= first
+        if bool(done.all()):
+            break
+    return {
+        "success_rate": success.float().mean().item(),
+        "return": ret.mean().item(),
+        "length": length.mean().item(),
+    }
+
+
+def mlp(n_in: int, n_out: int, hidden: int) -> nn.Sequential:
+    """Two hidden ELU layers."""
+    return nn.Sequential(
+        nn.Linear(n_in, hidden),
+        nn.ELU(),
+        nn.Linear(hidden, hidden),
+        nn.ELU(),
+        nn.Linear(hidden, n_out),
+    )
+
+
+class Critic(nn.Module):
+    """Value of the concatenated (normalized) observation and privileged state."""
+
+    def __init__(self, n_in: int, hidden: int) -> None:
+        super().__init__()
+        self.net = mlp(n_in, 1, hidden)
+
+    def forward(self, obs: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """``V(obs, state)`` ``[..., 1]``."""
+        return self.net(torch.cat([obs, state], dim=-1))
+
+
+def build(args: argparse.Namespace) -> tuple[Any, Any, Any]:
+    """The normalized TorchRL env, the stochastic actor and the critic."""
+    from tensordict.nn import NormalParamExtractor, TensorDictModule
+    from torchrl.envs import Compose, ObservationNorm, TransformedEnv
+    from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
+
+    from diffaero_envs.wrappers.torchrl import make_torchrl_env
+
+    base = make_torchrl_env(
+        ENV_ID, args.num_envs, args.device, seed=args.seed, dynamics=args.dynamics
+    )
+    keys = ["observation", "privileged_state"]
+    norms = [ObservationNorm(in_keys=[k], standard_normal=True) for k in keys]
+    env = TransformedEnv(base, Compose(*norms))
+    for norm in norms:  # statistics of a short random rollout, then fixed
+        norm.init_stats(num_iter=64, reduce_dim=(0, 1), cat_dim=1)
+    obs_dim = base.observation_spec["observation"].shape[-1]
+    state_dim = base.observation_spec["privileged_state"].shape[-1]
+    act_dim = base.action_spec.shape[-1]
+    net = nn.Sequential(mlp(obs_dim, 2 * act_dim, args.hidden), NormalParamExtractor())
+    actor = ProbabilisticActor(
+        TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        spec=base.action_spec,
+        in_keys=["loc", "scale"],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": -1.0, "high": 1.0},
+        return_log_prob=True,
+    ).to(args.device)
+    critic = ValueOperator(Critic(obs_dim + state_dim, args.hidden), in_keys=keys).to(args.device)
+    return env, actor, critic
+
+
+def train(args: argparse.Namespace) -> dict[str, Any]:
+    """Train, evaluate before/after (and every ``eval_every`` batches); return the results."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    from tensordict import TensorDict
+    from torch.utils.tensorboard import SummaryWriter
+    from torchrl.collectors import Collector
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+    from tqdm import tqdm
+
+    torch.manual_seed(args.seed)
+    env, actor, critic = build(args)
+    obs_norm = env.transform[0]
+    frames = args.num_envs * args.steps_per_env
+    total = -(-args.total_steps // frames) * frames  # whole batches
+    collector = Collector(
+        env,
+        actor,  # the collector steps this very module: no weight sync needed
+        frames_per_batch=frames,
+        total_frames=total,
+        device=args.device,
+        auto_register_policy_transforms=False,
+    )
+    advantage = GAE(gamma=args.gamma, lmbda=args.lmbda, value_network=critic, average_gae=True)
+    loss_fn = ClipPPOLoss(
+        actor, critic, clip_epsilon=0.2, entropy_coeff=args.entropy_coef, loss_critic_type="l2"
+    )
+    optim = torch.optim.Adam(loss_fn.parameters(), lr=args.lr)
+    buffer = ReplayBuffer(
+        storage=LazyTensorStorage(frames, device=args.device),
+        sampler=SamplerWithoutReplacement(),
+        batch_size=frames // args.minibatches,
+    )
+    writer = SummaryWriter(args.logdir)
+
+    def run_eval() -> dict[str, float]:
+        def act(obs: torch.Tensor) -> torch.Tensor:
+            td = obs_norm(TensorDict({"observation": obs}, batch_size=[obs.shape[0]]))
+            return actor(td)["action"]
+
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return evaluate(act, args.eval_envs, seed=10_000 + args.seed, **env_kw)
+
+    env_kw = {"dynamics": args.dynamics, "device": args.device}
+    before = run_eval()
+    curve: list[dict[str, float]] = []
+    steps, train_s, start = 0, 0.0, time.perf_counter()
+    bar = tqdm(total=args.total_steps, disable=args.no_progress, unit="step", mininterval=2.0)
+    for batch_idx, data in enumerate(collector):
+        steps += data.numel()
+        for _ in range(args.epochs):
+            with torch.no_grad():
+                advantage(data)
+            buffer.extend(data.reshape(-1))
+            for _ in range(args.minibatches):
+                losses = loss_fn(buffer.sample())
+                loss = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
+                optim.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(loss_fn.parameters(), 1.0)
+                optim.step()
+        bar.update(data.numel())
+        done = data["next", "done"]
+        if done.any():
+            writer.add_scalar("train/episode_reward_step", data["next", "reward"].mean(), steps)
+            writer.add_scalar("train/success", data["next", "success"][done].float().mean(), steps)
+        writer.add_scalar("loss/objective", losses["loss_objective"].item(), steps)
+        train_s += time.perf_counter() - start
+        if args.eval_every and (batch_idx + 1) % args.eval_every == 0:
+            curve.append({"env_steps": steps, "wall_s": train_s, **run_eval()})
+            writer.add_scalar("eval/success_rate", curve[-1]["success_rate"], steps)
+            bar.set_postfix(success=f"{curve[-1]['success_rate']:.2f}")
+        start = time.perf_counter()
+        if args.time_budget is not None and train_s >= args.time_budget:
+            break
+    bar.close()
+    collector.shutdown()
+    after = run_eval()
+    curve.append({"env_steps": steps, "wall_s": train_s, **after})
+    writer.close()
+    checkpoint = Path(args.logdir) / "checkpoint.pt"
+    torch.save(
+        {
+            "actor": actor.state_dict(),
+            "critic": critic.state_dict(),
+            "obs_norm": env.transform.state_dict(),
+            "args": vars(args),
+        },
+        checkpoint,
+    )
+    return {
+        "library": "torchrl",
+        "before": before,
+        "after": after,
+        "env_steps": steps,
+        "train_s": train_s,
+        "curve": curve,
+        "checkpoint": str(checkpoint),
+    }
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Parse options, train, print the evaluation."""
+    args = parse_args(argv)
+    result = train(args)
+    b, a = result["before"], result["after"]
+    print(f"trained {result['env_steps']} env steps in {result['train_s']:.1f} s")
+    print(f"success rate: untrained {b['success_rate']:.3f} -> trained {a['success_rate']:.3f}")
+    print(f"mean return:  untrained {b['return']:.1f} -> trained {a['return']:.1f}")
+    print(f"mean length:  untrained {b['length']:.1f} -> trained {a['length']:.1f} steps")
+    print(f"checkpoint: {result['checkpoint']}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
