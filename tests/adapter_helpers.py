@@ -73,3 +73,21 @@ class DictObsVectorEnv:
         info = dict(info)
         info["final_obs"] = to_dict_obs(info["final_obs"])
         return to_dict_obs(obs), reward, terminated, truncated, info
+
+
+MA_ENV_ID = "DiffAero/MultiAgentPositionControl-v0"
+# The multi-agent start lattice needs a larger box (collision radius between start cells).
+SHORT_MA = {**SHORT, "half_size": 2.0}
+
+
+def has_multi_agent() -> bool:
+    """Whether the multi-agent PositionControl id and ``diffaero_envs.parallel_env`` exist."""
+    from diffaero_envs.registration import ENV_TABLE
+
+    return hasattr(diffaero_envs, "parallel_env") and MA_ENV_ID in ENV_TABLE
+
+
+def make_parallel(num_envs: int = 4, n_agents: int = 3, **kwargs: Any):
+    """The batched PettingZoo env of multi-agent PositionControl (``pmc`` by default)."""
+    kwargs.setdefault("dynamics", "pmc")
+    return diffaero_envs.parallel_env(MA_ENV_ID, n_agents=n_agents, num_envs=num_envs, **kwargs)

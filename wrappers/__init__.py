@@ -3,13 +3,15 @@
 Each adapter lives in its own module and imports its library when that module is imported, so
 importing this package never requires Stable-Baselines3, rsl_rl or TorchRL:
 
-=================================  ================  ===============================
-module                             adapter           install with
-=================================  ================  ===============================
-``diffaero_envs.wrappers.sb3``     ``Sb3VecEnv``     ``pip install "diffaero-envs[sb3]"``
-``diffaero_envs.wrappers.rsl_rl``  ``RslRlVecEnv``   ``pip install "diffaero-envs[rsl_rl]"``
-``diffaero_envs.wrappers.torchrl`` ``TorchRLEnv``    ``pip install "diffaero-envs[torchrl]"``
-=================================  ================  ===============================
+========================================  ========================  =========================
+module                                    adapters                  install with
+========================================  ========================  =========================
+``diffaero_envs.wrappers.sb3``            ``Sb3VecEnv``             ``"diffaero-envs[sb3]"``
+``diffaero_envs.wrappers.rsl_rl``         ``RslRlVecEnv``           ``"diffaero-envs[rsl_rl]"``
+``diffaero_envs.wrappers.torchrl``        ``TorchRLEnv``,           ``"diffaero-envs[torchrl]"``
+                                          ``MultiAgentTorchRLEnv``
+``diffaero_envs.wrappers.pettingzoo_sb3`` ``PettingZooSb3VecEnv``   ``"diffaero-envs[sb3]"``
+========================================  ========================  =========================
 
 The adapters convert formats only: no algorithm code and no task knowledge. The names above are
 also reachable lazily from this package (``from diffaero_envs.wrappers import Sb3VecEnv``).
@@ -25,6 +27,9 @@ _LAZY = {
     "RslRlVecEnv": "rsl_rl",
     "TorchRLEnv": "torchrl",
     "make_torchrl_env": "torchrl",
+    "MultiAgentTorchRLEnv": "torchrl",
+    "make_torchrl_marl_env": "torchrl",
+    "PettingZooSb3VecEnv": "pettingzoo_sb3",
 }
 
 __all__ = sorted(_LAZY)

@@ -41,13 +41,13 @@ _monitor = require("stable_baselines3.common.monitor", "sb3", "diffaero_envs.wra
 VecEnv = _vec_env.VecEnv
 VecEnvIndices = None | int | Sequence[int]
 
-__all__ = ["Sb3VecEnv"]
+__all__ = ["BatchedSlotsVecEnv", "Sb3VecEnv"]
 
 
-def _float32_space(space: spaces.Space) -> spaces.Space:
+def float32_space(space: spaces.Space) -> spaces.Space:
     """The same Box (or Dict of Boxes) with float32 dtype, as SB3's buffers store observations."""
     if isinstance(space, spaces.Dict):
-        return spaces.Dict({k: _float32_space(v) for k, v in space.spaces.items()})
+        return spaces.Dict({k: float32_space(v) for k, v in space.spaces.items()})
     if isinstance(space, spaces.Box):
         return spaces.Box(
             space.low.astype(np.float32), space.high.astype(np.float32), dtype=np.float32
@@ -55,21 +55,74 @@ def _float32_space(space: spaces.Space) -> spaces.Space:
     raise TypeError(f"only Box and Dict observation spaces are supported, got {space}")
 
 
-def _to_numpy(obs: Tensor | dict[str, Tensor]) -> np.ndarray | dict[str, np.ndarray]:
+def to_numpy(obs: Tensor | dict[str, Tensor]) -> np.ndarray | dict[str, np.ndarray]:
     """A batched torch observation as float32 numpy (one host transfer per entry)."""
     if isinstance(obs, dict):
-        return {k: _to_numpy(v) for k, v in obs.items()}
+        return {k: to_numpy(v) for k, v in obs.items()}
     return obs.detach().to("cpu", torch.float32).numpy()
 
 
-def _row(obs: np.ndarray | dict[str, np.ndarray], i: int) -> np.ndarray | dict[str, np.ndarray]:
+def numpy_row(
+    obs: np.ndarray | dict[str, np.ndarray], i: int
+) -> np.ndarray | dict[str, np.ndarray]:
     """Row ``i`` of a batched numpy observation, copied (SB3 keeps terminal observations)."""
     if isinstance(obs, dict):
         return {k: v[i].copy() for k, v in obs.items()}
     return obs[i].copy()
 
 
-class Sb3VecEnv(VecEnv):
+class BatchedSlotsVecEnv(VecEnv):
+    """``VecEnv`` plumbing shared by adapters whose slots are rows of one batched env ``self.env``.
+
+    ``get_attr`` returns the batched env's attribute once per requested index, ``env_method`` calls
+    the method **once** and repeats its result per index, and ``set_attr`` sets the attribute on
+    the batched env (all indices at once; a subset raises).
+    """
+
+    env: Any
+
+    # -- VecEnv plumbing -------------------------------------------------------------------------
+    def close(self) -> None:
+        """Close the batched env."""
+        self.env.close()
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        """The batched env's attribute, once per requested index."""
+        value = getattr(self.env, attr_name)
+        return [value for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Set an attribute of the batched env (it is shared by all indices)."""
+        chosen = list(self._get_indices(indices))
+        if sorted(chosen) != list(range(self.num_envs)):
+            raise ValueError(
+                f"the {self.num_envs} SB3 slots share one batched env, so set_attr applies "
+                f"to all of them; got indices {chosen}"
+            )
+        setattr(self.env, attr_name, value)
+
+    def env_method(
+        self,
+        method_name: str,
+        *method_args: Any,
+        indices: VecEnvIndices = None,
+        **method_kwargs: Any,
+    ) -> list[Any]:
+        """Call a method of the batched env once; its result is repeated per index."""
+        result = getattr(self.env, method_name)(*method_args, **method_kwargs)
+        return [result for _ in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        """True for SB3's ``Monitor`` (the adapter writes Monitor's episode infos), else False."""
+        answer = wrapper_class is _monitor.Monitor
+        return [answer for _ in self._get_indices(indices)]
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        """Rendering is not supported by the batched env."""
+        raise NotImplementedError("the batched env does not render images")
+
+
+class Sb3VecEnv(BatchedSlotsVecEnv):
     """An SB3 ``VecEnv`` over a batched torch vector env with same-step autoreset.
 
     Args:
@@ -77,11 +130,9 @@ class Sb3VecEnv(VecEnv):
             ``VectorEnv`` with ``AutoresetMode.SAME_STEP``, ``info["final_obs"]`` and
             ``info["episode"]`` of this package's contract).
 
-    The ``num_envs`` SB3 slots are the rows of one batched env, so ``get_attr`` returns the
-    batched env's attribute once per requested index, ``env_method`` calls the method **once** and
-    repeats its result per index, and ``set_attr`` sets the attribute on the batched env (all
-    indices at once; a subset raises). ``seed(s)`` seeds the env's generator with ``s`` at the next
-    ``reset()`` (one generator serves all rows).
+    The ``num_envs`` SB3 slots are the rows of one batched env (see
+    :class:`BatchedSlotsVecEnv` for ``get_attr``/``set_attr``/``env_method``). ``seed(s)``
+    seeds the env's generator with ``s`` at the next ``reset()`` (one generator serves all rows).
 
     Example::
 
@@ -102,7 +153,7 @@ class Sb3VecEnv(VecEnv):
         self.render_mode = getattr(env, "render_mode", None)  # read by VecEnv.__init__
         super().__init__(
             env.num_envs,
-            _float32_space(env.single_observation_space),
+            float32_space(env.single_observation_space),
             env.single_action_space,
         )
         self._actions: Tensor | None = None
@@ -120,7 +171,7 @@ class Sb3VecEnv(VecEnv):
         self._reset_seeds()
         self._reset_options()
         self.reset_infos = [{} for _ in range(self.num_envs)]
-        return _to_numpy(obs)
+        return to_numpy(obs)
 
     def step_async(self, actions: np.ndarray) -> None:
         """Queue normalized actions ``(num_envs, act_dim)`` for :meth:`step_wait`."""
@@ -151,53 +202,13 @@ class Sb3VecEnv(VecEnv):
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         done_idx = np.flatnonzero(dones)
         if done_idx.size:
-            final = _to_numpy(info["final_obs"])
+            final = to_numpy(info["final_obs"])
             elapsed = round(time.time() - self._t_start, 6)
             for i in done_idx:
                 infos[i] = {
-                    "terminal_observation": _row(final, i),
+                    "terminal_observation": numpy_row(final, i),
                     "TimeLimit.truncated": bool(trunc[i] and not term[i]),
                     "episode": {"r": float(ep_ret[i]), "l": int(ep_len[i]), "t": elapsed},
                     "is_success": bool(ep_succ[i] > 0.5),
                 }
-        return _to_numpy(obs), rew.copy(), dones, infos
-
-    # -- VecEnv plumbing -------------------------------------------------------------------------
-    def close(self) -> None:
-        """Close the batched env."""
-        self.env.close()
-
-    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        """The batched env's attribute, once per requested index."""
-        value = getattr(self.env, attr_name)
-        return [value for _ in self._get_indices(indices)]
-
-    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        """Set an attribute of the batched env (it is shared by all indices)."""
-        chosen = list(self._get_indices(indices))
-        if sorted(chosen) != list(range(self.num_envs)):
-            raise ValueError(
-                f"the {self.num_envs} SB3 slots are rows of one batched env, so set_attr applies "
-                f"to all of them; got indices {chosen}"
-            )
-        setattr(self.env, attr_name, value)
-
-    def env_method(
-        self,
-        method_name: str,
-        *method_args: Any,
-        indices: VecEnvIndices = None,
-        **method_kwargs: Any,
-    ) -> list[Any]:
-        """Call a method of the batched env once; its result is repeated per index."""
-        result = getattr(self.env, method_name)(*method_args, **method_kwargs)
-        return [result for _ in self._get_indices(indices)]
-
-    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
-        """True for SB3's ``Monitor`` (the adapter writes Monitor's episode infos), else False."""
-        answer = wrapper_class is _monitor.Monitor
-        return [answer for _ in self._get_indices(indices)]
-
-    def get_images(self) -> Sequence[np.ndarray | None]:
-        """Rendering is not supported by the batched env."""
-        raise NotImplementedError("the batched env does not render images")
+        return to_numpy(obs), rew.copy(), dones, infos

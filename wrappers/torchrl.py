@@ -31,6 +31,10 @@ require grad, so ``"diff_reward"`` (and the observations, if the env was built w
 ``obs_with_grad=True``) backpropagate to the policy through ``env.rollout``; call
 ``env.detach()`` between rollouts.
 
+Multi-agent tasks: :class:`MultiAgentTorchRLEnv` (built by :func:`make_torchrl_marl_env`) lays the
+batched PettingZoo env out as VMAS and BenchMARL do: the group ``"agents"`` (``batch_size [N, A]``)
+holds observations, actions and rewards, done flags and the global ``"state"`` sit at the root.
+
 Install the library with ``pip install "diffaero-envs[torchrl]"``.
 """
 
@@ -54,12 +58,14 @@ _tensordict = require("tensordict", "torchrl", _PURPOSE)
 TensorDict = _tensordict.TensorDict
 TensorDictBase = _tensordict.TensorDictBase
 
-__all__ = ["TorchRLEnv", "make_torchrl_env"]
+__all__ = ["MultiAgentTorchRLEnv", "TorchRLEnv", "make_torchrl_env", "make_torchrl_marl_env"]
 
 
-def _box_spec(space: spaces.Box, num_envs: int, device: torch.device, dtype: torch.dtype) -> Any:
-    """A ``Bounded`` spec ``[num_envs, *space.shape]`` with the Box's bounds."""
-    shape = (num_envs, *space.shape)
+def _box_spec(
+    space: spaces.Box, batch: int | tuple[int, ...], device: torch.device, dtype: torch.dtype
+) -> Any:
+    """A ``Bounded`` spec ``[*batch, *space.shape]`` with the Box's bounds."""
+    shape = (*((batch,) if isinstance(batch, int) else batch), *space.shape)
     low = torch.as_tensor(space.low, dtype=dtype, device=device).expand(shape)
     high = torch.as_tensor(space.high, dtype=dtype, device=device).expand(shape)
     return _data.Bounded(low=low, high=high, shape=shape, dtype=dtype, device=device)
@@ -173,6 +179,145 @@ class TorchRLEnv(_envs.EnvBase):
         super().close(raise_if_closed=raise_if_closed)
 
 
+class MultiAgentTorchRLEnv(_envs.EnvBase):
+    """A native batched multi-agent ``EnvBase`` over the batched PettingZoo env (VMAS layout).
+
+    ``batch_size = [N]``; the group ``"agents"`` has ``batch_size = [N, A]`` and holds
+    ``("agents", "observation")`` ``[N, A, D]`` (a ``Dict`` observation gives its keys instead),
+    ``("agents", "action")`` ``[N, A, act_dim]``, ``("agents", "reward")`` ``[N, A, 1]``. At the
+    root: ``"state"`` ``[N, S]`` (the global state, for centralized critics), ``"success"``
+    ``[N, 1]``, and ``"done"``/``"terminated"``/``"truncated"`` ``[N, 1]`` (the agents of a world
+    finish together). Resets and seeding behave as in :class:`TorchRLEnv`.
+
+    Args:
+        env: ``diffaero_envs.parallel_env(id, n_agents=A, num_envs=N, autoreset=False)``.
+        differentiable: keep the autograd graph through ``step`` and return
+            ``("agents", "diff_reward")``.
+
+    """
+
+    def __init__(self, env: Any, *, differentiable: bool = False) -> None:
+        if getattr(env, "num_envs", None) is None:
+            raise ValueError(
+                "MultiAgentTorchRLEnv needs the batched PettingZoo extension: "
+                "diffaero_envs.parallel_env(id, n_agents=A, num_envs=N, autoreset=False)"
+            )
+        if getattr(getattr(env, "core", None), "config", None) is None or env.core.config.autoreset:
+            raise ValueError(
+                "MultiAgentTorchRLEnv needs an env without autoreset: TorchRL resets finished "
+                "worlds itself. Build it with parallel_env(..., num_envs=N, autoreset=False) or "
+                "use make_torchrl_marl_env(...)"
+            )
+        device = torch.device(env.device)
+        super().__init__(device=device, batch_size=torch.Size([env.num_envs]))
+        self.env = env
+        self.agents = list(env.possible_agents)
+        self.num_envs, self.n_agents = int(env.num_envs), len(self.agents)
+        self.differentiable = bool(differentiable)
+        self.max_episode_steps = int(env.max_cycles)
+        self._dtype = env.core.dtype
+        self._make_specs()
+
+    def _make_specs(self) -> None:
+        n, a, dev, dt = self.num_envs, self.n_agents, self.device, self._dtype
+        space = self.env.observation_space(self.agents[0])
+
+        if isinstance(space, spaces.Dict):
+            group = {k: _box_spec(v, (n, a), dev, dt) for k, v in space.spaces.items()}
+        else:
+            group = {"observation": _box_spec(space, (n, a), dev, dt)}
+        self.full_observation_spec = _data.Composite(
+            agents=_data.Composite(group, shape=(n, a), device=dev),
+            state=_box_spec(self.env.state_space, n, dev, dt),
+            success=_bool_spec(n, dev),
+            shape=(n,),
+            device=dev,
+        )
+        action = _box_spec(self.env.action_space(self.agents[0]), (n, a), dev, dt)
+        self.full_action_spec = _data.Composite(
+            agents=_data.Composite(action=action, shape=(n, a), device=dev), shape=(n,), device=dev
+        )
+        rewards = {"reward": _data.Unbounded(shape=(n, a, 1), dtype=dt, device=dev)}
+        if self.differentiable:
+            rewards["diff_reward"] = _data.Unbounded(shape=(n, a, 1), dtype=dt, device=dev)
+        self.full_reward_spec = _data.Composite(
+            agents=_data.Composite(rewards, shape=(n, a), device=dev), shape=(n,), device=dev
+        )
+        dones = {k: _bool_spec(n, dev) for k in ("done", "terminated", "truncated")}
+        self.full_done_spec = _data.Composite(dones, shape=(n,), device=dev)
+
+    def _stack(self, per_agent: dict[str, Any]) -> Any:
+        """``{agent: [N, ...]}`` -> ``[N, A, ...]`` (dict observations: per key)."""
+        values = [per_agent[a] for a in self.agents]
+        if isinstance(values[0], dict):
+            return {k: torch.stack([v[k] for v in values], dim=1) for k in values[0]}
+        return torch.stack(values, dim=1)
+
+    def _group(self, entries: dict[str, Tensor]) -> TensorDictBase:
+        return TensorDict(entries, batch_size=(self.num_envs, self.n_agents), device=self.device)
+
+    def _observation_group(self, obs: dict[str, Any]) -> dict[str, Tensor]:
+        stacked = self._stack(obs)
+        return dict(stacked) if isinstance(stacked, dict) else {"observation": stacked}
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(("agents", "action"))
+        per_agent = {agent: action[:, i] for i, agent in enumerate(self.agents)}
+        grad = contextlib.nullcontext() if self.differentiable else torch.no_grad()
+        with grad:
+            obs, rewards, terminated, truncated, infos = self.env.step(per_agent)
+        n, first = self.num_envs, self.agents[0]
+        group = self._observation_group(obs)
+        group["reward"] = self._stack(rewards).unsqueeze(-1)
+        if self.differentiable:
+            group["diff_reward"] = self._stack(
+                {a: infos[a]["diff_reward"] for a in self.agents}
+            ).unsqueeze(-1)
+        term, trunc = terminated[first], truncated[first]
+        out = {
+            "agents": self._group(group),
+            "state": infos[first]["state"],
+            "success": infos[first]["success"].reshape(n, 1),
+            "terminated": term.reshape(n, 1),
+            "truncated": trunc.reshape(n, 1),
+            "done": (term | trunc).reshape(n, 1),
+        }
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        options = None
+        if mask is not None:
+            options = {"reset_mask": mask.reshape(self.num_envs).to(torch.bool)}
+        with torch.no_grad():
+            obs, _ = self.env.reset(options=options)
+        n = self.num_envs
+        false = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
+        out = {
+            "agents": self._group(self._observation_group(obs)),
+            "state": self.env.state(),
+            "success": false.clone(),
+            "done": false.clone(),
+            "terminated": false.clone(),
+            "truncated": false.clone(),
+        }
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is not None:
+            with torch.no_grad():
+                self.env.reset(seed=int(seed))
+
+    def detach(self) -> None:
+        """Cut the autograd graph of every world (between differentiable rollouts)."""
+        self.env.detach()
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        """Close the wrapped env, then TorchRL's side."""
+        self.env.close()
+        super().close(raise_if_closed=raise_if_closed)
+
+
 def make_torchrl_env(
     env_id: str,
     num_envs: int,
@@ -190,3 +335,25 @@ def make_torchrl_env(
     kwargs["autoreset"] = False
     env = gym.make_vec(env_id, num_envs=num_envs, device=device, **kwargs)
     return TorchRLEnv(env, differentiable=differentiable)
+
+
+def make_torchrl_marl_env(
+    env_id: str,
+    num_envs: int,
+    n_agents: int = 4,
+    device: str | torch.device = "cpu",
+    *,
+    differentiable: bool = False,
+    **kwargs: Any,
+) -> MultiAgentTorchRLEnv:
+    """``diffaero_envs.parallel_env(env_id, n_agents, num_envs, autoreset=False)`` for TorchRL.
+
+    ``kwargs`` are the env's config options (``dynamics``, ``seed``, ``max_episode_steps``, ...).
+    """
+    from diffaero_envs import parallel_env
+
+    if kwargs.get("autoreset", False):
+        raise ValueError("TorchRL resets finished worlds itself; autoreset must be False")
+    kwargs["autoreset"] = False
+    env = parallel_env(env_id, n_agents=n_agents, num_envs=num_envs, device=device, **kwargs)
+    return MultiAgentTorchRLEnv(env, differentiable=differentiable)

@@ -8,28 +8,30 @@ import sys
 
 import pytest
 
-ADAPTERS = [
-    ("sb3", "stable_baselines3", "Sb3VecEnv"),
-    ("rsl_rl", "rsl_rl", "RslRlVecEnv"),
-    ("torchrl", "torchrl", "TorchRLEnv"),
+ADAPTERS = [  # (adapter module, extra, library, class)
+    ("sb3", "sb3", "stable_baselines3", "Sb3VecEnv"),
+    ("rsl_rl", "rsl_rl", "rsl_rl", "RslRlVecEnv"),
+    ("torchrl", "torchrl", "torchrl", "TorchRLEnv"),
+    ("pettingzoo_sb3", "sb3", "stable_baselines3", "PettingZooSb3VecEnv"),
 ]
 
 
-def _hide(monkeypatch: pytest.MonkeyPatch, library: str, module: str) -> None:
-    """Make ``import library`` fail and forget the adapter module, restored after the test."""
+def _hide(monkeypatch: pytest.MonkeyPatch, library: str) -> None:
+    """Make ``import library`` fail and forget the adapter modules, restored after the test."""
     for name in list(sys.modules):
         if name == library or name.startswith(library + "."):
             monkeypatch.delitem(sys.modules, name)
     monkeypatch.setitem(sys.modules, library, None)  # `import library` now raises ImportError
-    monkeypatch.delitem(sys.modules, f"diffaero_envs.wrappers.{module}", raising=False)
+    for module, *_ in ADAPTERS:
+        monkeypatch.delitem(sys.modules, f"diffaero_envs.wrappers.{module}", raising=False)
 
 
-@pytest.mark.parametrize(("extra", "library", "name"), ADAPTERS)
-def test_missing_library_names_the_extra(monkeypatch, extra, library, name):
-    _hide(monkeypatch, library, extra)
+@pytest.mark.parametrize(("module", "extra", "library", "name"), ADAPTERS)
+def test_missing_library_names_the_extra(monkeypatch, module, extra, library, name):
+    _hide(monkeypatch, library)
     message = f'pip install "diffaero-envs[{extra}]"'
     with pytest.raises(ImportError, match=f"diffaero-envs\\[{extra}\\]") as err:
-        importlib.import_module(f"diffaero_envs.wrappers.{extra}")
+        importlib.import_module(f"diffaero_envs.wrappers.{module}")
     assert message in str(err.value) and library in str(err.value)
     wrappers = importlib.import_module("diffaero_envs.wrappers")
     with pytest.raises(ImportError, match=f"diffaero-envs\\[{extra}\\]"):

@@ -4,7 +4,19 @@ from __future__ import annotations
 
 import pytest
 import torch
-from adapter_helpers import ENV_ID, SHORT, DictObsVectorEnv, make_vec, random_actions
+from adapter_helpers import (
+    ENV_ID,
+    MA_ENV_ID,
+    SHORT,
+    SHORT_MA,
+    DictObsVectorEnv,
+    has_multi_agent,
+    make_parallel,
+    make_vec,
+    random_actions,
+)
+
+import diffaero_envs
 
 pytest.importorskip("torchrl")
 
@@ -124,3 +136,82 @@ def test_gradients_flow_through_rollout_when_differentiable():
     td = plain.rollout(4, policy=module)
     assert "diff_reward" not in td["next"]
     assert not td["next", "observation"].requires_grad
+
+
+# -- multi-agent ----------------------------------------------------------------------------------
+needs_multi_agent = pytest.mark.skipif(
+    not has_multi_agent(), reason="multi-agent PositionControl (issue 5) is not available"
+)
+
+
+def _marl(num_envs: int = 4, n_agents: int = 3, differentiable: bool = False, **kwargs):
+    from diffaero_envs.wrappers.torchrl import MultiAgentTorchRLEnv
+
+    kw = {**SHORT_MA, "seed": 5, **kwargs}
+    inner = make_parallel(num_envs, n_agents, autoreset=False, **kw)
+    return MultiAgentTorchRLEnv(inner, differentiable=differentiable)
+
+
+@needs_multi_agent
+@pytest.mark.parametrize("differentiable", [False, True], ids=["plain", "differentiable"])
+def test_multi_agent_specs_keys_and_shapes(differentiable):
+    env = _marl(differentiable=differentiable)
+    check_env_specs(env, seed=0)
+    assert env.action_keys == [("agents", "action")]
+    rewards = [("agents", "reward")] + ([("agents", "diff_reward")] if differentiable else [])
+    assert sorted(env.reward_keys) == sorted(rewards)
+    assert sorted(env.done_keys) == ["done", "terminated", "truncated"]
+    td = env.reset()
+    assert td["agents"].batch_size == torch.Size([4, 3])
+    assert td["agents", "observation"].shape[:2] == (4, 3)
+    assert td["state"].shape == (4, env.env.state_space.shape[0])
+    td = env.rand_step(td)
+    assert td["next", "agents", "reward"].shape == (4, 3, 1)
+    assert td["next", "done"].shape == (4, 1)
+
+
+@needs_multi_agent
+def test_multi_agent_rollout_matches_parallel_env_and_resets_partially():
+    env = _marl()
+    raw = make_parallel(4, 3, autoreset=False, **{**SHORT_MA, "seed": 5})
+    env.set_seed(0)
+    raw.reset(seed=0)
+    td = env.reset()
+    raw_obs, _ = raw.reset()
+    torch.testing.assert_close(td["agents", "observation"][:, 1], raw_obs["drone_1"])
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(4):
+        action = 2.0 * torch.rand(4, 3, 3, generator=gen) - 1.0
+        td = env.step(td.set(("agents", "action"), action))
+        o, r, term, _, info = raw.step({f"drone_{i}": action[:, i] for i in range(3)})
+        torch.testing.assert_close(td["next", "agents", "observation"][:, 2], o["drone_2"])
+        torch.testing.assert_close(td["next", "agents", "reward"][:, 0, 0], r["drone_0"])
+        torch.testing.assert_close(td["next", "state"], info["drone_0"]["state"])
+        assert torch.equal(td["next", "terminated"].squeeze(-1), term["drone_0"])
+        td = td["next"].exclude("done", "terminated", "truncated")
+        td["agents"] = td["agents"].exclude("reward")
+    long = env.rollout(30, break_when_any_done=False)
+    done = long["next", "done"].squeeze(-1)
+    assert (done.any(0) & ~done.all(0)).any(), "expected partial resets"
+    carried = ~done[:, :-1]
+    now = long["next", "agents", "observation"][:, :-1]
+    nxt = long["agents", "observation"][:, 1:]
+    torch.testing.assert_close(nxt[carried], now[carried])
+
+
+@needs_multi_agent
+def test_multi_agent_gradients_and_rejections():
+    env = _marl(differentiable=True, max_episode_steps=50)
+    action = torch.zeros(4, 3, 3, requires_grad=True)
+    td = env.reset()
+    td = env.step(td.set(("agents", "action"), action))
+    td["next", "agents", "diff_reward"].sum().backward()
+    assert action.grad is not None and action.grad.abs().sum() > 0
+    from diffaero_envs.wrappers.torchrl import MultiAgentTorchRLEnv, make_torchrl_marl_env
+
+    with pytest.raises(ValueError, match="autoreset"):
+        MultiAgentTorchRLEnv(make_parallel(2, 2))
+    with pytest.raises(ValueError, match="batched"):
+        MultiAgentTorchRLEnv(diffaero_envs.parallel_env(MA_ENV_ID, n_agents=2))
+    marl = make_torchrl_marl_env(MA_ENV_ID, 2, n_agents=2, seed=0)
+    assert marl.batch_size == torch.Size([2])
