@@ -1,1 +1,27 @@
-"""The differentiable learners (BPTT, SHAC, SHA2C) and their networks."""
+"""The differentiable learners (BPTT, SHAC, SHA2C) and their networks (SPEC.md section 9).
+
+>>> import gymnasium as gym, diffaero_envs
+>>> from diffaero_envs.learners import SHAC
+>>> env = gym.make_vec("DiffAero/PositionControl-v0", num_envs=256, seed=0)
+>>> learner = SHAC(env).learn(total_steps=2_000_000)  # doctest: +SKIP
+"""
+
+from diffaero_envs.learners.base import Learner, LearnerConfig, evaluate_policy
+from diffaero_envs.learners.bptt import BPTT, BPTTConfig
+from diffaero_envs.learners.sha2c import SHA2C, SHA2CConfig
+from diffaero_envs.learners.shac import SHAC, SHACConfig
+
+ALGORITHMS = {"bptt": BPTT, "shac": SHAC, "sha2c": SHA2C}
+
+__all__ = [
+    "ALGORITHMS",
+    "BPTT",
+    "SHA2C",
+    "SHAC",
+    "BPTTConfig",
+    "Learner",
+    "LearnerConfig",
+    "SHA2CConfig",
+    "SHACConfig",
+    "evaluate_policy",
+]

@@ -1,0 +1,184 @@
+"""Learning benchmark: success rate against env steps and wall-clock time (issue 7 targets).
+
+Each (algorithm, env, dynamics) run trains with the SPEC.md 9.2 defaults and, every
+``--eval-every`` iterations, evaluates the deterministic policy on ``--eval-episodes`` episodes
+of a separate env (evaluation time is not counted as training time). A run stops at its time
+budget, or once it reached ``--target`` success in two consecutive evaluations. Writes
+``<out>.json`` (machine, torch version, git SHA, config, every curve point, and per run the
+time and env steps to reach the target) and ``<out>.png`` (the curves).
+
+Targets of issue 7 on the CPU: SHAC and BPTT reach 99% on PositionControl (pmc) within 5
+minutes; SHA2C reaches 90% on ObstacleAvoidance (pmc, 9x16 camera) and beats BPTT and SHAC at
+equal env steps; the best learner compared over the four dynamics models.
+
+    python benchmarks/learning.py                                     # PC pmc, 3 learners
+    python benchmarks/learning.py --algos shac --dynamics pmc pmd quad simple_quad
+    python benchmarks/learning.py --env DiffAero/ObstacleAvoidance-v0 --sensor camera
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+import torch
+
+RESULTS = Path(__file__).resolve().parent / "results"
+DYNAMICS = ("pmc", "pmd", "quad", "simple_quad")
+
+
+def machine_name(device: str) -> str:
+    """A short description of the machine the benchmark ran on."""
+    if device.startswith("cuda") and torch.cuda.is_available():
+        return torch.cuda.get_device_name(0)
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores"
+
+
+def git_sha() -> str:
+    """The current commit, or ``unknown``."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).parent,
+            check=True,
+        )
+        return out.stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def run_one(args: argparse.Namespace, algo: str, dynamics: str) -> dict:
+    """Train one learner and return its curve."""
+    import gymnasium as gym
+
+    import diffaero_envs  # noqa: F401  (registers the ids)
+    from diffaero_envs.learners import ALGORITHMS
+
+    kwargs = {"dynamics": dynamics, "device": args.device}
+    if args.sensor:
+        kwargs["sensor"] = args.sensor
+    env = gym.make_vec(args.env, num_envs=args.num_envs, seed=args.seed, **kwargs)
+    eval_env = gym.make_vec(args.env, num_envs=args.eval_episodes, seed=10_000, **kwargs)
+    learner = ALGORITHMS[algo](env, seed=args.seed, progress=False, log_interval=10)
+    per_chunk = learner.steps_per_iteration * args.eval_every
+    curve, elapsed, hits = [], 0.0, 0
+    reached = None
+    while elapsed < args.budget_s:
+        start = time.perf_counter()
+        learner.learn(per_chunk)
+        if args.device.startswith("cuda"):
+            torch.cuda.synchronize()
+        elapsed += time.perf_counter() - start
+        stats = learner.evaluate(eval_env, args.eval_episodes, seed=7)
+        point = {"env_steps": learner.env_steps, "time_s": round(elapsed, 2), **stats}
+        curve.append(point)
+        hits = hits + 1 if stats["success_rate"] >= args.target else 0
+        if hits == 1 and reached is None:
+            reached = {"env_steps": learner.env_steps, "time_s": round(elapsed, 2)}
+        if hits == 0:
+            reached = None
+        print(
+            f"{algo:6s} {dynamics:11s} {elapsed:7.1f} s {learner.env_steps:>10d} steps  "
+            f"success {stats['success_rate']:.3f}  return {stats['return']:8.1f}",
+            flush=True,
+        )
+        if hits >= 2:
+            break
+    return {
+        "algorithm": algo,
+        "env": args.env,
+        "dynamics": dynamics,
+        "curve": curve,
+        "final_success": curve[-1]["success_rate"],
+        "best_success": max(p["success_rate"] for p in curve),
+        "reached_target": reached if hits >= 2 else None,
+    }
+
+
+def plot(payload: dict, path: Path) -> None:
+    """Success rate against env steps (left) and wall-clock training time (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    for run in payload["runs"]:
+        label = f"{run['algorithm']} / {run['dynamics']}"
+        steps = [0] + [p["env_steps"] for p in run["curve"]]
+        times = [0.0] + [p["time_s"] for p in run["curve"]]
+        success = [0.0] + [p["success_rate"] for p in run["curve"]]
+        axes[0].plot(steps, success, marker=".", label=label)
+        axes[1].plot(times, success, marker=".", label=label)
+    for ax, xlabel in zip(axes, ("env steps", "training time [s]"), strict=True):
+        ax.axhline(payload["config"]["target"], color="grey", ls="--", lw=0.8)
+        ax.set_xlabel(xlabel)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("success rate (deterministic policy)")
+    axes[1].legend(fontsize=8)
+    fig.suptitle(f"{payload['config']['env']} on {payload['machine']}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    """Run the grid of (algorithm, dynamics) and write JSON + PNG."""
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--env", default="DiffAero/PositionControl-v0")
+    p.add_argument("--algos", nargs="+", default=["bptt", "shac", "sha2c"])
+    p.add_argument("--dynamics", nargs="+", default=["pmc"], choices=DYNAMICS)
+    p.add_argument("--sensor", default=None)
+    p.add_argument("--num-envs", type=int, default=256)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--budget-s", type=float, default=120.0, help="training seconds per run")
+    p.add_argument("--eval-every", type=int, default=10, help="iterations between evals")
+    p.add_argument("--eval-episodes", type=int, default=128)
+    p.add_argument("--target", type=float, default=0.99)
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--out", default=str(RESULTS / "learning"), help="output path stem")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    runs = [run_one(args, a, d) for d in args.dynamics for a in args.algos]
+    payload = {
+        "benchmark": "learning",
+        "machine": machine_name(args.device),
+        "device": args.device,
+        "torch": torch.__version__,
+        "threads": args.threads,
+        "git_sha": git_sha(),
+        "config": vars(args),
+        "runs": runs,
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(payload, indent=1))
+    plot(payload, out.with_suffix(".png"))
+    for run in runs:
+        r = run["reached_target"]
+        when = f"{r['time_s']} s / {r['env_steps']} steps" if r else "not reached"
+        print(f"{run['algorithm']:6s} {run['dynamics']:11s} target {args.target}: {when}")
+    print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.png')}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,582 @@
+"""The learner base: config, rollout through the env contract, API, logging and checkpoints.
+
+Every learner is used the same way::
+
+    learner = SHAC(env, SHACConfig(rollout_steps=32))
+    learner.learn(total_steps=5_000_000)
+    learner.save("shac.pt")
+    learner = SHAC.load("shac.pt", env)
+    stats = learner.evaluate(eval_env, episodes=256)   # success_rate, return, length
+    action = learner.policy(obs)                       # nn.Module: obs -> normalized action
+
+Learners use the env's public contract only (DESIGN.md section 4): ``reset``, ``step``,
+``detach``, the spaces and the ``info`` keys ``diff_reward``, ``final_obs``, ``final_state``,
+``state``, ``reset_mask``, ``episode`` / ``_episode``, ``reward_terms``, ``diff_reward_terms``
+(multi-agent: ``global_state`` / ``final_global_state`` when the env provides them, else
+``state`` / ``final_state``).
+
+Units: the loss of a single-agent env is ``[N]``; a multi-agent env gives ``[N, A]``, kept per
+agent, or summed to the team loss ``[N]`` when the critic is centralized.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from diffaero_envs.learners.checkpoint import load_checkpoint, save_checkpoint
+from diffaero_envs.learners.distributed import DistContext
+from diffaero_envs.learners.logger import MetricAccumulator, TrainLogger
+from diffaero_envs.learners.networks import (
+    ENCODERS,
+    Actor,
+    Network,
+    Normalizer,
+    Obs,
+    ObsLayout,
+    hidden_scope,
+    recurrent_networks,
+)
+
+Callback = Callable[["Learner", "dict[str, float] | None"], "bool | None"]
+
+
+def map_obs(fn: Callable[[Tensor], Tensor], obs: Obs) -> Obs:
+    """Apply ``fn`` to a tensor observation or to each entry of a dict observation."""
+    if isinstance(obs, dict):
+        return {k: fn(v) for k, v in obs.items()}
+    return fn(obs)
+
+
+def stack_obs(items: list[Obs]) -> Obs:
+    """Stack a list of (dict) observations along a new leading time axis."""
+    if isinstance(items[0], dict):
+        return {k: torch.stack([o[k] for o in items]) for k in items[0]}
+    return torch.stack(items)
+
+
+def obs_state(obs: Obs) -> Tensor:
+    """The state vector of an observation (the tensor itself, or ``obs["state"]``)."""
+    return obs["state"] if isinstance(obs, dict) else obs
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """Options shared by every learner (SPEC.md 9.2 gives the defaults).
+
+    Attributes:
+        rollout_steps: T, env steps per rollout; gradients are truncated at each rollout.
+        actor_lr: Adam learning rate of the actor.
+        actor_grad_clip: global gradient-norm clip of the actor (``None``: off).
+        stochastic: tanh-Gaussian actor (``True``) or deterministic ``tanh`` actor.
+        entropy_weight: ``w_H`` of the entropy term (stochastic actors only).
+        encoder: actor encoder, one of ``"mlp"``, ``"cnn"``, ``"rnn"``, ``"rcnn"``.
+        hidden_sizes: MLP head widths.
+        rnn_hidden: GRU width of recurrent encoders.
+        normalize_obs: running mean/std normalization of the state vector.
+        adam_betas: Adam β.
+        adam_eps: Adam ε.
+        seed: seed of the initial weights, the exploration noise and the env resets.
+        log_dir: TensorBoard directory (``None``: no TensorBoard).
+        log_interval: iterations between log lines (one host synchronisation each).
+        progress: show a progress bar (tqdm if installed) or print log lines.
+
+    """
+
+    rollout_steps: int = 32
+    actor_lr: float = 1e-3
+    actor_grad_clip: float | None = 1.0
+    stochastic: bool = False
+    entropy_weight: float = 0.0
+    encoder: str = "mlp"
+    hidden_sizes: tuple[int, ...] = (256, 128)
+    rnn_hidden: int = 512
+    normalize_obs: bool = False
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    adam_eps: float = 1e-8
+    seed: int = 0
+    log_dir: str | None = None
+    log_interval: int = 10
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("rollout_steps", "rnn_hidden", "log_interval"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"encoder must be one of {ENCODERS}, got {self.encoder!r}")
+        for name in ("actor_lr", "adam_eps"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        if self.entropy_weight < 0:
+            raise ValueError(f"entropy_weight must be >= 0, got {self.entropy_weight}")
+        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+        object.__setattr__(self, "adam_betas", tuple(float(b) for b in self.adam_betas))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-type dict of the fields (stored in checkpoints)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], **overrides: Any) -> LearnerConfig:
+        """Rebuild a config, rejecting unknown keys (e.g. from another learner)."""
+        merged = {**values, **overrides}
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(merged) - names)
+        if unknown:
+            raise TypeError(f"unknown {cls.__name__} keys {unknown}; valid: {sorted(names)}")
+        tuples = {k: tuple(v) for k, v in merged.items() if isinstance(v, list)}
+        return cls(**{**merged, **tuples})
+
+
+@dataclass
+class Rollout:
+    """One rollout of T steps, time-major (see :mod:`diffaero_envs.learners.returns`)."""
+
+    losses: Tensor  # [T, *U] ℓ_t, graph-carrying
+    rewards: Tensor  # [T, *U] r_t, detached non-differentiable reward
+    terminated: Tensor  # [T, N] bool
+    truncated: Tensor  # [T, N] bool
+    entropy: Tensor | None  # [T, *U] per-unit entropy of the stochastic actor
+    terminal_values: Tensor | None  # [T, *U] value added after each step (actor), graph
+    next_values: Tensor | None  # [T, *U] V⁺_t for the critic targets, detached
+    critic_inputs: list[Obs]  # critic input at each step (detached)
+    critic_hidden: list[Tensor | None]  # recurrent critics: hidden state before each step
+    actor_states: list[Tensor]  # state vectors of the actor observations (normalizer)
+
+    @property
+    def done(self) -> Tensor:
+        """``terminated | truncated`` ``[T, N]``."""
+        return self.terminated | self.truncated
+
+
+class Learner:
+    """Base class of BPTT, SHAC and SHA2C: ``Learner(env, config)``, ``learn``, ``save``, ...
+
+    Args:
+        env: a batched vector env of this package (torch in/out, DESIGN.md section 4).
+        config: the learner's config dataclass (defaults if ``None``).
+        **overrides: config fields to replace, e.g. ``rollout_steps=16``.
+
+    """
+
+    config_cls: ClassVar[type[LearnerConfig]] = LearnerConfig
+    registry: ClassVar[dict[str, type[Learner]]] = {}
+    uses_critic: ClassVar[bool] = False
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        Learner.registry[cls.__name__] = cls
+
+    def __init__(self, env: Any, config: LearnerConfig | None = None, **overrides: Any) -> None:
+        config = self.config_cls() if config is None else config
+        if not isinstance(config, self.config_cls):
+            raise TypeError(
+                f"{type(self).__name__} needs a {self.config_cls.__name__}, "
+                f"got {type(config).__name__}"
+            )
+        self.config = dataclasses.replace(config, **overrides) if overrides else config
+        self.env = env
+        self.device = torch.device(getattr(env, "device", "cpu"))
+        self.dist = DistContext.current()
+        self.num_envs = int(env.num_envs)
+        self.obs_space = env.single_observation_space
+        self.act_dim = int(env.single_action_space.shape[-1])
+        self.layout = ObsLayout(self.obs_space)
+        self.iteration = 0
+        self.env_steps = 0
+        self.history: list[dict[str, float]] = []
+        init = torch.Generator().manual_seed(self.config.seed)  # same weights on every rank
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(int(_seed_of(self.config.seed, self.dist.rank, 0)))
+        self.obs_normalizer = (
+            Normalizer(self.layout.state_dim) if self.config.normalize_obs else None
+        )
+        actor_net = self._network(self.obs_space, self.act_dim, init)
+        self.actor = Actor(actor_net, self.config.stochastic).to(self.device)
+        self.actor_optim = self._adam(self.actor.parameters(), self.config.actor_lr)
+        self._build(init)
+        for module in self.modules().values():
+            self.dist.broadcast_module(module)
+        self._obs: Obs | None = None
+        self._critic_state: Tensor | None = None
+        self._acc = MetricAccumulator()
+
+    # -- construction helpers ---------------------------------------------------------------
+    def _network(
+        self,
+        space: Any,
+        out_dim: int,
+        generator: torch.Generator,
+        encoder: str | None = None,
+        hidden_sizes: tuple[int, ...] | None = None,
+        normalizer: Normalizer | None | str = "obs",
+    ) -> Network:
+        norm = self.obs_normalizer if normalizer == "obs" else normalizer
+        return Network(
+            space,
+            out_dim,
+            self.config.encoder if encoder is None else encoder,
+            self.config.hidden_sizes if hidden_sizes is None else hidden_sizes,
+            self.config.rnn_hidden,
+            norm,
+            generator,
+        )
+
+    def _adam(self, params: Any, lr: float) -> torch.optim.Adam:
+        c = self.config
+        return torch.optim.Adam(params, lr=lr, betas=c.adam_betas, eps=c.adam_eps)
+
+    def _build(self, generator: torch.Generator) -> None:
+        """Build the learner's other networks and optimizers (critics)."""
+
+    def modules(self) -> dict[str, nn.Module]:
+        """The learner's networks by name (saved in checkpoints)."""
+        return {"actor": self.actor}
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        """The learner's optimizers by name (saved in checkpoints)."""
+        return {"actor": self.actor_optim}
+
+    def normalizers(self) -> list[tuple[Normalizer, str]]:
+        """Every normalizer with its data source: ``"obs"`` (state vector) or ``"critic"``."""
+        return [] if self.obs_normalizer is None else [(self.obs_normalizer, "obs")]
+
+    @property
+    def policy(self) -> Actor:
+        """The deterministic policy: an ``nn.Module`` from observation to normalized action."""
+        return self.actor
+
+    @property
+    def steps_per_iteration(self) -> int:
+        """Env steps of one iteration over all ranks: ``N · T · world_size``."""
+        return self.num_envs * self.config.rollout_steps * self.dist.world_size
+
+    # -- training ---------------------------------------------------------------------------
+    def learn(
+        self, total_steps: int, callback: Callback | None = None, reset: bool | None = None
+    ) -> Learner:
+        """Train for ``total_steps`` env steps (all ranks together), then return ``self``.
+
+        Args:
+            total_steps: env steps of this call, rounded up to whole iterations.
+            callback: ``callback(learner, log)`` after every iteration, with ``log`` the logged
+                floats on log iterations (else ``None``); returning ``False`` stops training.
+            reset: reset the env first (seeded by the config seed, the rank and the iteration
+                count). ``None``: only on the first call, so consecutive calls continue the
+                same episodes. A learner restored with :meth:`load` resets on its first call,
+                so it repeats exactly the updates of the saved learner after :meth:`reset`.
+
+        """
+        if reset or (reset is None and self._obs is None):
+            self.reset()
+        iterations = max(1, math.ceil(total_steps / self.steps_per_iteration))
+        logger = TrainLogger(
+            iterations, self.config.log_dir, self.config.progress, self.dist.is_main
+        )
+        start, steps0 = time.perf_counter(), self.env_steps
+        try:
+            for i in range(iterations):
+                self._acc.add(self.update())
+                self.iteration += 1
+                self.env_steps += self.steps_per_iteration
+                logger.step()
+                log = None
+                if self.iteration % self.config.log_interval == 0 or i == iterations - 1:
+                    log = self._acc.flush()
+                    elapsed = time.perf_counter() - start
+                    log.update(
+                        fps=(self.env_steps - steps0) / max(elapsed, 1e-9),
+                        env_steps=float(self.env_steps),
+                        iteration=float(self.iteration),
+                        time=elapsed,
+                    )
+                    self.history.append(log)
+                    logger.log(log, self.env_steps)
+                if callback is not None and callback(self, log) is False:
+                    break
+        finally:
+            logger.close()
+        return self
+
+    def update(self) -> dict[str, Tensor]:
+        """One iteration: rollout and updates; returns scalar metric tensors."""
+        raise NotImplementedError
+
+    def reset(self) -> None:
+        """Reset the env (seeded by config seed, rank and iteration) and all hidden states."""
+        seed = int(_seed_of(self.config.seed, self.dist.rank, self.iteration))
+        obs, info = self.env.reset(seed=seed)
+        self._obs = obs
+        self._critic_state = critic_state(info, final=False)
+        for net in recurrent_networks(*self.modules().values()):
+            net.reset_hidden()
+
+    # -- rollout hooks (overridden by the critic learners) -----------------------------------
+    def _units(self, x: Tensor) -> Tensor:
+        """Per-env or per-agent values ``[N(, A)]`` in the learner's loss units."""
+        return x
+
+    def _critic_input(self, obs: Obs, state: Tensor) -> Obs | None:
+        """What the critic sees at a step (``None``: no critic)."""
+        return None
+
+    def _before_step(self, critic_input: Obs | None) -> Tensor | None:
+        """Advance recurrent critics on the step's input; returns the critic's prior hidden."""
+        return None
+
+    def _terminal(self, info: dict[str, Any]) -> tuple[Tensor | None, Tensor | None]:
+        """``(value added to the actor loss (graph), V⁺ for the targets (detached))``."""
+        return None, None
+
+    def _reset_hidden(self, mask: Tensor) -> None:
+        for net in recurrent_networks(*self.modules().values()):
+            net.reset_hidden(mask)
+
+    def _rollout(self) -> Rollout:
+        """T steps of the current policy through the env, keeping the graph of the losses."""
+        if self._obs is None:
+            self.reset()
+        self.env.detach()
+        for net in recurrent_networks(*self.modules().values()):
+            net.detach_hidden()
+        losses, rewards, terms, truncs, ents, tvals, nvals = [], [], [], [], [], [], []
+        inputs, hiddens, states = [], [], []
+        term_sums: dict[str, Tensor] = {}
+        for _ in range(self.config.rollout_steps):
+            obs = self._obs
+            c_in = self._critic_input(obs, self._critic_state)
+            hiddens.append(self._before_step(c_in))
+            inputs.append(c_in)
+            states.append(obs_state(obs))
+            action, entropy = self.actor.sample(obs, self.generator)
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            losses.append(self._units(-info["diff_reward"]))
+            rewards.append(self._units(reward.detach()))
+            terms.append(terminated)
+            truncs.append(truncated)
+            if entropy is not None:
+                ents.append(self._units(entropy))
+            value, v_plus = self._terminal(info)
+            tvals.append(value)
+            nvals.append(v_plus)
+            self._accumulate_step(info, term_sums)
+            self._obs = obs
+            self._critic_state = critic_state(info, final=False)
+            self._reset_hidden(info["reset_mask"])
+        self._acc.add({k: v / self.config.rollout_steps for k, v in term_sums.items()})
+        return Rollout(
+            torch.stack(losses),
+            torch.stack(rewards),
+            torch.stack(terms),
+            torch.stack(truncs),
+            torch.stack(ents) if ents else None,
+            torch.stack(tvals) if tvals[0] is not None else None,
+            torch.stack(nvals) if nvals[0] is not None else None,
+            inputs,
+            hiddens,
+            states,
+        )
+
+    def _accumulate_step(self, info: dict[str, Any], sums: dict[str, Tensor]) -> None:
+        """Add one step's reward terms and finished-episode statistics to the logs."""
+        for prefix, key in (("reward_terms", "reward_terms"), ("loss_terms", "diff_reward_terms")):
+            for name, value in info.get(key, {}).items():
+                k = f"{prefix}/{name}"
+                v = value.detach().float().mean()
+                sums[k] = v if k not in sums else sums[k] + v
+        if "episode" in info:
+            self._acc.add_episodes(info["episode"], info["_episode"])
+
+    # -- update helpers ---------------------------------------------------------------------
+    def _actor_step(self, loss: Tensor) -> Tensor:
+        """Backward, all-reduce, clip and apply the actor gradient; returns its norm."""
+        return self._optimizer_step(
+            loss, self.actor_optim, list(self.actor.parameters()), self.config.actor_grad_clip
+        )
+
+    def _optimizer_step(
+        self,
+        loss: Tensor,
+        optim: torch.optim.Optimizer,
+        params: list[nn.Parameter],
+        clip: float | None,
+    ) -> Tensor:
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.dist.average_gradients(params)
+        with_grad = [p for p in params if p.grad is not None]
+        norm = nn.utils.clip_grad_norm_(with_grad, clip if clip is not None else math.inf)
+        finite = torch.isfinite(norm)
+        for p in with_grad:  # a non-finite gradient is dropped, not applied (no host sync)
+            p.grad = torch.where(finite, p.grad, torch.zeros_like(p.grad))
+        optim.step()
+        return norm
+
+    def _update_normalizers(self, rollout: Rollout) -> None:
+        """Merge this rollout's inputs into the running statistics (all ranks alike)."""
+        reduce = self.dist.all_reduce_sum if self.dist.enabled else None
+        for norm, source in self.normalizers():
+            if source == "obs":
+                data = torch.stack(rollout.actor_states)
+            else:
+                data = obs_state(stack_obs(rollout.critic_inputs))
+            norm.update(data, reduce)
+
+    # -- evaluation, checkpoints ------------------------------------------------------------
+    def evaluate(self, env: Any, episodes: int = 64, seed: int | None = None) -> dict[str, float]:
+        """Success rate, mean return and mean length of the deterministic policy on ``env``.
+
+        Use a separate env: evaluating on the training env would disturb the training rollout.
+        """
+        with hidden_scope(self.actor):
+            return evaluate_policy(self.actor, env, episodes, seed)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a resumed run needs (see :mod:`diffaero_envs.learners.checkpoint`)."""
+        return {
+            "algorithm": type(self).__name__,
+            "config": self.config.to_dict(),
+            "modules": {k: m.state_dict() for k, m in self.modules().items()},
+            "optimizers": {k: o.state_dict() for k, o in self.optimizers().items()},
+            "generator": self.generator.get_state(),
+            "counters": {"iteration": self.iteration, "env_steps": self.env_steps},
+            "spaces": {"observation": str(self.obs_space), "action_dim": self.act_dim},
+            "package_version": _package_version(),
+        }
+
+    def load_state_dict(self, payload: dict[str, Any]) -> None:
+        """Restore what :meth:`state_dict` saved (the env itself is not part of it)."""
+        saved_obs = payload["spaces"]["observation"]
+        if saved_obs != str(self.obs_space) or payload["spaces"]["action_dim"] != self.act_dim:
+            raise ValueError(
+                f"checkpoint was trained on observation space {saved_obs} with "
+                f"{payload['spaces']['action_dim']} actions; this env has {self.obs_space} "
+                f"with {self.act_dim}"
+            )
+        for k, m in self.modules().items():
+            m.load_state_dict(payload["modules"][k])
+        for k, o in self.optimizers().items():
+            o.load_state_dict(payload["optimizers"][k])
+        self.generator.set_state(payload["generator"])
+        self.iteration = int(payload["counters"]["iteration"])
+        self.env_steps = int(payload["counters"]["env_steps"])
+
+    def save(self, path: str | Path) -> Path | None:
+        """Write a checkpoint (rank 0 only; other ranks return ``None``)."""
+        if not self.dist.is_main:
+            return None
+        return save_checkpoint(path, self.state_dict())
+
+    @classmethod
+    def load(cls, path: str | Path, env: Any, **overrides: Any) -> Learner:
+        """Rebuild a learner on ``env`` from a checkpoint; ``overrides`` replace config fields.
+
+        ``Learner.load`` picks the saved algorithm; ``SHAC.load`` insists on SHAC.
+        """
+        payload = load_checkpoint(path, map_location=getattr(env, "device", "cpu"))
+        algo = payload["algorithm"]
+        target = Learner.registry.get(algo)
+        if target is None:
+            raise ValueError(f"checkpoint algorithm {algo!r} is unknown")
+        if cls is not Learner and target is not cls:
+            raise ValueError(f"{path} holds a {algo} checkpoint, not {cls.__name__}")
+        config = target.config_cls.from_dict(payload["config"], **overrides)
+        learner = target(env, config)
+        learner.load_state_dict(payload)
+        return learner
+
+
+# ----------------------------------------------------------------------------------------------
+# free functions
+# ----------------------------------------------------------------------------------------------
+def critic_state(info: dict[str, Any], final: bool) -> Tensor | None:
+    """Privileged critic input from ``info``: the global state if given, else ``state``."""
+    if final:
+        return info.get("final_global_state", info.get("final_state"))
+    return info.get("global_state", info.get("state"))
+
+
+def _seed_of(seed: int, rank: int, iteration: int) -> int:
+    """A collision-free 63-bit seed from (seed, rank, iteration)."""
+    return int(np.random.SeedSequence([seed, rank, iteration]).generate_state(2, np.uint64)[0] >> 1)
+
+
+def _package_version() -> str:
+    from diffaero_envs import __version__
+
+    return __version__
+
+
+@contextlib.contextmanager
+def frozen(*modules: nn.Module) -> Iterator[None]:
+    """Disable parameter gradients of ``modules`` inside the block (restored afterwards).
+
+    Gradients still flow through the modules to their inputs.
+    """
+    params = [p for m in modules for p in m.parameters()]
+    flags = [p.requires_grad for p in params]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, f in zip(params, flags, strict=True):
+            p.requires_grad_(f)
+
+
+@torch.no_grad()
+def evaluate_policy(
+    policy: Callable[[Obs], Tensor], env: Any, episodes: int = 64, seed: int | None = None
+) -> dict[str, float]:
+    """Run ``policy`` on ``env`` until every env finished ``⌈episodes / N⌉`` episodes.
+
+    Each env contributes its first ``⌈episodes / N⌉`` episodes, so short (failed) episodes are
+    not over-represented. Recurrent networks inside ``policy`` restart at every episode.
+
+    Returns:
+        ``success_rate``, ``return`` (mean episode return), ``length`` (mean steps) and
+        ``episodes`` (the number of episodes averaged).
+
+    """
+    obs, _ = env.reset(seed=seed)
+    nets = recurrent_networks(policy) if isinstance(policy, nn.Module) else []
+    for net in nets:
+        net.reset_hidden()
+    n = int(env.num_envs)
+    rounds = max(1, math.ceil(episodes / n))
+    counts = torch.zeros(n, dtype=torch.long, device=obs_state(obs).device)
+    sums = {k: torch.zeros(n, device=counts.device) for k in ("success", "return", "length")}
+    max_steps = int(getattr(env, "max_episode_steps", 10_000) or 10_000)
+    for step in range(rounds * max_steps + 1):
+        obs, _, _, _, info = env.step(policy(obs))
+        take = info["_episode"] & (counts < rounds)
+        for k in sums:
+            value = info["episode"][k].float()
+            value = value.sum(-1) if value.ndim > 1 else value
+            sums[k] += torch.where(take, value, torch.zeros_like(value))
+        counts += info["_episode"].long()
+        for net in nets:
+            net.reset_hidden(info["reset_mask"])
+        if step % 16 == 15 and bool((counts >= rounds).all()):  # host sync every 16 steps
+            break
+    total = counts.clamp(max=rounds).sum().clamp_min(1)
+    out = {k: (v.sum() / total).item() for k, v in sums.items()}
+    return {
+        "success_rate": out["success"],
+        "return": out["return"],
+        "length": out["length"],
+        "episodes": float(total.item()),
+    }
