@@ -88,3 +88,33 @@ def test_learning_benchmark_drives_the_examples(tmp_path):
     }
     bench.plot(payload, tmp_path / "curve.png")
     assert (tmp_path / "curve.png").stat().st_size > 1000
+
+
+MULTI_AGENT_RUNS = {
+    "torchrl_mappo": ["--total-steps", "2048", "--num-envs", "32", "--steps-per-env", "16"],
+    "pz_sb3": ["--total-steps", "2048", "--num-envs", "16", "--n-steps", "16",
+               "--batch-size", "256"],
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", list(MULTI_AGENT_RUNS))
+def test_multi_agent_examples_run(name, tmp_path, one_thread):
+    """The multi-agent examples train a few batches and save a checkpoint (no learning claim)."""
+    import diffaero_envs
+    from diffaero_envs.registration import ENV_TABLE
+
+    if "DiffAero/MultiAgentPositionControl-v0" not in ENV_TABLE:
+        pytest.skip("multi-agent PositionControl (issue 5) is not available")
+    pytest.importorskip("torchrl" if name.startswith("torchrl") else "stable_baselines3")
+    assert hasattr(diffaero_envs, "parallel_env")
+    path = ROOT / "examples" / f"train_{name}.py"
+    spec = importlib.util.spec_from_file_location(f"train_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    argv = [*MULTI_AGENT_RUNS[name], "--n-agents", "3", "--eval-envs", "8", "--threads", "1",
+            "--logdir", str(tmp_path), "--no-progress"]  # fmt: skip
+    result = module.train(module.parse_args(argv))
+    assert result["env_steps"] >= 2048 and Path(result["checkpoint"]).exists()
+    for phase in ("before", "after"):
+        assert 0.0 <= result[phase]["success_rate"] <= 1.0
+        assert torch.isfinite(torch.tensor(result[phase]["return"]))
