@@ -1,11 +1,13 @@
 """PPO on PositionControl (``pmc``) with SB3, rsl_rl and TorchRL: success vs env-steps and time.
 
 Each library is trained by its example script (``examples/train_<lib>_ppo.py``, default
-hyperparameters unless overridden here) for ``--time-budget`` seconds of training wall-clock;
-every ``--eval-every-steps`` env steps the deterministic policy is evaluated on ``--eval-envs``
-fresh episodes (success rate = share of first episodes that end in success, SPEC.md 7.1). The
-evaluation time is excluded from the clock. Results: ``results/learning_rl.json`` (machine, torch
-version, git SHA, options, one curve per library) and ``results/learning_rl.png``.
+hyperparameters unless overridden here; ``torchrl_mappo``: ``examples/train_torchrl_mappo.py`` on
+4-agent PositionControl, env steps counted per world) for ``--time-budget`` seconds of training
+wall-clock. Every ``--eval-every-steps`` env steps the deterministic policy is evaluated on
+``--eval-envs`` fresh episodes (success rate = share of first episodes that end in success,
+SPEC.md 7.1); the evaluation time is excluded from the clock. Results:
+``results/learning_rl.json`` (machine, torch version, git SHA, options, one curve per library)
+and ``results/learning_rl.png``.
 
 Usage::
 
@@ -30,7 +32,13 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).resolve().parent / "results"
-LIBRARIES = ("sb3", "rsl_rl", "torchrl")
+LIBRARIES = ("sb3", "rsl_rl", "torchrl", "torchrl_mappo")
+SCRIPTS = {
+    "sb3": "train_sb3_ppo.py",
+    "rsl_rl": "train_rsl_rl_ppo.py",
+    "torchrl": "train_torchrl_ppo.py",
+    "torchrl_mappo": "train_torchrl_mappo.py",  # 4-agent PositionControl
+}
 
 
 def machine_name() -> str:
@@ -52,8 +60,8 @@ def machine_name() -> str:
 
 
 def _example(library: str) -> ModuleType:
-    path = ROOT / "examples" / f"train_{library}_ppo.py"
-    spec = importlib.util.spec_from_file_location(f"train_{library}_ppo", path)
+    path = ROOT / "examples" / SCRIPTS[library]
+    spec = importlib.util.spec_from_file_location(path.stem, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -69,7 +77,8 @@ def example_argv(library: str, args: argparse.Namespace, logdir: Path) -> list[s
     big = str(10**12)
     if library == "sb3":
         return [*common, "--total-steps", big, "--eval-every", str(every)]
-    per_iter = 1024 * 32  # the rsl_rl and TorchRL examples' default num_envs * steps_per_env
+    # the examples' default num_envs * steps_per_env (MAPPO: worlds)
+    per_iter = 512 * 32 if library == "torchrl_mappo" else 1024 * 32
     n = str(max(1, round(every / per_iter)))
     if library == "rsl_rl":
         return [*common, "--iterations", str(10**7), "--eval-every", n]
@@ -108,7 +117,7 @@ def plot(payload: dict[str, Any], path: Path) -> None:
     axes[1].set_xlabel("training wall-clock [s]")
     axes[0].set_ylabel("success rate (deterministic policy)")
     for ax in axes:
-        ax.axhline(0.95, color="grey", ls="--", lw=0.8)
+        ax.axhline(0.95, color="grey", ls="--", lw=0.8)  # single-agent target (MAPPO: 0.8)
         ax.grid(alpha=0.3)
         ax.legend()
     fig.suptitle(f"PPO on PositionControl (pmc) — {payload['machine']}", fontsize=9)
@@ -165,7 +174,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "python": sys.version.split()[0],
         "git_sha": sha,
         "options": vars(args),
-        "target": "success rate >= 0.95 within 20 min of training per library",
+        "target": "success rate >= 0.95 within 20 min of training per library "
+        "(torchrl_mappo, 4 agents: >= 0.80)",
         "results": results,
     }
     stem = Path(args.out)

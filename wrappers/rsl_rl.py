@@ -16,10 +16,11 @@ observation of a finished env is the first one of its next episode, as rsl_rl ex
   ``Episode/<key>``); absent when no episode ended.
 
 ``episode_length_buf`` is the env's per-env step counter and is settable, as
-``OnPolicyRunner.learn(init_at_random_ep_len=True)`` requires. Steps run under
-``torch.no_grad()``. rsl_rl rolls out under ``torch.inference_mode()``, so env state created in
-those steps are inference tensors: reset the env (``env.reset()``) before using it for gradient-
-based training afterwards. Install the library with ``pip install "diffaero-envs[rsl_rl]"``.
+``OnPolicyRunner.learn(init_at_random_ep_len=True)`` requires. Steps run under ``torch.no_grad()``
+and outside rsl_rl's ``torch.inference_mode()``, so the env state never becomes inference tensors
+and the env stays usable for gradient-based training afterwards.
+
+Install the library with ``pip install "diffaero-envs[rsl_rl]"``.
 """
 
 from __future__ import annotations
@@ -112,8 +113,11 @@ class RslRlVecEnv(_rsl_env.VecEnv):
 
     def step(self, actions: Tensor) -> tuple[TensorDict, Tensor, Tensor, dict[str, Any]]:
         """Step every env with normalized actions ``[N, num_actions]``."""
-        with torch.no_grad():
-            obs, reward, terminated, truncated, info = self.env.step(actions)
+        # rsl_rl steps inside torch.inference_mode(); stepping outside it (on a normal copy of
+        # the actions) keeps the env state free of inference tensors, so the same env can be
+        # used for gradient-based training afterwards.
+        with torch.inference_mode(False), torch.no_grad():
+            obs, reward, terminated, truncated, info = self.env.step(actions.clone())
         done = terminated | truncated
         self._obs = self._pack(obs, info["state"])
         extras: dict[str, Any] = {"time_outs": truncated & ~terminated}

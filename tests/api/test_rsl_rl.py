@@ -121,7 +121,8 @@ def test_runner_with_dict_observations(tmp_path: Path):
 def test_env_usable_with_gradients_after_inference_mode_rollout(tmp_path: Path):
     env, _ = _twins(num_envs=8)
     OnPolicyRunner(env, _small_cfg(), log_dir=None, device="cpu").learn(1)
-    env.env.reset()  # fresh state, outside inference mode
+    # rsl_rl rolled out under torch.inference_mode(); the env state must not be inference tensors
+    assert not env.core.state.position.is_inference()
     actions = torch.zeros(8, 3, requires_grad=True)
     _, _, _, _, info = env.env.step(actions)
     info["diff_reward"].sum().backward()

@@ -75,7 +75,8 @@ def test_learning_benchmark_drives_the_examples(tmp_path):
     spec.loader.exec_module(bench)
     opts = bench.argparse.Namespace(time_budget=5.0, seed=0, eval_envs=8, eval_every_steps=65536)
     for library in bench.LIBRARIES:
-        args = _example(library).parse_args(bench.example_argv(library, opts, tmp_path))
+        module = bench._example(library)
+        args = module.parse_args(bench.example_argv(library, opts, tmp_path))
         assert args.time_budget == 5.0 and args.no_progress
         assert args.eval_every >= 1
     point = {"env_steps": 10, "wall_s": 1.0, "success_rate": 0.5, "return": 1.0}
