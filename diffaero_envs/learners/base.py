@@ -21,11 +21,10 @@ agent, or summed to the team loss ``[N]`` when the critic is centralized.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -36,6 +35,7 @@ from torch import Tensor, nn
 
 from diffaero_envs.learners.checkpoint import load_checkpoint, save_checkpoint
 from diffaero_envs.learners.distributed import DistContext
+from diffaero_envs.learners.evaluation import evaluate_policy
 from diffaero_envs.learners.logger import MetricAccumulator, TrainLogger
 from diffaero_envs.learners.networks import (
     ENCODERS,
@@ -47,27 +47,17 @@ from diffaero_envs.learners.networks import (
     hidden_scope,
     recurrent_networks,
 )
+from diffaero_envs.learners.rollout import (
+    Rollout,
+    critic_state,
+    map_obs,
+    obs_state,
+    stack_obs,
+)
+
+__all__ = ["Learner", "LearnerConfig", "Rollout", "evaluate_policy", "map_obs", "stack_obs"]
 
 Callback = Callable[["Learner", "dict[str, float] | None"], "bool | None"]
-
-
-def map_obs(fn: Callable[[Tensor], Tensor], obs: Obs) -> Obs:
-    """Apply ``fn`` to a tensor observation or to each entry of a dict observation."""
-    if isinstance(obs, dict):
-        return {k: fn(v) for k, v in obs.items()}
-    return fn(obs)
-
-
-def stack_obs(items: list[Obs]) -> Obs:
-    """Stack a list of (dict) observations along a new leading time axis."""
-    if isinstance(items[0], dict):
-        return {k: torch.stack([o[k] for o in items]) for k in items[0]}
-    return torch.stack(items)
-
-
-def obs_state(obs: Obs) -> Tensor:
-    """The state vector of an observation (the tensor itself, or ``obs["state"]``)."""
-    return obs["state"] if isinstance(obs, dict) else obs
 
 
 @dataclass(frozen=True)
@@ -139,27 +129,6 @@ class LearnerConfig:
             raise TypeError(f"unknown {cls.__name__} keys {unknown}; valid: {sorted(names)}")
         tuples = {k: tuple(v) for k, v in merged.items() if isinstance(v, list)}
         return cls(**{**merged, **tuples})
-
-
-@dataclass
-class Rollout:
-    """One rollout of T steps, time-major (see :mod:`diffaero_envs.learners.returns`)."""
-
-    losses: Tensor  # [T, *U] ℓ_t, graph-carrying
-    rewards: Tensor  # [T, *U] r_t, detached non-differentiable reward
-    terminated: Tensor  # [T, N] bool
-    truncated: Tensor  # [T, N] bool
-    entropy: Tensor | None  # [T, *U] per-unit entropy of the stochastic actor
-    terminal_values: Tensor | None  # [T, *U] value added after each step (actor), graph
-    next_values: Tensor | None  # [T, *U] V⁺_t for the critic targets, detached
-    critic_inputs: list[Obs]  # critic input at each step (detached)
-    critic_hidden: list[Tensor | None]  # recurrent critics: hidden state before each step
-    actor_states: list[Tensor]  # state vectors of the actor observations (normalizer)
-
-    @property
-    def done(self) -> Tensor:
-        """``terminated | truncated`` ``[T, N]``."""
-        return self.terminated | self.truncated
 
 
 class Learner:
@@ -502,13 +471,6 @@ class Learner:
 # ----------------------------------------------------------------------------------------------
 # free functions
 # ----------------------------------------------------------------------------------------------
-def critic_state(info: dict[str, Any], final: bool) -> Tensor | None:
-    """Privileged critic input from ``info``: the global state if given, else ``state``."""
-    if final:
-        return info.get("final_global_state", info.get("final_state"))
-    return info.get("global_state", info.get("state"))
-
-
 def _seed_of(seed: int, rank: int, iteration: int) -> int:
     """A collision-free 63-bit seed from (seed, rank, iteration)."""
     return int(np.random.SeedSequence([seed, rank, iteration]).generate_state(2, np.uint64)[0] >> 1)
@@ -518,65 +480,3 @@ def _package_version() -> str:
     from diffaero_envs import __version__
 
     return __version__
-
-
-@contextlib.contextmanager
-def frozen(*modules: nn.Module) -> Iterator[None]:
-    """Disable parameter gradients of ``modules`` inside the block (restored afterwards).
-
-    Gradients still flow through the modules to their inputs.
-    """
-    params = [p for m in modules for p in m.parameters()]
-    flags = [p.requires_grad for p in params]
-    for p in params:
-        p.requires_grad_(False)
-    try:
-        yield
-    finally:
-        for p, f in zip(params, flags, strict=True):
-            p.requires_grad_(f)
-
-
-@torch.no_grad()
-def evaluate_policy(
-    policy: Callable[[Obs], Tensor], env: Any, episodes: int = 64, seed: int | None = None
-) -> dict[str, float]:
-    """Run ``policy`` on ``env`` until every env finished ``⌈episodes / N⌉`` episodes.
-
-    Each env contributes its first ``⌈episodes / N⌉`` episodes, so short (failed) episodes are
-    not over-represented. Recurrent networks inside ``policy`` restart at every episode.
-
-    Returns:
-        ``success_rate``, ``return`` (mean episode return), ``length`` (mean steps) and
-        ``episodes`` (the number of episodes averaged).
-
-    """
-    obs, _ = env.reset(seed=seed)
-    nets = recurrent_networks(policy) if isinstance(policy, nn.Module) else []
-    for net in nets:
-        net.reset_hidden()
-    n = int(env.num_envs)
-    rounds = max(1, math.ceil(episodes / n))
-    counts = torch.zeros(n, dtype=torch.long, device=obs_state(obs).device)
-    sums = {k: torch.zeros(n, device=counts.device) for k in ("success", "return", "length")}
-    max_steps = int(getattr(env, "max_episode_steps", 10_000) or 10_000)
-    for step in range(rounds * max_steps + 1):
-        obs, _, _, _, info = env.step(policy(obs))
-        take = info["_episode"] & (counts < rounds)
-        for k in sums:
-            value = info["episode"][k].float()
-            value = value.sum(-1) if value.ndim > 1 else value
-            sums[k] += torch.where(take, value, torch.zeros_like(value))
-        counts += info["_episode"].long()
-        for net in nets:
-            net.reset_hidden(info["reset_mask"])
-        if step % 16 == 15 and bool((counts >= rounds).all()):  # host sync every 16 steps
-            break
-    total = counts.clamp(max=rounds).sum().clamp_min(1)
-    out = {k: (v.sum() / total).item() for k, v in sums.items()}
-    return {
-        "success_rate": out["success"],
-        "return": out["return"],
-        "length": out["length"],
-        "episodes": float(total.item()),
-    }

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from diffaero_envs.learners.base import Learner, LearnerConfig, Rollout
+from diffaero_envs.learners.base import Learner, LearnerConfig
+from diffaero_envs.learners.rollout import Rollout
 
 
 @dataclass(frozen=True)

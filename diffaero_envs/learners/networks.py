@@ -58,14 +58,14 @@ class ObsLayout:
             self.state_dim = _flat_dim(space["state"])
             image = space.spaces.get("perception")
             self.image_shape = None if image is None else _image_shape(image)
-        elif isinstance(space, spaces.Box) and len(space.shape) == 1:
-            self.state_dim, self.image_shape = int(space.shape[0]), None
+        elif isinstance(space, spaces.Box) and len(space.shape) >= 1:
+            self.state_dim, self.image_shape = int(space.shape[-1]), None
         else:
             raise ValueError(
-                f"observation space must be a 1-D Box or a Dict(state, perception), got {space}"
+                f"observation space must be a Box (..., D) or a Dict(state, perception), "
+                f"got {space}"
             )
         self.is_dict = isinstance(space, spaces.Dict)
-        self.image_ndim = 0 if self.image_shape is None else len(space["perception"].shape)
 
     @property
     def image_dim(self) -> int:
@@ -86,18 +86,18 @@ class ObsLayout:
 
 
 def _flat_dim(space: spaces.Space) -> int:
-    if not isinstance(space, spaces.Box) or len(space.shape) != 1:
-        raise ValueError(f"the 'state' observation must be a 1-D Box, got {space}")
-    return int(space.shape[0])
+    if not isinstance(space, spaces.Box) or len(space.shape) < 1:
+        raise ValueError(f"the 'state' observation must be a Box (..., D), got {space}")
+    return int(space.shape[-1])
 
 
 def _image_shape(space: spaces.Space) -> tuple[int, int]:
     shape = tuple(space.shape)
-    if len(shape) == 3 and shape[0] == 1:
-        return shape[1], shape[2]
+    if len(shape) >= 3 and shape[-3] == 1:
+        return shape[-2], shape[-1]
     if len(shape) == 2:
         return shape[0], shape[1]
-    raise ValueError(f"'perception' must be a (1, H, W) or (H, W) Box, got shape {shape}")
+    raise ValueError(f"'perception' must be a (..., 1, H, W) or (H, W) Box, got shape {shape}")
 
 
 # ----------------------------------------------------------------------------------------------

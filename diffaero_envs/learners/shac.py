@@ -23,9 +23,10 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from diffaero_envs.learners.base import (
-    Learner,
-    LearnerConfig,
+from diffaero_envs.learners.base import Learner, LearnerConfig
+from diffaero_envs.learners.networks import Critic, Normalizer
+from diffaero_envs.learners.returns import short_horizon_actor_loss, td_lambda_targets
+from diffaero_envs.learners.rollout import (
     Obs,
     Rollout,
     critic_state,
@@ -33,8 +34,6 @@ from diffaero_envs.learners.base import (
     map_obs,
     stack_obs,
 )
-from diffaero_envs.learners.networks import Critic, Normalizer
-from diffaero_envs.learners.returns import short_horizon_actor_loss, td_lambda_targets
 
 
 @dataclass(frozen=True)

@@ -101,6 +101,33 @@ def test_multi_agent_and_dict_observations_learn_on_the_toy_env() -> None:
         assert after < 0.25 * before, (cls.__name__, kw, env_kw, before, after)
 
 
+@pytest.mark.parametrize(
+    ("env_id", "cls", "kw"),
+    [
+        ("DiffAero/ObstacleAvoidance-v0", SHA2C, {"encoder": "cnn"}),
+        ("DiffAero/ObstacleAvoidance-v0", SHAC, {"encoder": "rcnn", "rnn_hidden": 32}),
+        ("DiffAero/MultiAgentPositionControl-v0", SHAC, {"centralized_critic": True}),
+        ("DiffAero/MultiAgentPositionControl-v0", SHA2C, {}),
+    ],
+    ids=["oa-sha2c-cnn", "oa-shac-rcnn", "mapc-shac-central", "mapc-sha2c"],
+)
+def test_learners_on_perception_and_multi_agent_envs(env_id, cls, kw, tmp_path: Path) -> None:
+    if env_id not in gym.registry:
+        pytest.skip(f"{env_id} is not registered yet")
+    env = gym.make_vec(env_id, num_envs=8, seed=0)
+    learner = cls(env, rollout_steps=8, hidden_sizes=(32, 32), progress=False, **kw)
+    learner.learn(8 * 8 * 3)
+    log = learner.history[-1]
+    assert math.isfinite(log["actor_loss"]) and math.isfinite(log["critic_loss"])
+    assert torch.isfinite(_flat_params(learner)).all()
+    obs, _ = env.reset(seed=1)
+    with torch.no_grad():
+        action = learner.policy(obs)
+    assert action.shape == env.action_space.shape and float(action.abs().max()) <= 1.0
+    resumed = Learner.load(learner.save(tmp_path / "ckpt.pt"), env)
+    assert torch.equal(_flat_params(resumed), _flat_params(learner))
+
+
 # ----------------------------------------------------------------------------------------------
 # checkpoints, memory, finiteness
 # ----------------------------------------------------------------------------------------------
