@@ -10,11 +10,18 @@ the box and resets happen continuously) and ``random`` (uniform normalized actio
 the timed loop from a seeded generator). Each (dynamics, num_envs, mode) point runs in a fresh
 subprocess so that peak memory (``ru_maxrss``) and compile caches do not leak between points.
 
+Multi-agent grid (``--multi-agent``): MultiAgentPositionControl with 4 and 8 agents per world at
+1024 and 4096 worlds, reported as agent-steps per second, next to single-agent PositionControl
+timed in the same process (interleaved rounds, best round) at the same number of worlds (N envs)
+and of drones (N·n envs), with the cost per agent-step relative to both. Written to
+``results/fps_ma_<device>.json``. On a shared CPU add ``--threads 1 --cpu-time``.
+
 Usage::
 
     python benchmarks/fps.py                      # CPU grid, eager + compiled, writes results/
     python benchmarks/fps.py --device cuda --steps 2000
     python benchmarks/fps.py --quick              # small grid, for a smoke run
+    python benchmarks/fps.py --multi-agent        # agent-steps/s of the multi-agent task
 """
 
 from __future__ import annotations
@@ -33,6 +40,8 @@ import torch
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DYNAMICS = ("pmc", "pmd", "quad", "simple_quad")
+PC_ID = "DiffAero/PositionControl-v0"
+MA_ID = "DiffAero/MultiAgentPositionControl-v0"
 
 
 def machine_name(device: str) -> str:
@@ -56,36 +65,56 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def measure_point(
-    dynamics: str, num_envs: int, mode: str, device: str, steps: int, compile_: bool
-) -> dict:
-    """Time one configuration in this process (called inside the per-point subprocess)."""
+def make_stepper(
+    env_id: str, num_envs: int, mode: str, device: str, dynamics: str, **kwargs: object
+) -> tuple[object, object]:
+    """``(env, one_step)``: the env (``randomize=False``, seed 0) and a step of ``mode``.
+
+    ``one_step()`` returns the done mask; ``freefall`` is the zero physical action,
+    ``random`` uniform normalized actions from a seeded generator (drawn inside the step).
+    """
     import gymnasium as gym
 
     import diffaero_envs  # noqa: F401
 
-    torch.set_num_threads(max(1, os.cpu_count() or 1))
     env = gym.make_vec(
-        "DiffAero/PositionControl-v0",
-        num_envs=num_envs,
-        device=device,
-        dynamics=dynamics,
-        randomize=False,
-        seed=0,
-        compile=compile_,
-    )
-    core = env.unwrapped.core
+        env_id, num_envs=num_envs, device=device, dynamics=dynamics, randomize=False, seed=0,
+        **kwargs,
+    )  # fmt: skip
+    shape = env.action_space.shape  # [N, act] or, multi-agent, [N, n_agents, act]
     gen = torch.Generator(device=device).manual_seed(0)
-    zero_physical = torch.zeros(num_envs, core.action_dim, device=device)
+    zero_physical = torch.zeros(shape, device=device)
 
     def one_step() -> torch.Tensor:
         if mode == "freefall":
             _, _, term, trunc, _ = env.step_physical(zero_physical)
         else:
-            action = torch.rand((num_envs, core.action_dim), generator=gen, device=device) * 2 - 1
+            action = torch.rand(shape, generator=gen, device=device) * 2 - 1
             _, _, term, trunc, _ = env.step(action)
         return term | trunc
 
+    return env, one_step
+
+
+def _clock(cpu_time: bool):
+    """The process CPU clock (``--cpu-time``: robust to other processes) or the wall clock."""
+    return time.process_time if cpu_time else time.perf_counter
+
+
+def measure_point(
+    dynamics: str,
+    num_envs: int,
+    mode: str,
+    device: str,
+    steps: int,
+    compile_: bool,
+    threads: int | None = None,
+    cpu_time: bool = False,
+) -> dict:
+    """Time one configuration in this process (called inside the per-point subprocess)."""
+    torch.set_num_threads(threads or max(1, os.cpu_count() or 1))
+    clock = _clock(cpu_time)
+    env, one_step = make_stepper(PC_ID, num_envs, mode, device, dynamics, compile=compile_)
     with torch.no_grad():
         t_compile = time.perf_counter()
         env.reset(seed=0)
@@ -97,11 +126,11 @@ def measure_point(
         env.reset(seed=0)
         resets = torch.zeros((), device=device, dtype=torch.long)
         _sync(device)
-        start = time.perf_counter()
+        start = clock()
         for _ in range(steps):
             resets += one_step().sum()
         _sync(device)
-        seconds = time.perf_counter() - start
+        seconds = clock() - start
     return {
         "dynamics": dynamics,
         "num_envs": num_envs,
@@ -115,6 +144,74 @@ def measure_point(
         "resets_per_step": float(resets) / steps,
         "warmup_seconds": compile_s,
         "peak_memory_mb": _peak_memory_mb(device),
+    }
+
+
+def measure_multi_agent(
+    dynamics: str,
+    num_envs: int,
+    n_agents: int,
+    mode: str,
+    device: str,
+    steps: int,
+    rounds: int = 5,
+    threads: int | None = None,
+    cpu_time: bool = False,
+) -> dict:
+    """Multi-agent PC vs single-agent PC with N and N·n envs, timed in interleaved rounds.
+
+    The three envs live in this process; every round resets each (seed 0) and times ``steps``
+    steps of each in turn, so load changes on a shared machine hit all three alike. The best
+    round of each gives its nanoseconds per agent-step (the median is reported too).
+    """
+    torch.set_num_threads(threads or max(1, os.cpu_count() or 1))
+    clock = _clock(cpu_time)
+    cases = {
+        "ma": make_stepper(MA_ID, num_envs, mode, device, dynamics, n_agents=n_agents),
+        "pc_same_worlds": make_stepper(PC_ID, num_envs, mode, device, dynamics),
+        "pc_same_drones": make_stepper(PC_ID, num_envs * n_agents, mode, device, dynamics),
+    }
+    agents = {"ma": num_envs * n_agents, "pc_same_worlds": num_envs}
+    agents["pc_same_drones"] = num_envs * n_agents
+    times: dict[str, list[float]] = {k: [] for k in cases}
+    resets = 0.0
+    with torch.no_grad():
+        for env, one_step in cases.values():
+            env.reset(seed=0)
+            for _ in range(5):
+                one_step()
+        for _ in range(rounds):
+            for name, (env, one_step) in cases.items():
+                env.reset(seed=0)
+                count = torch.zeros((), device=device, dtype=torch.long)
+                _sync(device)
+                start = clock()
+                for _ in range(steps):
+                    count += one_step().sum()
+                _sync(device)
+                times[name].append(clock() - start)
+                if name == "ma":
+                    resets = float(count) / steps
+    ns = {k: min(v) / (steps * agents[k]) * 1e9 for k, v in times.items()}
+    median = {k: sorted(v)[len(v) // 2] / (steps * agents[k]) * 1e9 for k, v in times.items()}
+    return {
+        "dynamics": dynamics,
+        "num_envs": num_envs,
+        "n_agents": n_agents,
+        "mode": mode,
+        "device": device,
+        "steps": steps,
+        "rounds": rounds,
+        "clock": "process" if cpu_time else "wall",
+        "agent_steps_per_s": 1e9 / ns["ma"],
+        "ns_per_agent_step": ns["ma"],
+        "ns_per_agent_step_median": median["ma"],
+        "pc_same_worlds_ns": ns["pc_same_worlds"],
+        "pc_same_drones_ns": ns["pc_same_drones"],
+        "vs_pc_same_worlds": ns["ma"] / ns["pc_same_worlds"],
+        "vs_pc_same_drones": ns["ma"] / ns["pc_same_drones"],
+        "vs_pc_same_drones_median": median["ma"] / median["pc_same_drones"],
+        "resets_per_step": resets,
     }
 
 
@@ -228,16 +325,50 @@ def main() -> None:
     )
     parser.add_argument("--memory-num-envs", type=int, default=4096)
     parser.add_argument("--quick", action="store_true", help="small grid: 1024/4096 envs, 50 steps")
+    parser.add_argument(
+        "--multi-agent",
+        action="store_true",
+        help="multi-agent grid (agent-steps/s, vs single-agent PC) instead of the PC grid",
+    )
+    parser.add_argument("--agents", type=int, nargs="+", default=[4, 8], help="--multi-agent")
+    parser.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: all cores)"
+    )
+    parser.add_argument(
+        "--cpu-time",
+        action="store_true",
+        help="CPU device: time with the process CPU clock (shared machines; use --threads 1)",
+    )
     parser.add_argument("--out", default=None, help="output stem (default results/fps_<device>)")
     parser.add_argument(
         "--point", nargs=5, metavar=("DYN", "N", "MODE", "COMPILE", "STEPS"), help=argparse.SUPPRESS
     )
     parser.add_argument("--memory-point", nargs=2, metavar=("DYN", "N"), help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--ma-point",
+        nargs=5,
+        metavar=("DYN", "N", "AGENTS", "MODE", "STEPS"),
+        help=argparse.SUPPRESS,
+    )
     args = parser.parse_args()
 
     if args.point:
         dyn, n, mode, comp, steps = args.point
-        print(json.dumps(measure_point(dyn, int(n), mode, args.device, int(steps), comp == "1")))
+        r = measure_point(
+            dyn, int(n), mode, args.device, int(steps), comp == "1", args.threads, args.cpu_time
+        )
+        print(json.dumps(r))
+        return
+    if args.ma_point:
+        dyn, n, agents, mode, steps = args.ma_point
+        r = measure_multi_agent(
+            dyn, int(n), int(agents), mode, args.device, int(steps),
+            threads=args.threads, cpu_time=args.cpu_time,
+        )  # fmt: skip
+        print(json.dumps(r))
+        return
+    if args.multi_agent:
+        run_multi_agent(args)
         return
     if args.memory_point:
         dyn, n = args.memory_point
@@ -255,6 +386,7 @@ def main() -> None:
                         continue
                     r = _run_subprocess(
                         [
+                            *_thread_args(args),
                             "--device",
                             args.device,
                             "--point",
@@ -299,6 +431,61 @@ def main() -> None:
     stem.with_suffix(".json").write_text(json.dumps(payload, indent=2))
     plot(results, stem.with_suffix(".png"), f"diffaero_envs PositionControl FPS — {machine}")
     print(f"wrote {stem.with_suffix('.json')} and {stem.with_suffix('.png')}")
+
+
+def _thread_args(args: argparse.Namespace) -> list[str]:
+    """Options forwarded to the per-point subprocesses."""
+    out = [] if args.threads is None else ["--threads", str(args.threads)]
+    return out + (["--cpu-time"] if args.cpu_time else [])
+
+
+def run_multi_agent(args: argparse.Namespace) -> None:
+    """Agent-steps/s of MultiAgentPositionControl and the cost per agent-step vs single-agent PC.
+
+    Each (dynamics, N worlds, n agents, mode) runs in a fresh subprocess that times, in
+    interleaved rounds, the multi-agent env and two single-agent PositionControl baselines: N
+    envs (the same world count) and N·n envs (the same drone count). ``vs_pc_same_worlds`` /
+    ``vs_pc_same_drones`` are ratios of nanoseconds per agent-step (1.0 = as cheap per drone
+    as single-agent PC).
+    """
+    dynamics = args.dynamics if args.dynamics != list(DYNAMICS) else ["pmc"]
+    num_envs = args.num_envs if args.num_envs != [256, 1024, 4096, 8192] else [1024, 4096]
+    steps = 20 if args.quick else max(1, args.steps // 4)  # per round; 5 rounds
+    results = []
+    for dyn in dynamics:
+        for n in num_envs:
+            for mode in args.modes:
+                for agents in args.agents:
+                    r = _run_subprocess(
+                        [*_thread_args(args), "--device", args.device]
+                        + ["--ma-point", dyn, str(n), str(agents), mode, str(steps)]
+                    )
+                    results.append(r)
+                    print(
+                        f"{dyn:12s} N={n:5d} agents={agents} {mode:8s} "
+                        f"{r['agent_steps_per_s'] / 1e6:7.3f} M agent-steps/s  "
+                        f"{r['ns_per_agent_step']:6.0f} ns/agent-step  vs PC: "
+                        f"{r['vs_pc_same_worlds']:.2f}x (N envs), "
+                        f"{r['vs_pc_same_drones']:.2f}x (N*n envs)  "
+                        f"resets/step {r['resets_per_step']:6.1f}",
+                        flush=True,
+                    )
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    stem = Path(args.out) if args.out else RESULTS / f"fps_ma_{args.device.split(':')[0]}"
+    payload = {
+        "benchmark": "MultiAgentPositionControl agent-steps/s vs PositionControl (SPEC.md 11)",
+        "machine": machine_name(args.device),
+        "device": args.device,
+        "torch": torch.__version__,
+        "dtype": "float32",
+        "threads": args.threads or os.cpu_count(),
+        "clock": "process" if args.cpu_time else "wall",
+        "date": time.strftime("%Y-%m-%d"),
+        "command": "python benchmarks/fps.py " + " ".join(sys.argv[1:]),
+        "results": results,
+    }
+    stem.with_suffix(".json").write_text(json.dumps(payload, indent=2))
+    print(f"wrote {stem.with_suffix('.json')}")
 
 
 if __name__ == "__main__":

@@ -98,29 +98,38 @@ def run_library(library: str, args: argparse.Namespace, logdir: Path) -> dict[st
 
 
 def plot(payload: dict[str, Any], path: Path) -> None:
-    """Success rate vs env steps and vs training wall-clock, one line per library."""
+    """Success rate vs env steps and vs training wall-clock; return and episode length vs steps."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
-    for res in payload["results"]:
-        if "curve" not in res:
-            continue
-        steps = [0] + [p["env_steps"] for p in res["curve"]]
-        wall = [0.0] + [p["wall_s"] for p in res["curve"]]
-        succ = [res["before"]["success_rate"]] + [p["success_rate"] for p in res["curve"]]
-        axes[0].plot(steps, succ, marker="o", label=res["library"])
-        axes[1].plot(wall, succ, marker="o", label=res["library"])
-    axes[0].set_xlabel("env steps")
-    axes[1].set_xlabel("training wall-clock [s]")
-    axes[0].set_ylabel("success rate (deterministic policy)")
-    for ax in axes:
-        ax.axhline(0.95, color="grey", ls="--", lw=0.8)  # single-agent target (MAPPO: 0.8)
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
+    panels = [
+        (axes[0, 0], "env_steps", "success_rate", "env steps", "success rate"),
+        (axes[0, 1], "wall_s", "success_rate", "training wall-clock [s]", "success rate"),
+        (axes[1, 0], "env_steps", "return", "env steps", "mean episode return"),
+        (axes[1, 1], "env_steps", "length", "env steps", "mean episode length [steps]"),
+    ]
+    for ax, x_key, y_key, x_label, y_label in panels:
+        for res in payload["results"]:
+            if "curve" not in res or y_key not in res["before"]:
+                continue
+            xs = [0] + [p[x_key] for p in res["curve"]]
+            ys = [res["before"][y_key]] + [p[y_key] for p in res["curve"]]
+            ax.plot(xs, ys, marker="o", ms=3, label=res["library"])
+        if y_key == "success_rate":
+            ax.axhline(0.95, color="grey", ls="--", lw=0.8)  # single-agent target (MAPPO: 0.8)
+            ax.set_ylim(-0.05, 1.05)
+        ax.set_xlabel(x_label)
+        ax.set_ylabel(y_label)
         ax.grid(alpha=0.3)
-        ax.legend()
-    fig.suptitle(f"PPO on PositionControl (pmc) — {payload['machine']}", fontsize=9)
+        if ax.lines:
+            ax.legend(fontsize=8)
+    fig.suptitle(
+        f"PPO on PositionControl (pmc), deterministic evaluation — {payload['machine']}",
+        fontsize=9,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -15,7 +15,7 @@ import gymnasium as gym
 from diffaero_envs.core.single_env import DiffAeroEnv
 from diffaero_envs.core.vector_env import DiffAeroVectorEnv
 from diffaero_envs.tasks.base import Task
-from diffaero_envs.tasks.position_control import PositionControl
+from diffaero_envs.tasks.position_control import MultiAgentPositionControl, PositionControl
 from diffaero_envs.tasks.racing import Racing
 from diffaero_envs.tasks.racing_depth import RacingDepth
 
@@ -23,11 +23,22 @@ ENV_TABLE: dict[str, type[Task]] = {
     "DiffAero/PositionControl-v0": PositionControl,
     "DiffAero/Racing-v0": Racing,
     "DiffAero/RacingDepth-v0": RacingDepth,
+    "DiffAero/MultiAgentPositionControl-v0": MultiAgentPositionControl,
 }
 
 
 def make_single(env_id: str, **kwargs: Any) -> DiffAeroEnv:
-    """Entry point of ``gym.make(env_id)``: the one-world numpy view."""
+    """Entry point of ``gym.make(env_id)``: the one-world numpy view (single-agent ids only).
+
+    A multi-agent id has no one-world Gymnasium ``Env`` (a ``gym.Env`` has one scalar reward):
+    use ``gym.make_vec`` (batched ``[N, A, ...]`` tensors) or :func:`diffaero_envs.parallel_env`.
+    """
+    if getattr(ENV_TABLE[env_id], "multi_agent", False):
+        raise ValueError(
+            f"{env_id} is a multi-agent task and has no one-world gym.make view; use "
+            f"gym.make_vec({env_id!r}, num_envs=N, n_agents=...) for batched [N, A, ...] "
+            f"tensors, or diffaero_envs.parallel_env({env_id!r}) for the PettingZoo view"
+        )
     return DiffAeroEnv(ENV_TABLE[env_id], env_id=env_id, **kwargs)
 
 

@@ -153,8 +153,11 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             if args.eval_every and done_it % args.eval_every == 0:
                 curve.append({"env_steps": done_it * per_iter, "wall_s": train_s, **run_eval()})
                 bar.set_postfix(success=f"{curve[-1]['success_rate']:.2f}")
-    after = run_eval()
-    curve.append({"env_steps": done_it * per_iter, "wall_s": train_s, **after})
+    if curve and curve[-1]["env_steps"] == done_it * per_iter:  # just evaluated
+        after = {k: curve[-1][k] for k in before}
+    else:
+        after = run_eval()
+        curve.append({"env_steps": done_it * per_iter, "wall_s": train_s, **after})
     checkpoint = Path(args.logdir) / f"model_{runner.current_learning_iteration}.pt"
     runner.save(str(checkpoint))
     return {

@@ -138,8 +138,11 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             self.bar.close()
 
     model.learn(args.total_steps, callback=Progress())
-    after = run_eval()
-    curve.append({"env_steps": model.num_timesteps, "wall_s": clock["train"], **after})
+    if curve and curve[-1]["env_steps"] == model.num_timesteps:  # just evaluated
+        after = {k: curve[-1][k] for k in before}
+    else:
+        after = run_eval()
+        curve.append({"env_steps": model.num_timesteps, "wall_s": clock["train"], **after})
     out = Path(model.logger.get_dir() or args.logdir)
     model.save(out / "model.zip")
     venv.save(str(out / "vecnormalize.pkl"))

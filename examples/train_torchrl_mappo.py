@@ -64,7 +64,7 @@ def evaluate(
     seed: int,
     **env_kwargs: Any,
 ) -> dict[str, float]:
-    """Success rate and mean team return of the first episode of ``num_envs`` fresh worlds.
+    """Success rate, mean team return and length of the first episode of ``num_envs`` worlds.
 
     ``act`` maps stacked observations ``[N, A, D]`` to actions ``[N, A, act_dim]``.
     """
@@ -75,6 +75,7 @@ def evaluate(
     agents = env.possible_agents
     done = torch.zeros(num_envs, dtype=torch.bool, device=env.device)
     success, ret = torch.zeros_like(done), torch.zeros(num_envs, device=env.device)
+    length = torch.zeros(num_envs, device=env.device)
     for _ in range(env.max_cycles):
         action = act(torch.stack([obs[a] for a in agents], dim=1))
         obs, _, term, trunc, infos = env.step({a: action[:, i] for i, a in enumerate(agents)})
@@ -82,10 +83,15 @@ def evaluate(
         first = (term[agents[0]] | trunc[agents[0]]) & ~done
         success |= first & info["episode"]["success"]
         ret = torch.where(first, info["episode"]["return"].to(ret.dtype), ret)
+        length = torch.where(first, info["episode"]["length"].to(ret.dtype), length)
         done |= first
         if bool(done.all()):
             break
-    return {"success_rate": success.float().mean().item(), "return": ret.mean().item()}
+    return {
+        "success_rate": success.float().mean().item(),
+        "return": ret.mean().item(),
+        "length": length.mean().item(),
+    }
 
 
 class StateCritic(nn.Module):
@@ -246,8 +252,11 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             break
     bar.close()
     collector.shutdown()
-    after = run_eval()
-    curve.append({"env_steps": steps, "wall_s": train_s, **after})
+    if curve and curve[-1]["env_steps"] == steps:  # just evaluated
+        after = {k: curve[-1][k] for k in before}
+    else:
+        after = run_eval()
+        curve.append({"env_steps": steps, "wall_s": train_s, **after})
     writer.close()
     checkpoint = Path(args.logdir) / "checkpoint.pt"
     torch.save(

@@ -218,8 +218,11 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             break
     bar.close()
     collector.shutdown()
-    after = run_eval()
-    curve.append({"env_steps": steps, "wall_s": train_s, **after})
+    if curve and curve[-1]["env_steps"] == steps:  # just evaluated
+        after = {k: curve[-1][k] for k in before}
+    else:
+        after = run_eval()
+        curve.append({"env_steps": steps, "wall_s": train_s, **after})
     writer.close()
     checkpoint = Path(args.logdir) / "checkpoint.pt"
     torch.save(

@@ -28,6 +28,11 @@ class DiffAeroVectorEnv(VectorEnv):
     observation of its new episode; the terminal one is in ``info["final_obs"]`` with mask
     ``info["_final_obs"]``. ``info["diff_reward"]`` is the differentiable reward; see
     :class:`BatchedEnv` and DESIGN.md section 4 for every info key.
+
+    Multi-agent ids (``multi_agent`` is True) keep the agent axis: actions ``[N, A, act_dim]``,
+    observations ``[N, A, ...]``, ``reward`` and ``info["diff_reward"]`` per agent ``[N, A]``,
+    ``info["team_reward"]`` / ``info["team_diff_reward"]`` ``[N]``; ``single_*_space`` describe one
+    world (leading agent axis) and ``state_space`` the global state.
     """
 
     def __init__(self, task_cls: type[Task], env_id: str = "", **kwargs: Any) -> None:
@@ -36,6 +41,8 @@ class DiffAeroVectorEnv(VectorEnv):
         self.core = BatchedEnv(task_cls, config)
         self.num_envs = self.core.num_envs
         self.device = self.core.device
+        self.multi_agent = self.core.multi_agent
+        self.n_agents = self.core.n_agents
         mode = AutoresetMode.SAME_STEP if config.autoreset else AutoresetMode.DISABLED
         self.autoreset_mode = mode
         self.metadata = {"autoreset_mode": mode, "render_modes": [], "torch": True}
@@ -58,7 +65,7 @@ class DiffAeroVectorEnv(VectorEnv):
         return self.core.reset(seed=seed, options=options)
 
     def step(self, actions: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
-        """Step all envs with normalized actions ``[N, act_dim]`` in [-1, 1]."""
+        """Step all envs with normalized actions ``[N, act_dim]`` (``[N, A, act_dim]``)."""
         return self.core.step(actions)
 
     def step_physical(self, actions: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:

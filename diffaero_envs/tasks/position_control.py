@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,6 +15,7 @@ from diffaero_envs.math.rotations import (
     quat_to_euler_zyx,
     rotate_z_cs,
     soa_zeros,
+    stack_last,
 )
 from diffaero_envs.tasks.base import (
     StepOutcome,
@@ -174,10 +176,10 @@ class PositionControl(Task):
             terms["att"] = roll * roll + pitch * pitch
         return terms
 
-    def evaluate(
-        self, prev_state, state, task_state: PositionControlState, step_count: Tensor
-    ) -> StepOutcome:
-        """Termination (out of the box), truncation (time limit, arrival rule), both rewards."""
+    def geometry(
+        self, state, task_state: PositionControlState
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``(‖p − p*‖ with graph, detached, target velocity, out of the box [N, A])``."""
         offset = state.position - task_state.target  # graph-carrying, shared by every term
         dist_g = safe_norm(offset)
         dist = dist_g.detach()
@@ -185,7 +187,17 @@ class PositionControl(Task):
         tvel = -offset.detach() / (dist / task_state.v_max).clamp_min(1.0).unsqueeze(-1)
         px, py, pz = state.position.detach().abs().unbind(-1)
         out_of_box = torch.maximum(torch.maximum(px, py), pz) > self.config.half_size  # [N, A]
-        terminated = out_of_box.any(-1)
+        return dist_g, dist, tvel, out_of_box
+
+    def episode_end(
+        self, failed: Tensor, dist: Tensor, task_state: PositionControlState, step_count: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``(terminated, truncated, success, arrive_time)`` ``[N]`` (SPEC.md 7.1, 7.2).
+
+        ``failed`` ``[N, A]`` terminates the world if any agent failed; arrival needs every
+        agent within ``arrive_radius`` of its own target.
+        """
+        terminated = failed.any(-1)
         arrived = (dist < self.config.arrive_radius).all(-1)  # [N]
         now = step_count.to(self.dtype) * self.dt
         first = arrived & (task_state.arrive_time <= 0)
@@ -194,8 +206,326 @@ class PositionControl(Task):
         timeout = step_count >= self.max_steps
         truncated = (timeout | waited) & ~terminated
         success = arrived & truncated
+        return terminated, truncated, success, arrive_time
 
+    def evaluate(
+        self, prev_state, state, task_state: PositionControlState, step_count: Tensor
+    ) -> StepOutcome:
+        """Termination (out of the box), truncation (time limit, arrival rule), both rewards."""
+        dist_g, dist, tvel, out_of_box = self.geometry(state, task_state)
+        terminated, truncated, success, arrive_time = self.episode_end(
+            out_of_box, dist, task_state, step_count
+        )
         terms = self.terms(state, task_state, dist_g, tvel)
+        loss = weighted_sum(terms, self.loss_weights)
+        detached = {k: v.detach() for k, v in terms.items()}
+        reward = self.reward_constant - weighted_sum(detached, self.reward_weights)
+        new_task_state = PositionControlState(task_state.target, task_state.v_max, arrive_time)
+        return StepOutcome(
+            loss,
+            reward,
+            terms,
+            detached,
+            terminated,
+            truncated,
+            success,
+            new_task_state,
+            cache={"target_vel": tvel},
+        )
+
+
+# ----------------------------------------------------------------------------------------------
+# Multi-agent Position Control (SPEC.md 7.5)
+# ----------------------------------------------------------------------------------------------
+LATTICE_PER_AXIS = 5  # start cells: a 5 x 5 x 5 lattice spanning [-L + 0.5, L - 0.5]^3
+POS_BOUND = 1e4  # finite observation bound for relative positions [m]
+
+
+@dataclass(frozen=True)
+class MultiAgentPositionControlConfig(PositionControlConfig):
+    """Multi-agent Position Control options (SPEC.md 7.5); shared options on :class:`EnvConfig`."""
+
+    n_agents: int = 4  # drones per world (>= 2)
+    obs_frame: str = "world"  # multi-agent observations are in the world frame only
+    v_max_range: tuple[float, float] = (5.0, 5.0)  # speed cap of target_vel [m/s] (fixed: 5)
+    collision_radius: float = 0.3  # agents i, j collide when ‖p_i − p_j‖ < this [m]
+    formation_edge: float = 1.2  # edge of the regular n-gon of targets [m] (4 × 0.3)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        n = self.n_agents
+        if isinstance(n, bool) or not isinstance(n, int):
+            raise TypeError(f"n_agents must be an integer >= 2, got {n!r}")
+        cells = LATTICE_PER_AXIS**3
+        if not 2 <= n <= cells:
+            raise ValueError(
+                f"n_agents must be >= 2 for a multi-agent task (at most {cells}, one start "
+                f"cell each), got {n}; use DiffAero/PositionControl-v0 for a single drone"
+            )
+        if self.obs_frame != "world":
+            raise ValueError(
+                "multi-agent Position Control observes in the world frame only (SPEC.md 7.5); "
+                f"got obs_frame={self.obs_frame!r}"
+            )
+        check_positive(self, "collision_radius")
+        check_positive(self, "formation_edge")
+        spacing = (2.0 * self.half_size - 1.0) / (LATTICE_PER_AXIS - 1)
+        if spacing <= self.collision_radius:
+            raise ValueError(
+                f"half_size = {self.half_size} m gives start cells {spacing:.3f} m apart, not "
+                f"more than collision_radius = {self.collision_radius} m; enlarge half_size"
+            )
+        if self.formation_radius >= self.half_size:
+            raise ValueError(
+                f"the target polygon of {n} agents with edge {self.formation_edge} m has radius "
+                f"{self.formation_radius:.3f} m, outside the box (half_size {self.half_size} m)"
+            )
+
+    @property
+    def formation_radius(self) -> float:
+        """Circumradius of the target polygon: ``edge / (2 sin(π / n))`` [m]."""
+        return self.formation_edge / (2.0 * math.sin(math.pi / self.n_agents))
+
+
+# Weights of SPEC.md 7.5, per agent: (loss weights, reward weights, reward constant C).
+MA_WEIGHTS = {
+    "point_mass": (
+        {"vel": 1.0, "jerk": 1e-4, "pos": 1.0, "coll": 5.0},
+        {"vel": 1.0, "jerk": 0.005, "pos": 1.0, "coll": 16.0},
+        4.0,
+    ),
+    "quadrotor": (
+        {"vel": 1.0, "jerk": 0.001, "pos": 3.0, "att": 0.1, "coll": 5.0},
+        {"vel": 1.0, "jerk": 0.001, "pos": 3.0, "att": 0.1, "coll": 16.0},
+        4.0,
+    ),
+}
+
+
+def observation_gather_index(n: int) -> tuple[list[int], list[int]]:
+    """Column indices ``(a, b)`` of the observation gathers (construction time).
+
+    ``F`` is one world's feature row ``[target_vel (3n), q (4n), v (3n), p (3n), p* (3n)]``
+    (agent-major inside each block). Agent i's observation (SPEC.md 7.5) is ``F[a_i]`` with
+    ``F[b_i]`` subtracted from its relative part (the last ``9n − 6`` entries): every agent's
+    observation comes from two gathers of F, for all worlds at once.
+    """
+    tvel, quat, vel, pos, tgt = 0, 3 * n, 7 * n, 10 * n, 13 * n
+    a: list[int] = []
+    b: list[int] = []
+    for i in range(n):
+        others = [j for j in range(n) if j != i]
+        a += [tvel + k for k in range(3 * n)]
+        a += [quat + 4 * i + c for c in range(4)] + [vel + 3 * i + c for c in range(3)]
+        for block, base, minus in ((others, pos, pos), (others, vel, vel), (range(n), tgt, pos)):
+            for j in block:
+                a += [base + 3 * j + c for c in range(3)]
+                b += [minus + 3 * i + c for c in range(3)]
+    return a, b
+
+
+def distinct_cells(u: Tensor, n_cells: int) -> Tensor:
+    """Distinct cells ``[N, n]``, uniform over the ordered n-subsets of ``range(n_cells)``.
+
+    ``u`` ``[N, n]`` are uniform draws. They become a Lehmer code ``e_k = floor(u_k (M − k))``
+    (``e_k`` uniform in ``{0, …, M − 1 − k}``, M = ``n_cells``): agent k gets the ``e_k``-th
+    smallest cell not taken by agents ``0 … k − 1``, decoded by insertion from the right. The
+    code is a bijection onto ordered n-subsets, so the result has the law of the n smallest of
+    M i.i.d. uniform keys (SPEC.md 7.5; up to the float resolution of ``u``) from n draws
+    instead of M and O(n²) work instead of a top-k over M keys per world (on the CPU, drawing
+    and ranking ``[4096, 125]`` keys costs more than a whole Position Control step). The decode
+    runs n − 1 insertion rounds, each vectorized over all worlds: a fixed, small number of ops,
+    like integrator stages.
+    """
+    n = u.shape[1]
+    span = n_cells - torch.arange(n, device=u.device)  # M − k
+    cells = torch.minimum((u * span).long(), span - 1)  # [N, n] Lehmer code
+    for k in range(n - 2, -1, -1):  # insertion rounds (n − 1 of them), not a loop over envs
+        later = cells[:, k + 1 :]
+        cells[:, k + 1 :] = later + (later >= cells[:, k : k + 1])
+    return cells
+
+
+class MultiAgentPositionControl(PositionControl):
+    """Multi-agent Position Control (``DiffAero/MultiAgentPositionControl-v0``, SPEC.md 7.5).
+
+    Description:
+        ``n_agents`` drones per world fly from distinct cells of a 5×5×5 start lattice to the
+        vertices of a regular polygon (a formation) without colliding with each other. Every
+        dynamics model works; all agents of a world share the model, each draws its own
+        parameters.
+
+    Observation (per agent i, world frame, ``12 n + 1`` values, 49 for n = 4):
+
+        ==========================  ======  ===========================================  ====
+        block                       size    meaning                                      grad
+        ==========================  ======  ===========================================  ====
+        ``target_vel`` of all       3n      every agent's target velocity, agent order   no
+        ``q_i``                     4       own attitude, wxyz (point masses: no grad)   yes
+        ``v_i``                     3       own velocity [m/s]                           yes
+        ``p_j − p_i``, j ≠ i        3(n−1)  relative positions, increasing j [m]         yes
+        ``v_j − v_i``, j ≠ i        3(n−1)  relative velocities [m/s]                    yes
+        ``p*_j − p_i``, all j       3n      every target relative to agent i [m]         yes
+        ==========================  ======  ===========================================  ====
+
+        ``last_action_in_obs`` appends agent i's last normalized action.
+
+    Global state (``13 n + 6``, for centralized critics; ``info["state"]``, ``state()``):
+        ``[p_k, q_k, v_k]`` for every agent k (10n; p and q detached), all targets (3n), then
+        ``(L, −L, L, −L, L, −L)``.
+
+    Action: per agent, the dynamics model's normalized action; the env takes ``[N, n, A]``.
+
+    Reward terms (per agent, ``[N, n]``): the Position Control terms (``vel``, ``jerk``,
+    ``pos``, quads also ``att``) plus ``coll`` = [agent i is closer than ``collision_radius``
+    to another agent]; weights of SPEC.md 7.5 (loss ``coll`` 5, reward ``coll`` 16, C = 4).
+    ``info["team_reward"]`` and ``info["team_diff_reward"]`` sum over agents.
+
+    Starting state: hover at n distinct cells of the lattice, uniformly random and in random
+    agent order, with the law of the n smallest of 125 uniform keys (:func:`distinct_cells`).
+    Targets: the n-gon in z = 0 around the origin with edge ``formation_edge`` (1.2 m), vertex
+    k at angle ``2πk/n + φ``, ``φ ~ U[0, 2π/n)``.
+
+    Episode end (all agents together): terminated on any inter-agent collision or any agent with
+    ``|p_k| > L``; truncated at the time limit (20 s) or ``wait_before_truncate`` (5 s) after
+    every agent is within 0.5 m of its target; success = all arrived ∧ truncated.
+
+    Arguments (:class:`MultiAgentPositionControlConfig`, plus every shared option):
+        ``n_agents`` (4), ``collision_radius`` (0.3 m), ``formation_edge`` (1.2 m),
+        ``v_max_range`` ((5, 5) m/s), ``half_size`` (L = 10 m), ``max_time`` (20 s),
+        ``arrive_radius`` (0.5 m), ``wait_before_truncate`` (5 s); ``obs_frame`` is ``"world"``.
+
+    Interfaces: ``diffaero_envs.parallel_env(id, n_agents=n)`` (PettingZoo, one world or
+    ``num_envs=N`` worlds) and ``gym.make_vec(id, num_envs=N, n_agents=n)`` (tensors
+    ``[N, n, ...]``). ``gym.make(id)`` raises: a one-world ``gym.Env`` has one scalar reward.
+
+    Gradient notes: ``coll`` is an indicator (no gradient); the other terms and the
+    relative blocks carry the graph through the shared dynamics, so each agent's
+    ``diff_reward`` depends on its own earlier actions only.
+
+    Version history: v0 — first release.
+    """
+
+    config_cls = MultiAgentPositionControlConfig
+    multi_agent = True
+    pettingzoo_name = "position_control_v0"
+
+    def __init__(self, config: MultiAgentPositionControlConfig, model, device, dtype) -> None:
+        super().__init__(config, model, device, dtype)
+        n = self.n_agents = int(config.n_agents)
+        self.loss_weights, self.reward_weights, self.reward_constant = MA_WEIGHTS[model.family]
+        self.obs_dim = 12 * n + 1 + (self.act_dim if config.last_action_in_obs else 0)
+        self.state_dim = 13 * n + 6
+        kw = {"device": device, "dtype": dtype}
+        # construction-time tables (Python loops here run once, never in step/reset)
+        gather_a, gather_b = observation_gather_index(n)
+        self._gather_a = torch.tensor(gather_a, device=device)
+        self._gather_b = torch.tensor(gather_b, device=device)
+        pair_i, pair_j = torch.triu_indices(n, n, 1, device=device)  # every pair i < j
+        self._pair_i, self._pair_j = pair_i, pair_j
+        incidence = torch.zeros(pair_i.numel(), n, **kw)  # pair -> its two agents
+        rows = torch.arange(pair_i.numel(), device=device)
+        incidence[rows, pair_i] = 1.0
+        incidence[rows, pair_j] = 1.0
+        self._incidence = incidence
+        span = config.half_size - 0.5
+        axis = torch.linspace(-span, span, LATTICE_PER_AXIS, **kw)
+        self._lattice = torch.cartesian_prod(axis, axis, axis).T.contiguous()  # [3, 125]
+        self._angles = torch.arange(n, **kw) * (2.0 * math.pi / n)  # [n]
+        self._radius = config.formation_radius
+        L = config.half_size
+        self._box = torch.tensor([L, -L, L, -L, L, -L], **kw)
+        self._coll_sq = config.collision_radius**2
+
+    # -- spaces -----------------------------------------------------------------------------
+    def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds per block: ±v_max, ±1 (q), ±1e3 m/s, ±1e4 m, ±2e3 m/s, ±1e4 m (, ±1)."""
+        n, vmax = self.n_agents, float(self.config.v_max_range[1])
+        blocks = [
+            np.full(3 * n, vmax),
+            np.ones(4),
+            np.full(3, VEL_BOUND),
+            np.full(3 * (n - 1), POS_BOUND),
+            np.full(3 * (n - 1), 2.0 * VEL_BOUND),
+            np.full(3 * n, POS_BOUND),
+        ]
+        if self.config.last_action_in_obs:
+            blocks.append(np.ones(self.act_dim))
+        high = np.concatenate(blocks).astype(np.float32)
+        return -high, high
+
+    # -- episodes ---------------------------------------------------------------------------
+    def episode_noise(self, generator: torch.Generator, num_envs: int) -> Tensor:
+        """Uniform draws ``[N, 2 + n]``: polygon angle, speed cap, start cells."""
+        shape = (num_envs, 2 + self.n_agents)
+        return torch.rand(shape, generator=generator, device=self.device, dtype=self.dtype)
+
+    def episodes_from_noise(self, u: Tensor) -> tuple[Tensor, PositionControlState]:
+        """Starts at n distinct lattice cells; targets on the randomly rotated polygon."""
+        num_envs, n = u.shape[0], self.n_agents
+        cells = distinct_cells(u[:, 2:], self._lattice.shape[1])  # [N, n]
+        start = self._lattice[:, cells].movedim(0, -1)  # [N, n, 3], component-major
+        angle = self._angles + u[:, :1] * (2.0 * math.pi / n)  # [N, n]
+        x, y = self._radius * torch.cos(angle), self._radius * torch.sin(angle)
+        target = stack_last((x, y, torch.zeros_like(x)))
+        lo, hi = self.config.v_max_range
+        v_max = (lo + (hi - lo) * u[:, 1:2]).expand(num_envs, n).contiguous()
+        arrive = torch.zeros(num_envs, device=u.device, dtype=u.dtype)
+        return start, PositionControlState(target, v_max, arrive)
+
+    # -- observations -----------------------------------------------------------------------
+    def observe(
+        self, state, task_state: PositionControlState, last_action: Tensor | None, cache=None
+    ) -> Tensor:
+        """The per-agent observation of SPEC.md 7.5, ``[N, n, 12 n + 1]``."""
+        p, num_envs, n = state.position, state.position.shape[0], self.n_agents
+        if cache is None:
+            tvel = target_velocity(p, task_state.target, task_state.v_max)
+        else:
+            tvel = cache["target_vel"]
+        quat = state.quat.detach() if self.point_mass else state.quat
+        blocks = (tvel, quat, state.velocity, p, task_state.target)
+        features = torch.cat([x.reshape(num_envs, -1) for x in blocks], dim=-1)  # [N, 16 n]
+        obs = features.index_select(1, self._gather_a).view(num_envs, n, -1)
+        # the relative blocks, in place (no third obs-sized buffer)
+        relative = features.index_select(1, self._gather_b).view(num_envs, n, -1)
+        obs[..., 3 * n + 7 :].sub_(relative)
+        if self.config.last_action_in_obs:
+            obs = torch.cat([obs, last_action], dim=-1)
+        return obs
+
+    def privileged_state(self, state, task_state: PositionControlState) -> Tensor:
+        """Global state ``[N, 13 n + 6]``: all ``[p, q, v]``, all targets, the box bounds."""
+        num_envs = state.position.shape[0]
+        agents = torch.cat([state.position.detach(), state.quat.detach(), state.velocity], -1)
+        return torch.cat(
+            [
+                agents.reshape(num_envs, -1),
+                task_state.target.reshape(num_envs, -1),
+                self._box.expand(num_envs, 6),
+            ],
+            dim=-1,
+        )
+
+    # -- rewards and events -----------------------------------------------------------------
+    def collisions(self, position: Tensor) -> Tensor:
+        """Agent i collided: ``min_{j≠i} ‖p_j − p_i‖ < collision_radius``, ``[N, n]`` bool."""
+        p = position.detach().movedim(-1, 0)  # [3, N, n] (contiguous: component-major state)
+        d = p.index_select(2, self._pair_i) - p.index_select(2, self._pair_j)  # [3, N, pairs]
+        close = (d * d).sum(0) < self._coll_sq  # [N, pairs]
+        return (close.to(self._incidence.dtype) @ self._incidence) > 0
+
+    def evaluate(
+        self, prev_state, state, task_state: PositionControlState, step_count: Tensor
+    ) -> StepOutcome:
+        """Termination (collision, out of the box), truncation, per-agent rewards."""
+        dist_g, dist, tvel, out_of_box = self.geometry(state, task_state)
+        collided = self.collisions(state.position)
+        terminated, truncated, success, arrive_time = self.episode_end(
+            out_of_box | collided, dist, task_state, step_count
+        )
+        terms = self.terms(state, task_state, dist_g, tvel)
+        terms["coll"] = collided.to(dist.dtype)
         loss = weighted_sum(terms, self.loss_weights)
         detached = {k: v.detach() for k, v in terms.items()}
         reward = self.reward_constant - weighted_sum(detached, self.reward_weights)

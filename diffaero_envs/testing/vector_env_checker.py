@@ -4,7 +4,8 @@ Gymnasium ships ``check_env`` for single envs only; this module checks the contr
 batched, torch-native vector envs of this package (and of user tasks built on it):
 
 * spaces vs returned values: shapes, dtypes, devices and bounds of the observation, the reward
-  ``[N]`` float, ``terminated``/``truncated`` ``[N]`` bool and never both true;
+  ``[N]`` float (``[N, A]`` per agent for an env with ``multi_agent = True``; episode returns
+  are then team sums), ``terminated``/``truncated`` ``[N]`` bool and never both true;
 * ``metadata["autoreset_mode"]`` is an :class:`~gymnasium.vector.AutoresetMode`;
 * autoreset semantics (same-step: ``info["_final_obs"]`` equals ``terminated | truncated``,
   ``info["final_obs"]`` differs from the returned observation for reset rows and equals it for
@@ -181,7 +182,7 @@ def _check_rollout(
             obs, reward, terminated, truncated, info = _check_step(env, out, device, where)
             done = terminated | truncated
             count = count + 1
-            ret = ret + reward.to(torch.float64)
+            ret = ret + reward.to(torch.float64).reshape(n, -1).sum(-1)  # team sum
             if mode is AutoresetMode.SAME_STEP:
                 _check_same_step(env, obs, info, done, count, ret, device, where)
                 if isinstance(limit, int):
@@ -226,7 +227,7 @@ def _check_step(env: Any, out: Any, device: torch.device, where: str) -> tuple:
     )
     obs, reward, terminated, truncated, info = out
     _check_obs(env, obs, device, f"{where} obs")
-    _check_tensor(reward, (n,), None, device, f"{where} reward")
+    _check_tensor(reward, _reward_shape(env), None, device, f"{where} reward")
     _require(
         reward.is_floating_point(), f"{where}: reward must be floating point, got {reward.dtype}"
     )
@@ -470,6 +471,13 @@ def _config_flag(env: Any, name: str) -> bool:
     unwrapped = getattr(env, "unwrapped", env)
     config = getattr(getattr(unwrapped, "core", None), "config", None)
     return bool(getattr(config, name, getattr(unwrapped, name, False)))
+
+
+def _reward_shape(env: Any) -> tuple[int, ...]:
+    """``(N,)``, or ``(N, A)`` for a multi-agent env (per-agent rewards)."""
+    if getattr(env, "multi_agent", False):
+        return (env.num_envs, int(env.n_agents))
+    return (env.num_envs,)
 
 
 def _env_device(env: Any) -> torch.device:

@@ -72,6 +72,11 @@ ALLOWED: dict[tuple[str, str, str], tuple[int | None, str]] = {
     # The one-world numpy view (gym.make) converts to numpy and Python scalars by design: its
     # step/reset are the numpy boundary, one world on the CPU.
     ("core/single_env.py", "*", "*"): (None, "numpy boundary of the one-world view"),
+    # The one-world PettingZoo view (num_envs=None) converts each step to numpy and Python
+    # scalars by design; its batched extension stays scanned.
+    ("core/parallel_env.py", "DiffAeroParallelEnv._world_out", "*"): (None, "numpy boundary"),
+    ("core/parallel_env.py", "_numpy", "*"): (None, "numpy boundary of the one-world view"),
+    ("core/parallel_env.py", "DiffAeroParallelEnv.reset", "int()"): (1, "numpy seed -> int"),
     # Config-time integer: max_steps reads the frozen config (Python numbers, no tensor).
     ("tasks/base.py", "Task.max_steps", "int()"): (2, "config arithmetic"),
 }
