@@ -96,16 +96,7 @@ class RslRlVecEnv(_rsl_env.VecEnv):
 
     @episode_length_buf.setter
     def episode_length_buf(self, value: Tensor) -> None:
-        # The core's counters are a frozen dataclass; replace the step counter functionally.
-        # TODO(core): use a public ``BatchedEnv.step_count`` setter once the core has one.
-        counters = self.core.counters
-        value = torch.as_tensor(value, device=self.device).to(counters.step_count.dtype)
-        if value.shape != counters.step_count.shape:
-            raise ValueError(
-                f"episode_length_buf must have shape {tuple(counters.step_count.shape)}, "
-                f"got {tuple(value.shape)}"
-            )
-        self.core.counters = dataclasses.replace(counters, step_count=value.clone())
+        self.core.step_count = value
 
     def get_observations(self) -> TensorDict:
         """The latest observation groups (no reset, no step)."""

@@ -165,8 +165,24 @@ class BatchedEnv:
 
     @property
     def step_count(self) -> Tensor:
-        """Steps taken in each env's current episode ``[N]`` (long)."""
+        """Steps taken in each env's current episode ``[N]`` (long); settable (rsl_rl does)."""
         return self.counters.step_count
+
+    @step_count.setter
+    def step_count(self, value: Tensor) -> None:
+        value = torch.as_tensor(value, device=self.device)
+        if (
+            value.shape != (self.num_envs,)
+            or value.dtype.is_floating_point
+            or value.dtype == torch.bool
+        ):
+            raise ValueError(
+                f"step_count must be an integer tensor of shape ({self.num_envs},), "
+                f"got {value.dtype} {tuple(value.shape)}"
+            )
+        if bool(((value < 0) | (value >= self.max_steps)).any()):  # setter, not the step path
+            raise ValueError(f"step_count values must lie in [0, {self.max_steps})")
+        self.counters = dataclasses.replace(self.counters, step_count=value.long().clone())
 
     @property
     def episode_return(self) -> Tensor:

@@ -69,6 +69,9 @@ ALLOWED: dict[tuple[str, str, str], tuple[int | None, str]] = {
     # reset(seed=...): the seed is a Python int handed to torch.Generator.manual_seed.
     ("core/batched_env.py", "BatchedEnv.reset", "int()"): (2, "Python seed, not a tensor"),
     ("core/vector_env.py", "DiffAeroVectorEnv.reset", "int()"): (1, "numpy seed -> Python int"),
+    # The step_count setter (rsl_rl's episode_length_buf) validates its input; not the step path.
+    ("core/batched_env.py", "BatchedEnv.step_count", "bool()"): (1, "setter input check"),
+    ("core/batched_env.py", "BatchedEnv.step_count", "if-tensor"): (1, "setter input check"),
     # The one-world numpy view (gym.make) converts to numpy and Python scalars by design: its
     # step/reset are the numpy boundary, one world on the CPU.
     ("core/single_env.py", "*", "*"): (None, "numpy boundary of the one-world view"),
