@@ -77,7 +77,8 @@ def run_one(args: argparse.Namespace, algo: str, dynamics: str) -> dict:
     eval_env = gym.make_vec(args.env, num_envs=args.eval_episodes, seed=10_000, **kwargs)
     learner = ALGORITHMS[algo](env, seed=args.seed, progress=False, log_interval=10)
     per_chunk = learner.steps_per_iteration * args.eval_every
-    curve, elapsed, hits = [], 0.0, 0
+    untrained = learner.evaluate(eval_env, args.eval_episodes, seed=7)
+    curve, elapsed, hits = [{"env_steps": 0, "time_s": 0.0, **untrained}], 0.0, 0
     reached = None
     while elapsed < args.budget_s:
         start = time.perf_counter()
@@ -121,9 +122,9 @@ def plot(payload: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     for run in payload["runs"]:
         label = f"{run['algorithm']} / {run['dynamics']}"
-        steps = [0] + [p["env_steps"] for p in run["curve"]]
-        times = [0.0] + [p["time_s"] for p in run["curve"]]
-        success = [0.0] + [p["success_rate"] for p in run["curve"]]
+        steps = [p["env_steps"] for p in run["curve"]]
+        times = [p["time_s"] for p in run["curve"]]
+        success = [p["success_rate"] for p in run["curve"]]
         axes[0].plot(steps, success, marker=".", label=label)
         axes[1].plot(times, success, marker=".", label=label)
     for ax, xlabel in zip(axes, ("env steps", "training time [s]"), strict=True):

@@ -254,3 +254,25 @@ def test_quickstart_writes_curve_gif_and_checkpoint(tmp_path: Path) -> None:
     gif = (tmp_path / "policy.gif").read_bytes()
     assert gif[:6] in (b"GIF87a", b"GIF89a") and len(gif) > 1000
     assert SHAC.load(tmp_path / "shac.pt", _pc(4)).iteration > 0
+
+
+def test_learning_benchmark_smoke(tmp_path: Path) -> None:
+    """One tiny run end to end: JSON with the machine named and the curve, and a PNG."""
+    import json
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "learning.py"
+    stem = tmp_path / "learning"
+    cmd = [sys.executable, str(script), "--algos", "bptt", "--num-envs", "8", "--budget-s", "0.1"]
+    cmd += ["--eval-every", "1", "--eval-episodes", "8", "--out", str(stem)]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    payload = json.loads(stem.with_suffix(".json").read_text())
+    assert payload["machine"] and payload["git_sha"] and payload["torch"]
+    (run,) = payload["runs"]
+    steps = [p["env_steps"] for p in run["curve"]]
+    assert run["algorithm"] == "bptt" and len(steps) >= 2  # the untrained point, then chunks
+    assert steps == [8 * 32 * i for i in range(len(steps))]
+    assert all(0.0 <= p["success_rate"] <= 1.0 for p in run["curve"])
+    assert stem.with_suffix(".png").stat().st_size > 1000
