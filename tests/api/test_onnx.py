@@ -1,0 +1,316 @@
+"""ONNX export (SPEC.md 10): onnxruntime parity, simulator success rate, contract, errors.
+
+Each architecture is exported once per module (exports take seconds); networks are small.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+pytest.importorskip("onnx")
+ort = pytest.importorskip("onnxruntime")
+pytest.importorskip("onnxscript")
+
+import diffaero_envs  # noqa: E402,F401
+from diffaero_envs.dynamics.point_mass import point_mass_attitude  # noqa: E402
+from diffaero_envs.export import (  # noqa: E402
+    ExportError,
+    evaluate_onnx,
+    export_onnx,
+    load_contract,
+    observation_inputs,
+    policy_inputs,
+    world_to_action_frame,
+)
+from diffaero_envs.learners import evaluate_policy  # noqa: E402
+from diffaero_envs.learners.networks import Actor, Network  # noqa: E402
+
+TOL = 1e-5
+HIDDEN = 32  # GRU width of the test networks (SPEC default 512; the width is a parameter)
+
+# arch -> (env id, env kwargs, encoder, stochastic)
+CASES = {
+    "mlp": (
+        "DiffAero/PositionControl-v0",
+        {"dynamics": "quad", "last_action_in_obs": True},
+        "mlp",
+        False,
+    ),
+    "cnn": ("DiffAero/ObstacleAvoidance-v0", {"imu_in_obs": True}, "cnn", True),
+    "rnn": ("DiffAero/PositionControl-v0", {"obs_frame": "world"}, "rnn", True),
+    "rcnn": ("DiffAero/ObstacleAvoidance-v0", {}, "rcnn", False),
+}
+
+
+def _make_env(arch: str, num_envs: int = 7):
+    env_id, kw, _, _ = CASES[arch]
+    return gym.make_vec(env_id, num_envs=num_envs, seed=0, **kw)
+
+
+def _session(path: Path):
+    # one non-spinning thread: ORT's spinning pool would starve the PyTorch reference
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+class Exported:
+    """One exported architecture: env, actor, paths, sessions."""
+
+    def __init__(self, arch: str, root: Path) -> None:
+        _, _, encoder, stochastic = CASES[arch]
+        self.arch = arch
+        self.env = _make_env(arch)
+        gen = torch.Generator().manual_seed(1)
+        net = Network(
+            self.env.single_observation_space, self.env.single_action_space.shape[-1], encoder,
+            hidden_sizes=(32,), rnn_hidden=HIDDEN, generator=gen, out_gain=1.0,
+        )  # fmt: skip
+        self.actor = Actor(net, stochastic)
+        self.paths = export_onnx(
+            self.actor, self.env, root / arch, training={"algorithm": "none", "seed": 1}
+        )
+        self.policy = _session(self.paths["policy"])
+        self.observation = _session(self.paths["observation"])
+        self.recurrent = net.recurrent
+        self.point_mass = self.env.core.model.family == "point_mass"
+
+    def reference(self, inputs: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """The policy outputs computed with PyTorch (independently of the export graph)."""
+        t = {k: torch.from_numpy(v) for k, v in inputs.items()}
+        obs = t["state"]
+        if "perception" in t:
+            obs = {"state": t["state"], "perception": t["perception"].unsqueeze(1)}
+        with torch.no_grad():
+            if self.recurrent:
+                mean, h = self.actor.net.step(obs, t["hidden_in"][0])
+                a = torch.tanh(mean)
+            else:
+                a, h = self.actor(obs), None
+            core = self.env.core
+            if self.point_mass:
+                lo, hi = t["min_action"], t["max_action"]
+                u = lo + (hi - lo) * (a + 1.0) / 2.0
+                if core.model.action_frame == "local":
+                    u = torch.einsum("bij,bj->bi", t["Rz"], u)
+                outs = [u, point_mass_attitude(u, t["orientation"]), u.norm(dim=-1)]
+            else:
+                lo, hi = core.action_low[0, 0], core.action_high[0, 0]
+                outs = [lo + (hi - lo) * (a + 1.0) / 2.0]
+        if h is not None:
+            outs.append(h.unsqueeze(0))
+        return [o.numpy() for o in outs]
+
+    def random_inputs(self, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """Random inputs of ``policy.onnx`` at batch size ``batch``."""
+        out: dict[str, np.ndarray] = {}
+        for i in self.policy.get_inputs():
+            shape = [batch if d == "batch" else d for d in i.shape]
+            if i.name == "perception":
+                x = rng.uniform(0.0, 1.0, shape)
+            elif i.name == "Rz":
+                yaw = rng.uniform(-math.pi, math.pi, batch)
+                c, s, z, o = np.cos(yaw), np.sin(yaw), np.zeros(batch), np.ones(batch)
+                x = np.stack([c, -s, z, s, c, z, z, z, o], -1).reshape(batch, 3, 3)
+            elif i.name == "min_action":
+                axy = rng.uniform(10, 20, batch)
+                x = np.stack([-axy, -axy, np.zeros(batch)], -1)
+            elif i.name == "max_action":
+                axy, az = -out["min_action"][:, 0], rng.uniform(25, 40, batch)
+                x = np.stack([axy, axy, az], -1)
+            else:
+                x = rng.normal(0.0, 1.0, shape)
+            out[i.name] = np.ascontiguousarray(x, dtype=np.float32)
+        return out
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("onnx")
+
+
+_CACHE: dict[str, Exported] = {}
+
+
+@pytest.fixture(scope="module")
+def exported(root: Path):
+    def get(arch: str) -> Exported:
+        if arch not in _CACHE:
+            _CACHE[arch] = Exported(arch, root)
+        return _CACHE[arch]
+
+    yield get
+    _CACHE.clear()
+
+
+def _max_err(a: list[np.ndarray], b: list[np.ndarray]) -> float:
+    assert len(a) == len(b)
+    return max(float(np.abs(x - y).max()) for x, y in zip(a, b, strict=True))
+
+
+@pytest.mark.parametrize("arch", list(CASES))
+def test_random_inputs_match_pytorch(exported, arch: str) -> None:
+    ex = exported(arch)
+    rng = np.random.default_rng(0)
+    for batch in (1, 7):
+        for _ in range(64 // batch if not ex.recurrent else 4):
+            inputs = ex.random_inputs(batch, rng)
+            if not ex.recurrent:
+                assert _max_err(ex.policy.run(None, inputs), ex.reference(inputs)) <= TOL
+                continue
+            hidden = np.zeros((1, batch, HIDDEN), np.float32)
+            hidden_ref = hidden.copy()
+            for _ in range(10):  # chained steps: hidden_out fed back
+                step = ex.random_inputs(batch, rng)
+                out = ex.policy.run(None, {**step, "hidden_in": hidden})
+                ref = ex.reference({**step, "hidden_in": hidden_ref})
+                assert _max_err(out, ref) <= TOL
+                hidden, hidden_ref = out[-1], ref[-1]
+
+
+@pytest.mark.parametrize("arch", list(CASES))
+def test_real_observations_match_pytorch_and_env(exported, arch: str) -> None:
+    ex = exported(arch)
+    env = ex.env
+    obs, _ = env.reset(seed=3)
+    gen = torch.Generator().manual_seed(0)
+    hidden = np.zeros((1, env.num_envs, HIDDEN), np.float32) if ex.recurrent else None
+    hidden_ref = None if hidden is None else hidden.copy()
+    for _ in range(12):
+        state = obs["state"] if isinstance(obs, dict) else obs
+        obs_onnx = ex.observation.run(None, observation_inputs(env))[0]
+        assert np.abs(obs_onnx - state.numpy()).max() <= TOL
+        inputs = policy_inputs(env, obs, hidden)
+        out = ex.policy.run(None, inputs)
+        ref = ex.reference({**inputs, **({"hidden_in": hidden_ref} if ex.recurrent else {})})
+        assert _max_err(out, ref) <= TOL
+        if ex.recurrent:
+            hidden, hidden_ref = out[-1], ref[-1]
+        # the exported command is the env's physical action of the PyTorch policy
+        with torch.no_grad():
+            if ex.recurrent:
+                o = obs
+                if isinstance(obs, dict):
+                    o = {"state": obs["state"], "perception": obs["perception"]}
+                a = torch.tanh(ex.actor.net.step(o, torch.from_numpy(inputs["hidden_in"][0]))[0])
+            else:
+                a = ex.actor(obs)
+        u = env.core.rescale_action(a)
+        assert (world_to_action_frame(env, out[0]) - u).abs().max() <= 1e-4
+        noisy = (a + 0.3 * torch.randn(a.shape, generator=gen)).clamp(-1, 1)
+        obs, *_ = env.step(noisy)
+
+
+@pytest.mark.parametrize("arch", list(CASES))
+def test_contract_round_trips_and_matches_env(exported, arch: str) -> None:
+    ex = exported(arch)
+    env = ex.env
+    contract = load_contract(ex.paths["policy"].parent)
+    assert contract == json.loads(ex.paths["contract"].read_text())
+    for key in ("policy", "observation"):
+        assert load_contract(ex.paths[key]) == contract
+        meta = _session(ex.paths[key]).get_modelmeta().custom_metadata_map
+        assert json.loads(meta["diffaero_contract"]) == contract
+        assert not Path(str(ex.paths[key]) + ".data").exists()
+    assert contract["quaternion"]["order"] == "wxyz"
+    assert contract["dt"] == pytest.approx(1 / 30)
+    assert contract["task"] == CASES[arch][0]
+    assert contract["training"] == {"algorithm": "none", "seed": 1}
+    space = env.single_observation_space
+    state_space = space["state"] if isinstance(space, gym.spaces.Dict) else space
+    layout = contract["observation"]["layout"]
+    assert layout[0]["slice"][0] == 0
+    assert all(a["slice"][1] == b["slice"][0] for a, b in zip(layout, layout[1:], strict=False))
+    assert layout[-1]["slice"][1] == state_space.shape[-1] == contract["observation"]["dim"]
+    names = [e["name"] for e in layout]
+    expected = {
+        "mlp": ["target_vel", "quat_wxyz", "velocity", "last_action"],
+        "cnn": ["target_vel", "z_B", "velocity", "imu_acc", "imu_gyro"],
+        "rnn": ["target_vel", "quat_wxyz", "velocity"],
+        "rcnn": ["target_vel", "z_B", "velocity"],
+    }[arch]
+    assert names == expected
+    if isinstance(space, gym.spaces.Dict):
+        h, w = space["perception"].shape[-2:]
+        assert (contract["perception"]["H"], contract["perception"]["W"]) == (h, w)
+    else:
+        assert contract["perception"] is None
+    assert contract["action"]["dim"] == env.single_action_space.shape[-1]
+    assert (contract["rnn"] is not None) == ex.recurrent
+    for key, sess in (("policy", ex.policy), ("observation", ex.observation)):
+        io = contract["io"][key]
+        assert [i["name"] for i in io["inputs"]] == [i.name for i in sess.get_inputs()]
+        assert [o["name"] for o in io["outputs"]] == [o.name for o in sess.get_outputs()]
+        for spec, actual in zip(io["inputs"], sess.get_inputs(), strict=True):
+            assert spec["shape"] == actual.shape
+
+
+class Controller(nn.Module):
+    """A hand-made point-mass policy for local Position Control (reaches the target)."""
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        tvel, vel = obs[..., 0:3], obs[..., 6:9]
+        acc = 2.0 * (tvel - vel)
+        u = torch.cat([acc[..., :2] / 20.0, (acc[..., 2:] + 9.81) / 20.0 - 1.0], dim=-1)
+        return u.clamp(-1.0, 1.0)
+
+
+def _success_count(env, act, steps: int) -> tuple[int, int]:
+    successes = episodes = 0
+    obs, _ = env.reset(seed=11)
+    for _ in range(steps):
+        obs, _, _, _, info = act(obs)
+        done = info["_episode"]
+        successes += int((info["episode"]["success"] & done).sum())
+        episodes += int(done.sum())
+    return successes, episodes
+
+
+def test_onnx_policy_in_simulator_matches_pytorch(tmp_path: Path) -> None:
+    kw = dict(half_size=3.0, max_time=6.0, wait_before_truncate=1.0, randomize=False)
+    env = gym.make_vec("DiffAero/PositionControl-v0", num_envs=16, seed=0, **kw)
+    paths = export_onnx(Controller(), env, tmp_path)
+    policy, observation = _session(paths["policy"]), _session(paths["observation"])
+    steps = 2 * env.max_episode_steps
+    controller = Controller()
+    with torch.no_grad():
+        torch_result = _success_count(env, lambda o: env.step(controller(o)), steps)
+
+    def onnx_step(_obs):
+        state = observation.run(None, observation_inputs(env))[0]
+        action_w = policy.run(["action"], policy_inputs(env, state))[0]
+        return env.step_physical(world_to_action_frame(env, action_w))
+
+    onnx_result = _success_count(env, onnx_step, steps)
+    assert torch_result[0] > 0
+    assert onnx_result == torch_result
+    # the library evaluation helpers agree as well
+    reference = evaluate_policy(controller, env, episodes=32, seed=5)
+    deployed = evaluate_onnx(tmp_path, env, episodes=32, seed=5)
+    assert reference["success_rate"] > 0
+    assert deployed["success_rate"] == reference["success_rate"]
+    assert deployed["episodes"] == reference["episodes"]
+    assert deployed["length"] == pytest.approx(reference["length"])
+
+
+def test_mismatched_input_size_raises(tmp_path: Path) -> None:
+    pc = gym.make_vec("DiffAero/PositionControl-v0", num_envs=2, seed=0)
+    world = gym.make_vec("DiffAero/PositionControl-v0", num_envs=2, seed=0, obs_frame="world")
+    net = Network(pc.single_observation_space, 3, "mlp", hidden_sizes=(8,))
+    with pytest.raises(ExportError, match="state vector of 9 values.*has 10"):
+        export_onnx(Actor(net, False), world, tmp_path / "a")
+    with pytest.raises(ExportError, match="does not accept the env's observation"):
+        export_onnx(nn.Sequential(nn.Linear(7, 3), nn.Tanh()), pc, tmp_path / "b")
+    with pytest.raises(ExportError, match="outputs 4 actions"):
+        export_onnx(nn.Sequential(nn.Linear(9, 4), nn.Tanh()), pc, tmp_path / "c")
+    assert not (tmp_path / "a").exists()
