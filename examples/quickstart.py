@@ -100,6 +100,7 @@ def animate(positions: torch.Tensor, path: Path, every: int = 4) -> None:
     lines = [ax.plot([], [], lw=1)[0] for _ in range(xy.shape[1])]
     dots = ax.scatter(xy[0, :, 0], xy[0, :, 1], s=20, c="k")
     frames = range(0, xy.shape[0], every)
+    fig.tight_layout()
 
     def draw(t: int) -> list:
         for i, line in enumerate(lines):
