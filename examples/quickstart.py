@@ -7,7 +7,7 @@ deterministic policy on separate envs as it goes; then prints the success rate a
 * ``policy.gif``: a top view of eight trained drones flying to the target at the origin;
 * ``shac.pt``: the checkpoint (``SHAC.load("shac.pt", env)``).
 
-    python examples/quickstart.py                  # about 2 minutes on a laptop CPU
+    python examples/quickstart.py         # about 2 minutes on a CPU, writes runs/quickstart/
     python examples/quickstart.py --seconds 30 --out /tmp/qs
 """
 
@@ -123,7 +123,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--gif-steps", type=int, default=300, help="steps shown in the GIF")
-    parser.add_argument("--out", default="quickstart_out", help="output directory")
+    parser.add_argument("--out", default="runs/quickstart", help="output directory")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     out = Path(args.out)
