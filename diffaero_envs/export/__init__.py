@@ -13,14 +13,17 @@ from diffaero_envs.export.onnx import (
     policy_inputs,
     world_to_action_frame,
 )
+from diffaero_envs.export.sdf import export_scene_sdf, read_scene_sdf
 
 __all__ = [
     "ExportError",
     "evaluate_onnx",
     "export_onnx",
+    "export_scene_sdf",
     "load_contract",
     "onnx_session",
     "observation_inputs",
     "policy_inputs",
+    "read_scene_sdf",
     "world_to_action_frame",
 ]

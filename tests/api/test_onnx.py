@@ -25,9 +25,11 @@ from diffaero_envs.export import (  # noqa: E402
     ExportError,
     evaluate_onnx,
     export_onnx,
+    export_scene_sdf,
     load_contract,
     observation_inputs,
     policy_inputs,
+    read_scene_sdf,
     world_to_action_frame,
 )
 from diffaero_envs.learners import evaluate_policy  # noqa: E402
@@ -314,3 +316,50 @@ def test_mismatched_input_size_raises(tmp_path: Path) -> None:
     with pytest.raises(ExportError, match="outputs 4 actions"):
         export_onnx(nn.Sequential(nn.Linear(9, 4), nn.Tanh()), pc, tmp_path / "c")
     assert not (tmp_path / "a").exists()
+
+
+@pytest.mark.parametrize(
+    "env_id", ["DiffAero/ObstacleAvoidance-v0", "DiffAero/ObstacleAvoidanceRoom-v0"]
+)
+def test_scene_sdf_round_trips(tmp_path: Path, env_id: str) -> None:
+    import xml.etree.ElementTree as ET
+
+    env = gym.make_vec(env_id, num_envs=3, seed=4)
+    env.reset(seed=4)
+    k = 2
+    path = export_scene_sdf(env, k, tmp_path / "world.sdf")
+    root = ET.parse(path).getroot()
+    assert root.tag == "sdf" and root.find("world") is not None
+    scene = env.core.task_state.scene
+    back = read_scene_sdf(path)
+
+    def arr(x):
+        return x[k].detach().double().numpy()
+
+    models = [m.get("name") for m in root.find("world").findall("model")]
+    for prefix, enabled, fields in (
+        ("sphere", scene.sphere_enabled, {"center": scene.sphere_center,
+                                          "radius": scene.sphere_radius}),
+        ("box", scene.box_enabled, {"center": scene.box_center, "half": scene.box_half,
+                                    "rot": scene.box_rot}),
+        ("cyl", scene.cyl_enabled, {"center": scene.cyl_center, "radius": scene.cyl_radius,
+                                    "half_height": scene.cyl_half_height}),
+    ):  # fmt: skip
+        idx = np.flatnonzero(arr(enabled))
+        np.testing.assert_array_equal(back[f"{prefix}_index"], idx)
+        name = "cylinder" if prefix == "cyl" else prefix
+        assert sum(m.startswith(f"{name}_") for m in models) == len(idx)
+        for field, value in fields.items():
+            np.testing.assert_allclose(back[f"{prefix}_{field}"], arr(value)[idx], atol=1e-5)
+    assert back["ground_z"] == pytest.approx(float(scene.ground_z[k]))
+    room = "Room" in env_id
+    assert math.isfinite(back["ceiling_z"]) == room
+    if room:
+        assert back["ceiling_z"] == pytest.approx(float(scene.ceiling_z[k]))
+        assert len(back["box_index"]) >= 4  # the walls
+    np.testing.assert_allclose(back["start"], arr(env.core.state.position)[0], atol=1e-6)
+    np.testing.assert_allclose(back["target"], arr(env.core.task_state.target)[0], atol=1e-6)
+    with pytest.raises(ExportError, match="env_index"):
+        export_scene_sdf(env, 3, tmp_path / "x.sdf")
+    with pytest.raises(ExportError, match="no obstacle scene"):
+        export_scene_sdf(gym.make_vec("DiffAero/PositionControl-v0", num_envs=1), 0, path)

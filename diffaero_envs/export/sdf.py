@@ -1,0 +1,180 @@
+"""Export the obstacle scene of one env as a Gazebo SDF world (software-in-the-loop testing).
+
+:func:`export_scene_sdf` writes the enabled obstacles of one env of an Obstacle Avoidance task
+(spheres, boxes including room walls, cylinders), the ground and ceiling planes, and visual-only
+markers at the start and target, so an exported policy can be flown in the very scene it was
+evaluated on. :func:`read_scene_sdf` reads such a file back into numpy arrays in the layout of
+:class:`diffaero_envs.scene.obstacles.Scene` (enabled primitives only, in storage order).
+
+Poses are ``x y z roll pitch yaw`` (SDF's fixed-axis XYZ = intrinsic ZYX, ``R = RotZ(ψ)
+RotY(θ) RotX(φ)``, the package convention of SPEC.md 2.1); sizes are full extents (SDF box
+``size``, cylinder ``length``) in meters.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from diffaero_envs.export.onnx import ExportError, _core, _inner_task
+
+SDF_VERSION = "1.9"
+PLANE_EXTENT = 1000.0  # m, visual size of the ground and ceiling planes
+
+__all__ = ["export_scene_sdf", "read_scene_sdf"]
+
+
+def _f(x: float) -> str:
+    return repr(float(x))
+
+
+def _rpy(R: np.ndarray) -> tuple[float, float, float]:
+    """ZYX ``(roll, pitch, yaw)`` of a rotation matrix."""
+    pitch = math.asin(max(-1.0, min(1.0, -float(R[2, 0]))))
+    roll = math.atan2(float(R[2, 1]), float(R[2, 2]))
+    yaw = math.atan2(float(R[1, 0]), float(R[0, 0]))
+    return roll, pitch, yaw
+
+
+def _rotmat(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """``RotZ(yaw) RotY(pitch) RotX(roll)``."""
+    cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def _model(world: ET.Element, name: str, pose: str, geometry: ET.Element, collide: bool) -> None:
+    model = ET.SubElement(world, "model", name=name)
+    ET.SubElement(model, "static").text = "true"
+    ET.SubElement(model, "pose").text = pose
+    link = ET.SubElement(model, "link", name="link")
+    parts = ("collision", "visual") if collide else ("visual",)
+    for part in parts:
+        el = ET.SubElement(link, part, name=part)
+        el.append(geometry)
+
+
+def _geometry(kind: str, **values: str) -> ET.Element:
+    geom = ET.Element("geometry")
+    shape = ET.SubElement(geom, kind)
+    for k, v in values.items():
+        ET.SubElement(shape, k).text = v
+    return geom
+
+
+def _pose(p: np.ndarray, rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> str:
+    return " ".join(_f(v) for v in (*p, *rpy))
+
+
+def export_scene_sdf(env: Any, env_index: int, path: str | os.PathLike) -> Path:
+    """Write the scene of env ``env_index`` as an SDF world file at ``path``; returns the path.
+
+    The drone's current position is marked as the start (call it right after ``reset``) and
+    the task target as the target. Only enabled obstacles are written, one static model each
+    (``sphere_k``, ``box_k``, ``cylinder_k`` with k the storage index).
+
+    Raises:
+        ExportError: the task has no obstacle scene, or ``env_index`` is out of range.
+
+    """
+    core = _core(env)
+    task_state = getattr(core.task_state, "inner", core.task_state)
+    scene = getattr(task_state, "scene", None)
+    if scene is None:
+        raise ExportError(f"{type(_inner_task(core)).__name__} has no obstacle scene to export")
+    if not 0 <= env_index < core.num_envs:
+        raise ExportError(f"env_index must be in [0, {core.num_envs}), got {env_index}")
+    i = int(env_index)
+
+    def row(x: Any) -> np.ndarray:
+        return x[i].detach().cpu().double().numpy()
+
+    sdf = ET.Element("sdf", version=SDF_VERSION)
+    world = ET.SubElement(sdf, "world", name=f"diffaero_env_{i}")
+    ET.SubElement(world, "gravity").text = "0 0 -9.81"
+    for name, z in (("ground_plane", row(scene.ground_z)), ("ceiling", row(scene.ceiling_z))):
+        if np.isfinite(z):
+            normal = "0 0 1" if name == "ground_plane" else "0 0 -1"
+            geom = _geometry("plane", normal=normal, size=f"{PLANE_EXTENT} {PLANE_EXTENT}")
+            _model(world, name, _pose(np.array([0.0, 0.0, float(z)])), geom, True)
+    for k in np.flatnonzero(row(scene.sphere_enabled)):
+        geom = _geometry("sphere", radius=_f(row(scene.sphere_radius)[k]))
+        _model(world, f"sphere_{k}", _pose(row(scene.sphere_center)[k]), geom, True)
+    centers, halves, rots = row(scene.box_center), row(scene.box_half), row(scene.box_rot)
+    for k in np.flatnonzero(row(scene.box_enabled)):
+        size = " ".join(_f(2.0 * h) for h in halves[k])
+        pose = _pose(centers[k], _rpy(rots[k]))
+        _model(world, f"box_{k}", pose, _geometry("box", size=size), True)
+    radius, half_h = row(scene.cyl_radius), row(scene.cyl_half_height)
+    for k in np.flatnonzero(row(scene.cyl_enabled)):
+        geom = _geometry("cylinder", radius=_f(radius[k]), length=_f(2.0 * half_h[k]))
+        _model(world, f"cylinder_{k}", _pose(row(scene.cyl_center)[k]), geom, True)
+    start = row(core.state.position)[0]
+    target = row(task_state.target)[0]
+    for name, p in (("start_marker", start), ("target_marker", target)):
+        _model(world, name, _pose(p), _geometry("sphere", radius="0.25"), False)
+    ET.indent(sdf)
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    ET.ElementTree(sdf).write(out, encoding="utf-8", xml_declaration=True)
+    return out
+
+
+def read_scene_sdf(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read a world written by :func:`export_scene_sdf` back into arrays.
+
+    Returns ``sphere_index``, ``sphere_center [S, 3]``, ``sphere_radius [S]``, ``box_index``,
+    ``box_center [B, 3]``, ``box_half [B, 3]``, ``box_rot [B, 3, 3]``, ``cyl_index``,
+    ``cyl_center [C, 3]``, ``cyl_radius [C]``, ``cyl_half_height [C]``, ``ground_z``,
+    ``ceiling_z`` (±inf when absent), ``start [3]`` and ``target [3]`` (float64), with the
+    ``*_index`` arrays holding the storage indices of the enabled primitives.
+    """
+    world = ET.parse(path).getroot().find("world")
+    if world is None:
+        raise ValueError(f"{path} has no <world>")
+    out: dict[str, list[Any]] = {k: [] for k in (
+        "sphere_index", "sphere_center", "sphere_radius", "box_index", "box_center", "box_half",
+        "box_rot", "cyl_index", "cyl_center", "cyl_radius", "cyl_half_height")}  # fmt: skip
+    result: dict[str, Any] = {"ground_z": -math.inf, "ceiling_z": math.inf}
+    for model in world.findall("model"):
+        name = model.get("name", "")
+        pose = np.array([float(v) for v in model.findtext("pose", "0 0 0 0 0 0").split()])
+        shape = model.find("link/visual/geometry")[0]
+        kind, _, index = name.rpartition("_")
+        if name == "ground_plane":
+            result["ground_z"] = pose[2]
+        elif name == "ceiling":
+            result["ceiling_z"] = pose[2]
+        elif name in ("start_marker", "target_marker"):
+            result[name.split("_")[0]] = pose[:3]
+        elif kind == "sphere":
+            out["sphere_index"].append(int(index))
+            out["sphere_center"].append(pose[:3])
+            out["sphere_radius"].append(float(shape.findtext("radius")))
+        elif kind == "box":
+            out["box_index"].append(int(index))
+            out["box_center"].append(pose[:3])
+            out["box_half"].append([0.5 * float(v) for v in shape.findtext("size").split()])
+            out["box_rot"].append(_rotmat(*pose[3:6]))
+        elif kind == "cylinder":
+            out["cyl_index"].append(int(index))
+            out["cyl_center"].append(pose[:3])
+            out["cyl_radius"].append(float(shape.findtext("radius")))
+            out["cyl_half_height"].append(0.5 * float(shape.findtext("length")))
+    shapes = {"center": (0, 3), "half": (0, 3), "rot": (0, 3, 3)}
+    for k, v in out.items():
+        empty = shapes.get(k.split("_", 1)[1], (0,))
+        dtype = np.int64 if k.endswith("index") else np.float64
+        result[k] = np.asarray(v, dtype=dtype) if v else np.zeros(empty, dtype=dtype)
+    return result
