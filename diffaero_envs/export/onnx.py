@@ -129,8 +129,11 @@ def _check_supported(core: Any) -> None:
             "export_onnx supports single-agent tasks; export a multi-agent policy per agent "
             "from a single-agent env with the same observation layout"
         )
+    from diffaero_envs.tasks.obstacle_avoidance import ObstacleAvoidance
+    from diffaero_envs.tasks.position_control import PositionControl
+
     task = _inner_task(core)
-    if not hasattr(task, "local") or not hasattr(task, "point_mass"):
+    if not isinstance(task, (PositionControl, ObstacleAvoidance)):
         raise ExportError(
             f"export_onnx supports Position Control and Obstacle Avoidance; "
             f"{type(task).__name__} has no exportable observation function yet"
@@ -373,8 +376,9 @@ class PolicyGraph(nn.Module):
     """The exported policy: observation (+ hidden) -> physical command (SPEC.md 10).
 
     Args:
-        policy: observation -> normalized action (an :class:`Actor`, a :class:`Network` with
-            tanh applied, or any module).
+        policy: observation -> normalized action: an :class:`Actor` (``tanh(μ)``), or a
+            :class:`Network` or any module whose output is the normalized action (clamped
+            to [-1, 1] as the env does).
         names: input names in the order of ``forward``'s positional arguments.
         point_mass: add the point-mass post-processing (world command, attitude, norm).
         local_action: the point-mass action frame is the local (yaw) frame.

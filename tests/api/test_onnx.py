@@ -33,7 +33,7 @@ from diffaero_envs.export import (  # noqa: E402
     world_to_action_frame,
 )
 from diffaero_envs.learners import evaluate_policy  # noqa: E402
-from diffaero_envs.learners.networks import Actor, Network  # noqa: E402
+from diffaero_envs.learners.networks import Actor, Network, Normalizer  # noqa: E402
 
 TOL = 1e-5
 HIDDEN = 32  # GRU width of the test networks (SPEC default 512; the width is a parameter)
@@ -50,6 +50,9 @@ CASES = {
     "rnn": ("DiffAero/PositionControl-v0", {"obs_frame": "world"}, "rnn", True),
     "rcnn": ("DiffAero/ObstacleAvoidance-v0", {}, "rcnn", False),
 }
+
+
+CASES_DIM = {"rnn": 10}  # state width of the normalized case (world frame, point mass)
 
 
 def _make_env(arch: str, num_envs: int = 7):
@@ -74,9 +77,15 @@ class Exported:
         self.arch = arch
         self.env = _make_env(arch)
         gen = torch.Generator().manual_seed(1)
+        normalizer = None
+        if arch == "rnn":  # running state normalization, embedded in the exported graph
+            normalizer = Normalizer(CASES_DIM[arch])
+            normalizer.mean.uniform_(-1.0, 1.0, generator=gen)
+            normalizer.var.uniform_(0.5, 2.0, generator=gen)
         net = Network(
             self.env.single_observation_space, self.env.single_action_space.shape[-1], encoder,
             hidden_sizes=(32,), rnn_hidden=HIDDEN, generator=gen, out_gain=1.0,
+            normalizer=normalizer,
         )  # fmt: skip
         self.actor = Actor(net, stochastic)
         self.paths = export_onnx(
@@ -228,6 +237,7 @@ def test_contract_round_trips_and_matches_env(exported, arch: str) -> None:
     assert contract["dt"] == pytest.approx(1 / 30)
     assert contract["task"] == CASES[arch][0]
     assert contract["training"] == {"algorithm": "none", "seed": 1}
+    assert contract["observation"]["normalization"] == ("embedded" if arch == "rnn" else "none")
     space = env.single_observation_space
     state_space = space["state"] if isinstance(space, gym.spaces.Dict) else space
     layout = contract["observation"]["layout"]
@@ -316,6 +326,9 @@ def test_mismatched_input_size_raises(tmp_path: Path) -> None:
     with pytest.raises(ExportError, match="outputs 4 actions"):
         export_onnx(nn.Sequential(nn.Linear(9, 4), nn.Tanh()), pc, tmp_path / "c")
     assert not (tmp_path / "a").exists()
+    racing = gym.make_vec("DiffAero/Racing-v0", num_envs=1, seed=0)
+    with pytest.raises(ExportError, match="Racing"):
+        export_onnx(nn.Sequential(nn.Linear(4, 4), nn.Tanh()), racing, tmp_path / "d")
 
 
 @pytest.mark.parametrize(
