@@ -44,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=64, help="evaluation episodes")
     p.add_argument("--num-envs", type=int, default=32, help="envs of the evaluation")
     p.add_argument("--seed", type=int, default=7, help="evaluation seed")
+    p.add_argument("--train-envs", type=int, default=256, help="envs of the training env")
     p.add_argument("--train-steps", type=float, default=0, help="BPTT steps without --checkpoint")
     return p
 
@@ -59,7 +60,7 @@ def make_env(args: argparse.Namespace, num_envs: int, seed: int) -> Any:
 def main(argv: Sequence[str] | None = None) -> dict[str, float]:
     """Export, evaluate with onnxruntime and with PyTorch; returns the ONNX statistics."""
     args = build_parser().parse_args(argv)
-    train_env = make_env(args, 64, 0)
+    train_env = make_env(args, args.train_envs, 0)
     if args.checkpoint:
         learner = Learner.load(args.checkpoint, train_env)
         print(f"loaded {type(learner).__name__} checkpoint {args.checkpoint}")
