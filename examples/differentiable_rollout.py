@@ -23,15 +23,23 @@ ENV_ID = "DiffAero/PositionControl-v0"
 
 
 def make_policy(obs_dim: int, act_dim: int) -> nn.Module:
-    """A small MLP with a tanh output in [-1, 1]."""
-    return nn.Sequential(
-        nn.Linear(obs_dim, 128),
-        nn.ELU(),
-        nn.Linear(128, 128),
-        nn.ELU(),
-        nn.Linear(128, act_dim),
-        nn.Tanh(),
-    )
+    """MLP (Linear -> LayerNorm -> ELU) x 2 with a tanh output in [-1, 1].
+
+    Orthogonal init with a small output gain (0.01) starts every env near the action-range centre,
+    as the DiffAero learners do; BPTT is sensitive to large initial actions.
+    """
+    layers: list[nn.Module] = []
+    width = obs_dim
+    for hidden in (256, 128):
+        linear = nn.Linear(width, hidden)
+        nn.init.orthogonal_(linear.weight, gain=2**0.5)
+        nn.init.zeros_(linear.bias)
+        layers += [linear, nn.LayerNorm(hidden), nn.ELU()]
+        width = hidden
+    head = nn.Linear(width, act_dim)
+    nn.init.orthogonal_(head.weight, gain=0.01)
+    nn.init.zeros_(head.bias)
+    return nn.Sequential(*layers, head, nn.Tanh())
 
 
 @torch.no_grad()
