@@ -15,12 +15,15 @@ import gymnasium as gym
 from diffaero_envs.core.single_env import DiffAeroEnv
 from diffaero_envs.core.vector_env import DiffAeroVectorEnv
 from diffaero_envs.tasks.base import Task
+from diffaero_envs.tasks.obstacle_avoidance import ObstacleAvoidance, ObstacleAvoidanceRoom
 from diffaero_envs.tasks.position_control import MultiAgentPositionControl, PositionControl
 from diffaero_envs.tasks.racing import Racing
 from diffaero_envs.tasks.racing_depth import RacingDepth
 
 ENV_TABLE: dict[str, type[Task]] = {
     "DiffAero/PositionControl-v0": PositionControl,
+    "DiffAero/ObstacleAvoidance-v0": ObstacleAvoidance,
+    "DiffAero/ObstacleAvoidanceRoom-v0": ObstacleAvoidanceRoom,
     "DiffAero/Racing-v0": Racing,
     "DiffAero/RacingDepth-v0": RacingDepth,
     "DiffAero/MultiAgentPositionControl-v0": MultiAgentPositionControl,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from typing import Any
 
 import numpy as np
@@ -35,7 +36,17 @@ class DiffAeroVectorEnv(VectorEnv):
     world (leading agent axis) and ``state_space`` the global state.
     """
 
-    def __init__(self, task_cls: type[Task], env_id: str = "", **kwargs: Any) -> None:
+    render_envs = 8  # render() draws the first this-many worlds (one frame each)
+
+    def __init__(
+        self, task_cls: type[Task], env_id: str = "", render_mode: str | None = None, **kwargs: Any
+    ) -> None:
+        modes = list(task_cls.render_modes)
+        if render_mode is not None and render_mode not in modes:
+            raise ValueError(
+                f"render_mode {render_mode!r} is not supported by {env_id or task_cls.__name__}; "
+                f"use None{' or one of ' + str(modes) if modes else ''}"
+            )
         kwargs.setdefault("num_envs", 1)
         config = build_config(task_cls.config_cls, kwargs, env_id)
         self.core = BatchedEnv(task_cls, config)
@@ -45,8 +56,12 @@ class DiffAeroVectorEnv(VectorEnv):
         self.n_agents = self.core.n_agents
         mode = AutoresetMode.SAME_STEP if config.autoreset else AutoresetMode.DISABLED
         self.autoreset_mode = mode
-        self.metadata = {"autoreset_mode": mode, "render_modes": [], "torch": True}
-        self.render_mode = None
+        self.metadata = {"autoreset_mode": mode, "render_modes": modes, "torch": True}
+        self.render_mode = render_mode
+        self._renderer = None
+        if render_mode is not None:
+            self._renderer = self.core.task.make_renderer(self.core, render_mode)
+            self._per_env = "env" in inspect.signature(self._renderer.render).parameters
         np_dtype = np.float64 if self.core.dtype == torch.float64 else np.float32
         self.single_action_space = single_action_space(self.core, np_dtype)
         self.single_observation_space = single_observation_space(self.core, np_dtype)
@@ -62,11 +77,31 @@ class DiffAeroVectorEnv(VectorEnv):
         if isinstance(seed, np.integer):
             seed = int(seed)
         super().reset(seed=seed)
-        return self.core.reset(seed=seed, options=options)
+        out = self.core.reset(seed=seed, options=options)
+        if self._renderer is not None:
+            self._renderer.record()
+        return out
 
     def step(self, actions: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
         """Step all envs with normalized actions ``[N, act_dim]`` (``[N, A, act_dim]``)."""
-        return self.core.step(actions)
+        out = self.core.step(actions)
+        if self._renderer is not None:
+            self._renderer.record()
+        return out
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        """Frames of ``render_mode="rgb_array"``: one ``[H, W, 3]`` uint8 array per world.
+
+        Only the first :attr:`render_envs` worlds are drawn (a renderer without per-world
+        frames gives world 0's); ``None`` without a render mode.
+        """
+        if self._renderer is None:
+            return None
+        if not self._per_env:
+            return (self._renderer.render(),)
+        return tuple(
+            self._renderer.render(env=i) for i in range(min(self.num_envs, self.render_envs))
+        )
 
     def step_physical(self, actions: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
         """Step with physical actions (benchmark parity, SPEC.md section 11)."""

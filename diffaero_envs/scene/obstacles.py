@@ -64,7 +64,21 @@ class Scene:
 
     def select(self, rows: Tensor) -> Scene:
         """The scene of the env rows ``rows`` (an index tensor), for sub-batch rendering."""
-        return Scene(**{f.name: getattr(self, f.name)[rows] for f in dataclasses.fields(self)})
+        return Scene(
+            **{
+                f.name: getattr(self, f.name).index_select(0, rows)
+                for f in dataclasses.fields(self)
+            }
+        )
+
+    def put(self, rows: Tensor, sub: Scene) -> Scene:
+        """A copy with the env rows ``rows`` replaced by the rows of ``sub``."""
+        return Scene(
+            **{
+                f.name: getattr(self, f.name).index_copy(0, rows, getattr(sub, f.name))
+                for f in dataclasses.fields(self)
+            }
+        )
 
 
 def build_scene(
@@ -392,25 +406,36 @@ def _choices(u: Tensor, sizes: tuple[int, ...]) -> list[Tensor]:
     return out
 
 
-def sample_start_target(
-    spec: SceneSpec, half_size: Tensor, u_start: Tensor, u_target: Tensor
-) -> tuple[Tensor, Tensor]:
-    """Start ``U[−L+0.5, L−0.5]² × U[−H+0.5, H−0.5]`` and a lattice target (SPEC.md 7.3).
+def start_from_noise(spec: SceneSpec, noise: Tensor, randomize: bool) -> tuple[Tensor, Tensor]:
+    """Half size L ``[N]`` and start ``[N, 3]`` from :func:`scene_noise` (rows 0 and 2-4).
 
-    ``half_size`` is L ``[N]``, ``u_start`` ``[3, N]`` and ``u_target`` ``[N]`` uniforms. The
-    target is uniform over the points of the 10×10×10 lattice spanning the start box that lie
-    farther than ``d_min = sqrt(2(L − 1)² + (H − 1)²)`` from the start. Instead of one key per
-    lattice point (1000 draws per env) the valid points are counted per (x, y) column from the
-    sorted squared z offsets and one uniform picks the k-th valid point: the same distribution
-    from one draw and ``[N, 100]`` work. Returns ``(start [N, 3], target [N, 3])``.
+    L is drawn from ``spec.half_size`` if ``randomize`` (the room's env-size randomization),
+    else the middle of the range; the start is ``U[−L+0.5, L−0.5]² × U[−H+0.5, H−0.5]``.
+    """
+    lo, hi = spec.half_size
+    u = noise[0]
+    L = lo + (hi - lo) * u if randomize else torch.full_like(u, spec.default_half_size)
+    H = spec.height_scale * L
+    span = torch.stack((L - 0.5, L - 0.5, H - 0.5))  # [3, N]
+    return L, ((2.0 * noise[2:5] - 1.0) * span).movedim(0, -1)
+
+
+def sample_target(spec: SceneSpec, half_size: Tensor, start: Tensor, u_target: Tensor) -> Tensor:
+    """A target on the 10×10×10 lattice farther than ``d_min`` from the start (SPEC.md 7.3).
+
+    ``half_size`` L ``[N]``, ``start`` ``[N, 3]``, ``u_target`` ``[N]`` uniforms. The target is
+    uniform over the points of the lattice spanning the start box that lie farther than
+    ``d_min = sqrt(2(L − 1)² + (H − 1)²)`` from the start. Instead of one key per lattice point
+    (1000 draws per env) the valid points are counted per (x, y) column from the sorted squared
+    z offsets and one uniform picks the k-th valid point: the same distribution from one draw
+    and ``[N, 100]`` work. Returns ``[N, 3]``.
     """
     L = half_size
     H = spec.height_scale * L
     span = torch.stack((L - 0.5, L - 0.5, H - 0.5))  # [3, N]
-    start = (2.0 * u_start - 1.0) * span  # [3, N]
     grid = torch.linspace(-1.0, 1.0, 10, dtype=L.dtype, device=L.device)
     lat = grid.view(1, 1, 10) * span.unsqueeze(-1)  # [3, N, 10] lattice coordinates per axis
-    off2 = (lat - start.unsqueeze(-1)) ** 2  # [3, N, 10] squared offsets per axis
+    off2 = (lat - start.movedim(-1, 0).unsqueeze(-1)) ** 2  # [3, N, 10] squared offsets
     d2 = 2.0 * (L - 1.0) ** 2 + (H - 1.0) ** 2
     # A point (i, j, k) is valid iff off_z[k]² > d² − off_x[i]² − off_y[j]².
     need = d2.view(-1, 1, 1) - off2[0].unsqueeze(-1) - off2[1].unsqueeze(-2)  # [N, 10, 10]
@@ -423,16 +448,16 @@ def sample_start_target(
     cell = torch.searchsorted(cum, pick.unsqueeze(-1), right=True).clamp_max(99)  # [N, 1]
     before = cum.gather(-1, cell) - count.gather(-1, cell)
     rank = first.gather(-1, cell) + (pick.unsqueeze(-1) - before)  # position in z_sorted
-    k = z_order.gather(-1, rank.clamp_max(9)).squeeze(-1)
-    i, j = cell.squeeze(-1) // 10, cell.squeeze(-1) % 10
-    target = torch.stack(
+    k = z_order.gather(-1, rank.clamp_max(9))
+    ij = cell.squeeze(-1)
+    return torch.stack(
         (
-            lat[0].gather(-1, i.unsqueeze(-1)).squeeze(-1),
-            lat[1].gather(-1, j.unsqueeze(-1)).squeeze(-1),
-            lat[2].gather(-1, k.unsqueeze(-1)).squeeze(-1),
-        )
+            lat[0].gather(-1, (ij // 10).unsqueeze(-1)).squeeze(-1),
+            lat[1].gather(-1, (ij % 10).unsqueeze(-1)).squeeze(-1),
+            lat[2].gather(-1, k).squeeze(-1),
+        ),
+        dim=-1,
     )
-    return start.movedim(0, -1), target.movedim(0, -1)
 
 
 def place_along_path(
@@ -484,10 +509,9 @@ def sample_episode(
     S, B, C = spec.n_spheres, spec.n_boxes, spec.n_cylinders
     u = noise[: spec.n_uniform]
     normal = noise[spec.n_uniform :].view(2, spec.n_random, n_env).transpose(1, 2)
-    lo, hi = spec.half_size
-    L = lo + (hi - lo) * u[0] if randomize else torch.full_like(u[0], spec.default_half_size)
+    L, start = start_from_noise(spec, noise, randomize)
     H = spec.height_scale * L
-    start, target = sample_start_target(spec, L, u[2:5], u[1])
+    target = sample_target(spec, L, start, u[1])
     pos = 5
     u_s, pos = u[pos : pos + 2 * S].view(2, S, n_env).transpose(1, 2), pos + 2 * S
     u_b, pos = u[pos : pos + 5 * B].view(5, B, n_env).transpose(1, 2), pos + 5 * B

@@ -296,9 +296,22 @@ class RayCaster:
             "box": _box_block,
             "cylinder": _cylinder_block,
         }
+        self.kernels = kernels  # the dense strategy traces these inside the caller's graph
+        # The ragged strategy runs eagerly (it synchronizes) and calls these pieces; with
+        # ``compile`` each is compiled on its own with dynamic shapes (batch sizes vary: all
+        # envs, or the few that reset), so every piece is one fused kernel.
+        pieces: dict[str, Callable] = {
+            "front": self._front,
+            "tiles": self._tile_visibility,
+            "planes": _plane_hits,
+            "params": _pair_params,
+            "sphere": _triples_sphere,
+            "box": _triples_box,
+            "cylinder": _triples_cylinder,
+        }
         if compile:
-            kernels = {k: torch.compile(f, dynamic=True) for k, f in kernels.items()}
-        self.kernels = kernels
+            pieces = {k: torch.compile(f, dynamic=True) for k, f in pieces.items()}
+        self.pieces = pieces
         d = pattern.directions
         self._dirs = tuple(d[..., k] for k in range(3))  # [T, R_t] each
         self._flat_dirs = tuple(x.reshape(1, -1) for x in self._dirs)  # [1, T·R_t] each
@@ -330,9 +343,7 @@ class RayCaster:
             if self.strategy == "dense":
                 out = self._dense(scene, views, self._planes(scene, views))
             else:
-                vis, geom = self._cull(scene, views)
-                planes = self._plane_visibility(scene, views)
-                out = _ragged_region(self, scene, views, vis, geom, planes)
+                out = _ragged_region(self, scene, views)
             t = out.view(n * a, *self._range.shape)
             t = torch.where(t <= self._range, t, math.inf)
         return t.view(n, a, *self._range.shape)
@@ -346,6 +357,11 @@ class RayCaster:
         ceiling = scene.ceiling_z.repeat_interleave(rep).unsqueeze(-1)
         u = tuple(views.rot[6 + k].unsqueeze(-1) for k in range(3))
         return plane_kernel(u, oz - ground, ceiling - oz, self._flat_dirs).contiguous()
+
+    def _front(self, scene: Scene, views: _Views) -> tuple:
+        """The static-shape tests of the ragged strategy: capsules and planes."""
+        vis, geom = self._cull(scene, views)
+        return vis, geom, self._plane_visibility(scene, views)
 
     def _plane_visibility(self, scene: Scene, views: _Views) -> tuple[Tensor, ...]:
         """Which (view, tile) can see the ground or ceiling within range, ``[V, T]``.
@@ -419,81 +435,67 @@ class RayCaster:
                 out[:, r0 : r0 + step] = torch.minimum(out[:, r0 : r0 + step], t)
         return out
 
-    def _ragged(
-        self, scene: Scene, views: _Views, vis: Tensor, geom: tuple, planes: tuple
-    ) -> Tensor:
+    def _ragged(self, scene: Scene, views: _Views) -> Tensor:
         """Gather visible pairs, cull per tile, intersect each triple with its tile's rays.
 
         Returns the distances ``[V, T·R_t]``: the planes' hits first (only the (view, tile)
-        pairs that can see one), then the scatter-min of the primitives' hits.
+        pairs that can see one), then the scatter-min of the primitives' hits. Written without
+        host-side integers so that a compiled step can trace it whole (``nonzero`` with dynamic
+        output shapes); eagerly, the triples are processed in cache-sized chunks.
         """
-        counts = scene.counts
-        n_envs, rep = scene.num_envs, views.n_agents
+        rep = views.n_agents
         n_tiles, r_t = self._range.shape
         n_views = views.origin[0].shape[0]
+        vis, geom, planes = self.pieces["front"](scene, views)
         rho_all = geom[2]
         out = torch.full(
             (n_views, n_tiles * r_t), math.inf, dtype=rho_all.dtype, device=rho_all.device
         )
-        out_rows = out.view(-1, r_t)  # [V·T, R_t]
-        plane_vis, u, above, below = planes
-        hits = plane_vis.nonzero()  # host sync: ragged path (SPEC.md 2.2); [G, 2] = (view, tile)
-        step = max(1, self.chunk_elements // r_t)
-        for c0 in range(0, hits.shape[0], step):
-            v, tile = hits[c0 : c0 + step].unbind(-1)
-            d = self._dirs_rows.index_select(0, tile).view(v.shape[0], 3, -1).unbind(1)
-            uv = tuple(x.index_select(0, v) for x in u)
-            t = plane_kernel(uv, above.index_select(0, v), below.index_select(0, v), d)
+        out_rows = out.view(n_views * n_tiles, r_t)  # [V·T, R_t]
+        # Ground and ceiling, only where a tile can see them (no duplicates: a plain copy).
+        hits = planes[0].nonzero()  # host sync: ragged path (SPEC.md 2.2); [G, 2] = (view, tile)
+        for chunk in self._chunks(hits):
+            v, tile = chunk.unbind(-1)
+            t = self.pieces["planes"](planes[1:], v, tile, self._dirs_rows)
             out_rows.index_copy_(0, v * n_tiles + tile, t)
-        pairs = vis.nonzero()  # host sync: the ragged path (SPEC.md 2.2); [P, 3] = (m, n, a)
-        if pairs.shape[0] == 0:
-            return out
-        m_idx, n_idx, a_idx = pairs.unbind(-1)
-        flat = (n_idx * rep + a_idx) * vis.shape[0] + m_idx  # index into [N, A, M]
+        tw_n = self.pattern.grid[1]
+        n_prims = vis.shape[0]
+        m0 = 0
+        for kind, m_type in zip(("sphere", "box", "cylinder"), scene.counts, strict=True):
+            if m_type == 0:
+                continue
+            pairs = vis[m0 : m0 + m_type].nonzero()  # host sync: ragged path; (m, n, a)
+            m_idx, n_idx, a_idx = pairs.unbind(-1)
+            view = n_idx * rep + a_idx
+            flat = view * n_prims + (m_idx + m0)  # into the [N, A, M] capsule geometry
+            tiles = self.pieces["tiles"](geom, flat, scene.num_envs, rep)  # [P, Th, Tw]
+            triples = tiles.nonzero()  # host sync: ragged path; [Q, 3] = (pair, ti, tj)
+            params = self.pieces["params"](scene, views, (n_idx, view, m_idx), kind)
+            for chunk in self._chunks(triples):
+                p_idx = chunk[:, 0]
+                tile = chunk[:, 1] * tw_n + chunk[:, 2]
+                t = self.pieces[kind](params, p_idx, tile, self._dirs_rows)
+                rows = view.index_select(0, p_idx) * n_tiles + tile
+                out_rows.scatter_reduce_(0, rows.unsqueeze(-1).expand_as(t), t, "amin")
+            m0 += m_type
+        return out
+
+    def _chunks(self, items: Tensor) -> list[Tensor]:
+        """``items`` in blocks of ``chunk_elements / R_t`` rows (one block when compiling)."""
+        if torch.compiler.is_compiling():
+            return [items]
+        step = max(1, self.chunk_elements // self._range.shape[1])
+        return [items[i : i + step] for i in range(0, items.shape[0], step)]
+
+    def _tile_visibility(self, geom: tuple, flat: Tensor, n_envs: int, rep: int) -> Tensor:
+        """Per visible pair and tile: the capsule is not outside a tile plane, ``[P, Th, Tw]``.
+
+        ``geom`` is the sensor-frame capsule geometry ``(δ', s', ρ)`` of every (view,
+        primitive) and ``flat`` the flat indices of the visible pairs.
+        """
         dl = [x.reshape(-1).index_select(0, flat) for x in geom[0]]
         sl = [x.reshape(-1).index_select(0, flat) for x in geom[1]]
         rho = geom[2].expand(n_envs, rep, -1).reshape(-1).index_select(0, flat)
-        tiles = self._tile_visibility(dl, sl, rho)  # [P, Th, Tw]
-        triples = tiles.nonzero()  # host sync: ragged path; [Q, 3] = (pair, ti, tj)
-        if triples.shape[0] == 0:
-            return out
-        tw_n = self.pattern.grid[1]
-        p_idx = triples[:, 0]
-        tile = triples[:, 1] * tw_n + triples[:, 2]
-        # Pairs are sorted by primitive index, hence by type: split both lists by type.
-        bounds = torch.tensor([counts[0], counts[0] + counts[1]], device=m_idx.device)
-        pair_split = torch.searchsorted(m_idx, bounds)
-        trip_split = torch.searchsorted(p_idx, pair_split)
-        pair_split, trip_split = pair_split.tolist(), trip_split.tolist()  # host sync: ragged
-        pair_lo = [0, *pair_split]
-        trip_lo = [0, *trip_split, p_idx.shape[0]]
-        view = n_idx * rep + a_idx
-        for i, kind in enumerate(("sphere", "box", "cylinder")):
-            q0, q1 = trip_lo[i], trip_lo[i + 1]
-            if q1 == q0:
-                continue
-            p0 = pair_lo[i]
-            p1 = pair_lo[i + 1] if i < 2 else m_idx.shape[0]
-            sel = slice(p0, p1)
-            params = _pair_params(
-                scene, views, (n_idx[sel], view[sel], m_idx[sel] - sum(counts[:i])), kind
-            )
-            local_p = p_idx[q0:q1] - p0
-            tile_q = tile[q0:q1]
-            rows = view[p_idx[q0:q1]] * n_tiles + tile_q
-            step = max(1, self.chunk_elements // self._range.shape[1])
-            for c0 in range(0, q1 - q0, step):
-                lp = local_p[c0 : c0 + step]
-                d = self._dirs_rows.index_select(0, tile_q[c0 : c0 + step])
-                d = d.view(d.shape[0], 3, -1).unbind(1)
-                pp = tuple(x.index_select(0, lp) for x in params)
-                t = self.kernels[kind](pp, d)
-                index = rows[c0 : c0 + step].unsqueeze(-1).expand_as(t)
-                out_rows.scatter_reduce_(0, index, t, "amin")
-        return out
-
-    def _tile_visibility(self, dl: list, sl: list, rho: Tensor) -> Tensor:
-        """Per pair and tile: the capsule is not outside a tile plane, ``[P, Th, Tw]``."""
         th_n, tw_n = self.pattern.grid
         p = rho.shape[0]
         ok_rows = torch.ones(p, th_n, dtype=torch.bool, device=rho.device)
@@ -509,12 +511,45 @@ class RayCaster:
 _PREFIX = {"sphere": "sphere", "box": "box", "cylinder": "cyl"}
 
 
-@torch.compiler.disable
-def _ragged_region(
-    caster: RayCaster, scene: Scene, views: _Views, vis: Tensor, geom: tuple, planes: tuple
-) -> Tensor:
-    """The host-synchronising part of the ragged strategy, kept out of compiled graphs."""
-    return caster._ragged(scene, views, vis, geom, planes)
+def _ragged_region(caster: RayCaster, scene: Scene, views: _Views) -> Tensor:
+    """The ragged strategy (synchronizes with the host through ``nonzero``).
+
+    Inside a compiled step it is traced whole when dynamo captures dynamic output shapes
+    (``torch._dynamo.config.capture_dynamic_output_shape_ops``, which the obstacle tasks turn
+    on for ``compile=True``); otherwise dynamo breaks the graph at each ``nonzero``.
+    """
+    return caster._ragged(scene, views)
+
+
+def _plane_hits(planes: tuple, v: Tensor, tile: Tensor, dirs_rows: Tensor) -> Tensor:
+    """Ground/ceiling distances of the rays of the (view, tile) pairs ``(v, tile)``."""
+    u, above, below = planes
+    r_t = dirs_rows.shape[1] // 3
+    d = dirs_rows.index_select(0, tile).view(v.shape[0], 3, r_t).unbind(1)
+    uv = tuple(x.index_select(0, v) for x in u)
+    return plane_kernel(uv, above.index_select(0, v), below.index_select(0, v), d)
+
+
+def _triple_inputs(params: tuple, lp: Tensor, tile: Tensor, dirs_rows: Tensor) -> tuple:
+    """The pair parameters of each triple (``lp`` indexes the pairs) and its tile's rays."""
+    d = dirs_rows.index_select(0, tile)
+    rays = d.view(d.shape[0], 3, dirs_rows.shape[1] // 3).unbind(1)  # explicit sizes: Q may be 0
+    return tuple(x.index_select(0, lp) for x in params), rays
+
+
+def _triples_sphere(params: tuple, lp: Tensor, tile: Tensor, dirs_rows: Tensor) -> Tensor:
+    """Sphere hits of (pair, tile) triples: gather the pair parameters and tile rays, cast."""
+    return _sphere_block(*_triple_inputs(params, lp, tile, dirs_rows))
+
+
+def _triples_box(params: tuple, lp: Tensor, tile: Tensor, dirs_rows: Tensor) -> Tensor:
+    """Box hits of (pair, tile) triples."""
+    return _box_block(*_triple_inputs(params, lp, tile, dirs_rows))
+
+
+def _triples_cylinder(params: tuple, lp: Tensor, tile: Tensor, dirs_rows: Tensor) -> Tensor:
+    """Cylinder hits of (pair, tile) triples."""
+    return _cylinder_block(*_triple_inputs(params, lp, tile, dirs_rows))
 
 
 def _plane_keep(plane: list[float], dl: list, sl: list, rho: Tensor) -> Tensor:
@@ -626,6 +661,30 @@ def _box_block(p: tuple, d: tuple) -> Tensor:
 
 def _cylinder_block(p: tuple, d: tuple) -> Tensor:
     return cylinder_kernel(p[0:3], p[3:6], p[6], p[7], p[8], d)
+
+
+def primitive_distances(scene: Scene, origin: Tensor, rot: Tensor, directions: Tensor) -> Tensor:
+    """Every primitive's hit distance for the rays of one view of env 0, no culling.
+
+    ``origin`` ``[3]``, ``rot`` ``[3, 3]`` (sensor -> world), ``directions`` ``[R, 3]`` in the
+    sensor frame. Returns ``[S + B + C + 2, R]``: the primitives in storage order, then the
+    ground and the ceiling (``+inf`` for misses and disabled primitives); renderers take the
+    argmin to label pixels.
+    """
+    views = _Views(tuple(origin.view(1, 3).unbind(-1)), list(rot.reshape(1, 9).unbind(-1)), 1)
+    params = _pair_params(scene.select(torch.zeros(1, dtype=torch.long)), views, None)
+    d = tuple(directions[:, k].view(1, -1) for k in range(3))
+    blocks = []
+    for kind, fn in (("sphere", _sphere_block), ("box", _box_block), ("cylinder", _cylinder_block)):
+        if kind in params:
+            enabled = getattr(scene, f"{_PREFIX[kind]}_enabled")[0].reshape(-1, 1)
+            blocks.append(torch.where(enabled, fn(params[kind], d), math.inf))
+    u = tuple(rot[2, k].view(1, 1) for k in range(3))
+    oz = origin[2]
+    inf = torch.full((1, 1), math.inf, dtype=directions.dtype, device=directions.device)
+    blocks.append(plane_kernel(u, (oz - scene.ground_z[0]).view(1, 1), inf, d))
+    blocks.append(plane_kernel(u, inf, (scene.ceiling_z[0] - oz).view(1, 1), d))
+    return torch.cat(blocks, dim=0)
 
 
 # ----------------------------------------------------------------------------------------------

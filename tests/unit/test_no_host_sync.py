@@ -82,6 +82,11 @@ ALLOWED: dict[tuple[str, str, str], tuple[int | None, str]] = {
     ("core/parallel_env.py", "DiffAeroParallelEnv.reset", "int()"): (1, "numpy seed -> int"),
     # Config-time integer: max_steps reads the frozen config (Python numbers, no tensor).
     ("tasks/base.py", "Task.max_steps", "int()"): (2, "config arithmetic"),
+    # Obstacle avoidance: after an autoreset only the reset rows get a new scene and a first
+    # image; they are gathered with one nonzero (the ragged rendering path of DESIGN.md 5,
+    # measured faster than rebuilding and rendering every row; tests/api/test_obstacle_
+    # avoidance.py checks the result against a full rebuild).
+    ("tasks/obstacle_avoidance.py", "_refresh_rows", "nonzero"): (1, "reset rows only"),
 }
 
 

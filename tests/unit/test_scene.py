@@ -20,7 +20,7 @@ from diffaero_envs.scene.obstacles import (
     obstacle_counts,
     rotation_zyx,
     sample_episode,
-    sample_start_target,
+    sample_target,
     scene_noise,
 )
 
@@ -85,8 +85,9 @@ def test_target_is_far_on_the_lattice_and_uniform():
     # Fixed start: every valid lattice point is equally likely, invalid ones never appear.
     n = 60000
     g = torch.Generator().manual_seed(1)
-    corner = torch.tensor([[0.95, 0.9, 0.5]]).T.expand(3, n)  # start near a corner
-    s, t = sample_start_target(spec, torch.full((n,), 25.0), corner, torch.rand(n, generator=g))
+    s = torch.tensor([[0.95, 0.9, 0.5]]) * torch.tensor([24.5, 24.5, 5.75])  # near a corner
+    s = s.expand(n, 3)
+    t = sample_target(spec, torch.full((n,), 25.0), s, torch.rand(n, generator=g))
     axes = [torch.linspace(-24.5, 24.5, 10)] * 2 + [torch.linspace(-5.75, 5.75, 10)]
     grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     valid = (grid - s[0]).norm(dim=-1) > d_min

@@ -1,0 +1,30 @@
+"""Relative-position sensor (SPEC.md 5.5): vectors to the K nearest obstacles, local frame.
+
+Output ``[N, A, K, 3]``: the vectors from the drone to the nearest surface points of its K
+nearest obstacle primitives (walls and ceiling included, ground excluded), sorted by distance,
+expressed in the yaw-only local frame (``Rzᵀ·``), in meters. Disabled (padding) obstacles sort
+last and read as zero vectors.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from diffaero_envs.math.rotations import rotate_z_cs
+
+RELPOS_BOUND = 1e3  # finite observation bound [m]
+
+
+def relative_positions(
+    offsets: Tensor, dist: Tensor, cos_sin: tuple[Tensor, Tensor], k: int
+) -> Tensor:
+    """The K nearest of ``offsets`` ``[N, A, M, 3]`` (nearest point − p, world) by ``dist``.
+
+    ``cos_sin`` is the yaw frame ``(cos ψ, sin ψ)`` ``[N, A]`` of each drone.
+    """
+    _, idx = torch.topk(dist, k, dim=-1, largest=False, sorted=True)  # [N, A, K]
+    picked = offsets.gather(2, idx.unsqueeze(-1).expand(*idx.shape, 3))
+    picked = torch.where(torch.isfinite(dist.gather(2, idx)).unsqueeze(-1), picked, 0.0)
+    c, s = cos_sin
+    return rotate_z_cs(c.unsqueeze(-1), -s.unsqueeze(-1), picked)

@@ -1,0 +1,578 @@
+"""Obstacle Avoidance (SPEC.md 7.3): fly to a far target through an obstacle scene.
+
+``DiffAero/ObstacleAvoidance-v0`` (``scene="outdoor"``) and ``DiffAero/ObstacleAvoidanceRoom-v0``
+(``scene="room"``), for every dynamics model.
+
+Observation: ``{"state": [N, D], "perception": [N, 1, H, W]}`` with ``state`` in the Position
+Control layout (SPEC.md 7.2: target velocity, ``z_B`` or ``q``, velocity; local frame by
+default) and ``perception`` the normalized depth image (``sensor="camera"``, 9 x 16 by
+default), the LiDAR range image (``"lidar"``, 5 x 36) or the K nearest obstacle vectors
+(``"relpos"``, ``[N, K, 3]``, local frame, meters); perception carries no gradient.
+
+Privileged state: ``[perception flattened, nearest point − p for every obstacle in storage
+order (3M, world), p* − p (3), q (4), v (3), a_total | ω (3)]``; only v and a_total / ω carry
+gradient.
+
+Loss terms (graph-carrying unless noted): ``vel``, ``z`` (point masses), ``oa`` (the avoidance
+shaping of SPEC.md 7.3, gradient through v only), ``jerk``, ``pos`` (``1 − exp(−d)``, quads
+``−exp(−d)``), ``coll`` and ``arrive`` (detached). Episode end: collision (terminated); time
+limit, arrival rule or leaving ``|x|, |y| > 1.5 L``, ``|z| > H`` (truncated).
+
+Rendering: the image of the current state lives in the task state. :meth:`evaluate` renders
+every env at its post-step pose (what the step reports as ``final_obs``), and
+:meth:`after_reset` renders only the rows that start a new episode, so the first observation
+of an episode always shows its own scene and a step renders each env once (twice for the few
+rows that reset).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from diffaero_envs.core.config import EnvConfig, check_positive, check_range
+from diffaero_envs.math.rotations import quat_body_z, quat_to_rotmat, rotate_z_cs
+from diffaero_envs.scene.obstacles import (
+    PRESETS,
+    Scene,
+    SceneSpec,
+    build_scene,
+    nearest_points,
+    sample_episode,
+    scene_noise,
+    start_from_noise,
+)
+from diffaero_envs.sensors.camera import CameraConfig, DepthCamera
+from diffaero_envs.sensors.lidar import Lidar, LidarConfig
+from diffaero_envs.sensors.relpos import RELPOS_BOUND, relative_positions
+from diffaero_envs.tasks.base import (
+    StepOutcome,
+    Task,
+    safe_norm,
+    smooth_l1_of_norm,
+    squared_norm,
+    weighted_sum,
+)
+
+SENSORS = ("camera", "lidar", "relpos")
+SCENES = tuple(PRESETS)  # "outdoor" | "room" | "outdoor_mixed"
+VEL_BOUND = 1e3  # finite observation bound for velocities [m/s]
+SCENE_DEFAULTS = {  # r_drone [m], v_max range [m/s] (SPEC.md 7.3)
+    False: (0.2, (3.0, 6.0)),
+    True: (0.14, (2.0, 4.0)),
+}
+
+
+def _prefixed(cls: type, prefix: str) -> list[tuple[str, str]]:
+    return [(f"{prefix}_{f.name}", f.name) for f in dataclasses.fields(cls)]
+
+
+@dataclass(frozen=True)
+class ObstacleAvoidanceConfig(EnvConfig):
+    """Obstacle Avoidance options (SPEC.md 7.3); shared options are on :class:`EnvConfig`.
+
+    Sensor options are flat keys named after their sensor (``camera_*``, ``lidar_*``,
+    ``relpos_k``), documented on :class:`~diffaero_envs.sensors.camera.CameraConfig` and
+    :class:`~diffaero_envs.sensors.lidar.LidarConfig`. ``None`` scene values take the preset's.
+    """
+
+    scene: str = "outdoor"  # "outdoor" | "room" | "outdoor_mixed" (10 of each primitive)
+    sensor: str = "camera"  # "camera" | "lidar" | "relpos"
+    n_spheres: int | None = None  # obstacle counts (None: the preset's)
+    n_boxes: int | None = None  # random boxes (room walls come on top)
+    n_cylinders: int | None = None
+    half_size: float | tuple[float, float] | None = None  # L [m], fixed or (min, max)
+    r_drone: float | None = None  # drone radius for collisions [m] (0.2 outdoor, 0.14 room)
+    v_max_range: tuple[float, float] | None = None  # speed cap of target_vel [m/s]
+    max_time: float = 30.0  # episode time limit [s] (900 steps)
+    arrive_radius: float = 0.5  # arrival when ‖p − p*‖ < this [m]
+    wait_before_truncate: float = 5.0  # truncate this long after the first arrival [s]
+    camera_height: int = 9
+    camera_width: int = 16
+    camera_hfov_deg: float = 86.0
+    camera_max_range: float = 5.0
+    camera_depth_mode: str = "range"
+    camera_normalize: bool = True
+    camera_mount_pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    camera_mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    camera_mount_randomization_deg: tuple[float, float, float] = (3.0, 5.0, 3.0)
+    camera_noise_std: float = 0.0
+    camera_noise_std_quadratic: float = 0.0
+    camera_dropout: float = 0.0
+    camera_tile: tuple[int, int] | None = None
+    camera_strategy: str = "auto"
+    lidar_height: int = 5
+    lidar_width: int = 36
+    lidar_elevation_max_deg: float = 20.0
+    lidar_elevation_min_deg: float = -20.0
+    lidar_max_range: float = 20.0
+    lidar_normalize: bool = True
+    lidar_mount_pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    lidar_mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    lidar_mount_randomization_deg: tuple[float, float, float] = (3.0, 3.0, 10.0)
+    lidar_strategy: str = "auto"
+    relpos_k: int | None = None  # nearest obstacles reported (None: all M)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.sensor not in SENSORS:
+            raise ValueError(f"unknown sensor {self.sensor!r}: choose one of {SENSORS}")
+        if self.scene not in SCENES:
+            raise ValueError(f"unknown scene {self.scene!r}: choose one of {SCENES}")
+        check_positive(self, "max_time")
+        check_positive(self, "arrive_radius")
+        check_positive(self, "wait_before_truncate")
+        if self.r_drone is not None:
+            check_positive(self, "r_drone")
+        if self.v_max_range is not None:
+            check_range(self, "v_max_range", 1e-3, 1e3)
+        self.camera_config()  # the sensor configs validate their own keys
+        self.lidar_config()
+        spec = self.scene_spec()
+        if self.relpos_k is not None:
+            if isinstance(self.relpos_k, bool) or not isinstance(self.relpos_k, int):
+                raise TypeError(f"relpos_k must be an integer or None, got {self.relpos_k!r}")
+            if not 1 <= self.relpos_k <= spec.n_obstacles:
+                raise ValueError(
+                    f"relpos_k must be in [1, {spec.n_obstacles}] (the obstacles of this "
+                    f"scene), got {self.relpos_k}"
+                )
+
+    def camera_config(self) -> CameraConfig:
+        """The camera options of the ``camera_*`` keys."""
+        return CameraConfig(**{n: getattr(self, k) for k, n in _prefixed(CameraConfig, "camera")})
+
+    def lidar_config(self) -> LidarConfig:
+        """The LiDAR options of the ``lidar_*`` keys."""
+        return LidarConfig(**{n: getattr(self, k) for k, n in _prefixed(LidarConfig, "lidar")})
+
+    def scene_spec(self) -> SceneSpec:
+        """The scene distribution: the preset with this config's overrides."""
+        spec = PRESETS[self.scene]
+        changes: dict[str, Any] = {}
+        for name in ("n_spheres", "n_boxes", "n_cylinders"):
+            if getattr(self, name) is not None:
+                changes[name] = getattr(self, name)
+        if self.half_size is not None:
+            hs = self.half_size
+            changes["half_size"] = (float(hs), float(hs)) if isinstance(hs, (int, float)) else hs
+        return dataclasses.replace(spec, **changes) if changes else spec
+
+
+@dataclass(frozen=True)
+class ObstacleAvoidanceState:
+    """Per-episode task state (every tensor ``[N, ...]``)."""
+
+    target: Tensor  # [N, A, 3] m, world
+    v_max: Tensor  # [N, A] m/s, speed cap of the target velocity
+    arrive_time: Tensor  # [N] s, time of the first arrival (0 = not yet)
+    half_size: Tensor  # [N] m, L of this episode
+    scene: Scene  # the obstacles, ground and ceiling of this episode
+    mount: Tensor  # [N, A, 3, 3] sensor mount rotation (identity for relpos)
+    nearest: Tensor  # [N, A, M, 3] m, nearest point − p per obstacle (world), current pose
+    dist: Tensor  # [N, A, M] m, distance to each obstacle (+inf: disabled)
+    perception: Tensor | None  # [N, A, H, W] current image (camera, lidar), else None
+    noise: Tensor | None  # [N, A, 2, H, W] camera noise draws of the coming step, or None
+    pending: Tensor  # [N, K] the episode's scene draws (target, obstacles; see after_reset)
+
+
+# (loss weights, reward weights, reward constant C) of SPEC.md 7.3 by (family, room, preset).
+_PM_RL = {"vel": 0.06, "z": 0.2, "oa": 0.6, "jerk": 5e-4, "pos": 0.5, "arrive": 0.0, "coll": 5.0}
+_QUAD_LOSS = {"vel": 1.0, "oa": 1.0, "jerk": 1.0, "pos": 5.0, "coll": 0.0}
+_QUAD_REWARD = {"vel": 1.0, "oa": 1.0, "jerk": 1.0, "pos": 5.0, "coll": 50.0}
+WEIGHTS = {
+    ("point_mass", False, "default"): (
+        {"vel": 2.0, "z": 1.0, "oa": 5.0, "jerk": 0.01, "pos": 5.0, "coll": 0.0},
+        {"jerk": 0.001, "arrive": 1.0, "coll": 50.0},
+        2.0,
+    ),
+    ("point_mass", True, "default"): (
+        {"vel": 1.0, "z": 2.0, "oa": 4.0, "jerk": 0.02, "pos": 5.0, "coll": 0.0},
+        {"jerk": 0.001, "arrive": 1.0, "coll": 50.0},
+        1.0,
+    ),
+    ("quadrotor", False, "default"): (_QUAD_LOSS, _QUAD_REWARD, 2.0),
+    ("quadrotor", True, "default"): (_QUAD_LOSS, _QUAD_REWARD, 1.0),
+}
+
+
+def oa_shaping(nearest: Tensor, dist: Tensor, velocity: Tensor, radius: float) -> Tensor:
+    """The avoidance term of SPEC.md 7.3, ``[N, A]``; geometry detached, gradient through v.
+
+    ``n_j`` = unit vector to obstacle j's nearest point (0 inside), ``κ_j = exp(−max(d_j −
+    (r + 0.2), 0))``, ``v_j = n_j·v``, ``P_j = [v_j > 0] v_j κ_j``, ``j* = argmax P_j``;
+    ``oa = P_j* − 0.5 [v_j* > 0] ‖v − sg(v_j*) n_j*‖ κ_j*``.
+    """
+    d = dist.detach()
+    n = (nearest.detach() / d.clamp_min(1e-9).unsqueeze(-1)).nan_to_num(0.0)
+    n = torch.where((d < 1e-9).unsqueeze(-1), 0.0, n)  # inside (or disabled: inf -> 0 above)
+    kappa = torch.exp(-(d - (radius + 0.2)).clamp_min(0.0))  # inf distance -> 0
+    nx, ny, nz = n.unbind(-1)
+    vx, vy, vz = (c.unsqueeze(-1) for c in velocity.unbind(-1))
+    vj = nx * vx + ny * vy + nz * vz  # [N, A, M], graph through v
+    approach = vj > 0
+    p = torch.where(approach, vj * kappa, 0.0)
+    best = p.detach().argmax(-1, keepdim=True)  # [N, A, 1]
+    p_best = p.gather(-1, best).squeeze(-1)
+    vj_best = vj.gather(-1, best).squeeze(-1)
+    n_best = n.gather(2, best.unsqueeze(-1).expand(*best.shape, 3)).squeeze(2)
+    k_best = kappa.gather(-1, best).squeeze(-1)
+    tangential = velocity - vj_best.detach().unsqueeze(-1) * n_best
+    side = torch.where(vj_best.detach() > 0, 0.5 * safe_norm(tangential) * k_best, 0.0)
+    return p_best - side
+
+
+class ObstacleAvoidance(Task):
+    """Single-agent Obstacle Avoidance with any dynamics model and sensor (SPEC.md 7.3)."""
+
+    config_cls = ObstacleAvoidanceConfig
+    render_modes = ("rgb_array",)
+
+    def __init__(self, config: ObstacleAvoidanceConfig, model, device, dtype) -> None:
+        super().__init__(config, model, device, dtype)
+        self.max_time = config.max_time
+        self.spec = config.scene_spec()
+        self.room = self.spec.room
+        r_default, v_default = SCENE_DEFAULTS[self.room]
+        self.r_drone = float(config.r_drone if config.r_drone is not None else r_default)
+        self.v_max_range = config.v_max_range or v_default
+        self.point_mass = model.family == "point_mass"
+        self.local = config.obs_frame == "local"
+        self.n_obstacles = self.spec.n_obstacles
+        loss_w, reward_w, constant = WEIGHTS[(model.family, self.room, "default")]
+        if config.reward_preset == "rl" and self.point_mass:
+            reward_w, constant = _PM_RL, 1.0
+        self.loss_weights, self.reward_weights, self.reward_constant = loss_w, reward_w, constant
+        self.act_dim = model.action_dim
+        self.sensor_kind = config.sensor
+        self.sensor: DepthCamera | Lidar | None = None
+        if config.sensor == "camera":
+            self.sensor = DepthCamera(config.camera_config(), device, dtype)
+        elif config.sensor == "lidar":
+            self.sensor = Lidar(config.lidar_config(), device, dtype)
+        if config.compile:
+            # The ragged ray caster and the reset-row rebuild call ``nonzero``: let dynamo
+            # capture data-dependent shapes so that the compiled step stays one graph (instead
+            # of a graph break, with guards and resume functions, at every ``nonzero``).
+            # Process-wide, and only turned on: code without such ops is unaffected.
+            torch._dynamo.config.capture_dynamic_output_shape_ops = True
+            if hasattr(model, "gravity"):  # fill the model's constant cache before tracing, or
+                model.gravity(torch.zeros(3, device=device, dtype=dtype))  # it recompiles once
+        self.relpos_k = config.relpos_k or self.n_obstacles
+        if self.sensor is not None:
+            self.perception_shape: tuple[int, ...] = (1, *self.sensor.shape)
+        else:
+            self.perception_shape = (self.relpos_k, 3)
+        self.state_width = (9 if (self.point_mass and self.local) else 10) + (
+            self.act_dim if config.last_action_in_obs else 0
+        )
+        self.obs_dim = self.state_width
+        self.state_dim = 13 + math.prod(self.perception_shape) + 3 * self.n_obstacles
+        self.camera_noise = config.sensor == "camera" and self.sensor.cfg.has_noise
+
+    # -- spaces ---------------------------------------------------------------------------
+    def observation_bounds(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """State bounds as Position Control's; perception [0, 1] (normalized) or metric."""
+        vmax = float(self.v_max_range[1])
+        middle = 3 if (self.point_mass and self.local) else 4
+        high = np.concatenate(
+            [np.full(3, vmax), np.ones(middle), np.full(3, VEL_BOUND)]
+            + ([np.ones(self.act_dim)] if self.config.last_action_in_obs else [])
+        ).astype(np.float32)
+        shape = self.perception_shape
+        if self.sensor is None:
+            low_p, high_p = np.full(shape, -RELPOS_BOUND), np.full(shape, RELPOS_BOUND)
+        else:
+            low_p, high_p = np.zeros(shape), np.full(shape, float(self.sensor.high))
+        return {
+            "state": (-high, high),
+            "perception": (low_p.astype(np.float32), high_p.astype(np.float32)),
+        }
+
+    # -- episodes -------------------------------------------------------------------------
+    def episode_noise(self, generator: torch.Generator, num_envs: int) -> tuple[Tensor, Tensor]:
+        """Scene draws ``[K, N]`` and ``[4, N, A]`` uniforms (speed cap, sensor mount)."""
+        kw = {"device": self.device, "dtype": self.dtype}
+        scene = scene_noise(self.spec, generator, num_envs, **kw)
+        extra = torch.rand((4, num_envs, self.n_agents), generator=generator, **kw)
+        return scene, extra
+
+    def episodes_from_noise(
+        self, noise: tuple[Tensor, Tensor]
+    ) -> tuple[Tensor, ObstacleAvoidanceState]:
+        """Start (SPEC.md 7.3), speed cap and sensor mount of every row.
+
+        Target and obstacles depend on the start and are the expensive part, so they are
+        drawn here (``pending``) but built in :meth:`after_reset`, for the reset rows only:
+        the returned state holds placeholders there.
+        """
+        scene_u, extra = noise
+        half, start = start_from_noise(self.spec, scene_u, self.config.randomize)
+        n, a = start.shape[0], self.n_agents
+        lo, hi = self.v_max_range
+        v_max = lo + (hi - lo) * extra[0]
+        if self.sensor is not None:
+            mount = self.sensor.mount_from_noise(extra[1:], self.config.randomize)
+        else:
+            mount = torch.eye(3, device=start.device, dtype=start.dtype).expand(n, a, 3, 3)
+        blank = self._blank(n, start)
+        state = dataclasses.replace(
+            blank, v_max=v_max, half_size=half, mount=mount, pending=scene_u.T
+        )
+        return start.unsqueeze(1).expand(n, a, 3), state
+
+    def _blank(self, n: int, like: Tensor) -> ObstacleAvoidanceState:
+        """Placeholder rows (shapes only), cached per batch size; never written in place."""
+        key = (n, like.device, like.dtype)
+        cached = getattr(self, "_blank_cache", {})
+        if key not in cached:
+            a, m = self.n_agents, self.n_obstacles
+            S, B, C = (
+                self.spec.n_spheres,
+                self.spec.n_boxes + self.spec.n_walls,
+                self.spec.n_cylinders,
+            )
+            kw = {"device": like.device, "dtype": like.dtype}
+
+            def z(*shape: int) -> Tensor:
+                return torch.zeros(*shape, **kw)
+
+            eye = torch.eye(3, **kw).expand(n, B, 3, 3)
+            scene = build_scene(z(n, S, 3), z(n, S), z(n, B, 3), z(n, B, 3), eye, z(n, C, 3),
+                                z(n, C), z(n, C), z(n), z(n))  # fmt: skip
+            image = z(n, a, *self.sensor.shape) if self.sensor is not None else None
+            noise = z(n, a, 2, *self.sensor.shape) if self.camera_noise else None
+            cached[key] = ObstacleAvoidanceState(
+                target=z(n, a, 3),
+                v_max=z(n, a),
+                arrive_time=z(n),
+                half_size=z(n),
+                scene=scene,
+                mount=torch.eye(3, **kw).expand(n, a, 3, 3),
+                nearest=z(n, a, m, 3),
+                dist=z(n, a, m),
+                perception=image,
+                noise=noise,
+                pending=z(n, self.spec.n_uniform + 2 * self.spec.n_random),
+            )
+            self._blank_cache = cached
+        return cached[key]
+
+    def prepare_step(
+        self, task_state: ObstacleAvoidanceState, generator: torch.Generator
+    ) -> ObstacleAvoidanceState:
+        """Camera noise of the coming step (only when noise or dropout is configured)."""
+        if not self.camera_noise:
+            return task_state
+        shape = task_state.noise.shape
+        kw = {"generator": generator, "device": self.device, "dtype": self.dtype}
+        draws = torch.stack((torch.randn(shape[:2] + shape[3:], **kw),
+                             torch.rand(shape[:2] + shape[3:], **kw)), dim=2)  # fmt: skip
+        return dataclasses.replace(task_state, noise=draws)
+
+    def after_reset(
+        self, state, task_state: ObstacleAvoidanceState, mask: Tensor | None
+    ) -> ObstacleAvoidanceState:
+        """Target, obstacles, geometry and first image of the rows that start new episodes.
+
+        Only the rows of ``mask`` (all rows if ``None``) are built: they are gathered with
+        ``nonzero`` (a host sync, the ragged rendering path) so that a step with a few resets
+        samples and renders a few episodes, not N.
+        """
+        return _refresh_rows(self, state, task_state, mask)
+
+    def heading(self, state, task_state: ObstacleAvoidanceState) -> Tensor:
+        """Target velocity, for ``align_yaw='target'``."""
+        return self.target_velocity(state, task_state)
+
+    # -- geometry and sensors -------------------------------------------------------------
+    def target_velocity(self, state, task_state: ObstacleAvoidanceState) -> Tensor:
+        """``(p* − p) / max(‖p* − p‖ / v_max, 1)`` (detached), ``[N, A, 3]``."""
+        delta = (task_state.target - state.position).detach()
+        scale = (safe_norm(delta) / task_state.v_max).clamp_min(1.0)
+        return delta / scale.unsqueeze(-1)
+
+    def geometry(self, scene: Scene, position: Tensor) -> tuple[Tensor, Tensor]:
+        """Nearest point − p ``[N, A, M, 3]`` and distance ``[N, A, M]`` of every obstacle."""
+        points, dist = nearest_points(scene, position, include_ceiling=self.room)
+        return points - position.detach().unsqueeze(2), dist
+
+    def render(
+        self, scene: Scene, position: Tensor, quat: Tensor, mount: Tensor, noise: Tensor | None
+    ) -> Tensor:
+        """The sensor image ``[N, A, H, W]`` at the given (detached) poses."""
+        rotation = quat_to_rotmat(quat.detach())
+        draws = noise.movedim(2, 0) if noise is not None else None
+        return self.sensor.render(scene, position.detach(), rotation, mount, draws)
+
+    # -- observations ---------------------------------------------------------------------
+    def perception(self, state, task_state: ObstacleAvoidanceState) -> Tensor:
+        """The perception entry ``[N, A, 1, H, W]`` (or ``[N, A, K, 3]`` for relpos)."""
+        if self.sensor is not None:
+            return task_state.perception.unsqueeze(2)
+        cos_sin = state.yaw_cos_sin()
+        return relative_positions(task_state.nearest, task_state.dist, cos_sin, self.relpos_k)
+
+    def observe(
+        self, state, task_state: ObstacleAvoidanceState, last_action: Tensor | None, cache=None
+    ) -> dict[str, Tensor]:
+        """``{"state": [N, A, D], "perception": ...}`` (SPEC.md 7.3)."""
+        tvel = self.target_velocity(state, task_state) if cache is None else cache["target_vel"]
+        quat = state.quat
+        if self.local:
+            c, s = state.yaw_cos_sin()
+            tvel, vel = rotate_z_cs(c, -s, tvel), rotate_z_cs(c, -s, state.velocity)
+        else:
+            vel = state.velocity
+        if self.point_mass:  # z_B (world) in the local layout, q (no gradient) in the world one
+            middle = quat_body_z(quat.detach()) if self.local else quat.detach()
+        else:
+            middle = quat
+        parts = [tvel, middle, vel]
+        if self.config.last_action_in_obs:
+            parts.append(last_action)
+        return {"state": torch.cat(parts, dim=-1), "perception": self.perception(state, task_state)}
+
+    def privileged_state(self, state, task_state: ObstacleAvoidanceState) -> Tensor:
+        """``[perception, nearest − p (3M), p* − p, q, v, a_total | ω]`` (SPEC.md 7.3)."""
+        perception = self.perception(state, task_state).detach().flatten(2)
+        rel = (task_state.target - state.position).detach()
+        last = state.acc_total if self.point_mass else state.body_rate
+        parts = [perception, task_state.nearest.flatten(2), rel, state.quat.detach()]
+        out = torch.cat([*parts, state.velocity, last], dim=-1)
+        return out[:, 0]
+
+    # -- rewards and events ---------------------------------------------------------------
+    def terms(
+        self, state, dist_g: Tensor, tvel: Tensor, nearest: Tensor, dist: Tensor, target: Tensor
+    ) -> dict[str, Tensor]:
+        """Unweighted loss terms ``[N, A]`` (SPEC.md 7.1, 7.3); ``coll``/``arrive`` added later."""
+        ebar = state.vel_ema if self.point_mass else state.velocity
+        terms = {
+            "vel": smooth_l1_of_norm(ebar - tvel),
+            "oa": oa_shaping(nearest, dist, state.velocity, self.r_drone),
+        }
+        if self.point_mass:
+            terms["z"] = 1.0 - torch.exp(-(state.position[..., 2] - target[..., 2]).abs())
+            terms["pos"] = 1.0 - torch.exp(-dist_g)
+            u_w, a = state.command, state.thrust_acc.detach()
+            magnitude = safe_norm(u_w) - safe_norm(a)
+            terms["jerk"] = squared_norm(u_w - a) + 5.0 * magnitude * magnitude
+        else:
+            terms["pos"] = -torch.exp(-dist_g)
+            terms["jerk"] = safe_norm(state.body_rate)
+        return terms
+
+    def evaluate(
+        self, prev_state, state, task_state: ObstacleAvoidanceState, step_count: Tensor
+    ) -> StepOutcome:
+        """Collisions, truncations and both reward channels; renders the post-step image."""
+        ts = task_state
+        offset = state.position - ts.target
+        dist_g = safe_norm(offset)
+        dist_t = dist_g.detach()
+        tvel = -offset.detach() / (dist_t / ts.v_max).clamp_min(1.0).unsqueeze(-1)
+        nearest, dist = self.geometry(ts.scene, state.position)
+        p = state.position.detach()
+        px, py, pz = p.unbind(-1)
+        ground = ts.scene.ground_z.unsqueeze(1)
+        hit = (dist.amin(-1) < self.r_drone) | (pz - self.r_drone < ground)  # [N, A]
+        terminated = hit.any(-1)
+        half = ts.half_size.unsqueeze(1)
+        height = self.spec.height_scale * half
+        out = (px.abs() > 1.5 * half) | (py.abs() > 1.5 * half) | (pz.abs() > height)
+        arrived = (dist_t < self.config.arrive_radius).all(-1)
+        now = step_count.to(self.dtype) * self.dt
+        arrive_time = torch.where(arrived & (ts.arrive_time <= 0), now, ts.arrive_time)
+        waited = arrived & (now > arrive_time + self.config.wait_before_truncate)
+        truncated = ((step_count >= self.max_steps) | waited | out.any(-1)) & ~terminated
+        success = arrived & truncated
+
+        terms = self.terms(state, dist_g, tvel, nearest, dist, ts.target)
+        terms["coll"] = hit.to(self.dtype)
+        if self.point_mass:
+            terms["arrive"] = (~arrived).to(self.dtype).unsqueeze(-1).expand_as(hit)
+        loss = weighted_sum(terms, self.loss_weights)
+        detached = {k: v.detach() for k, v in terms.items()}
+        reward = self.reward_constant - weighted_sum(detached, self.reward_weights)
+        perception = ts.perception
+        if self.sensor is not None:
+            perception = _render_region(self, ts, state.position, state.quat)
+        new_state = dataclasses.replace(
+            ts, arrive_time=arrive_time, nearest=nearest, dist=dist, perception=perception
+        )
+        return StepOutcome(
+            loss,
+            reward,
+            terms,
+            detached,
+            terminated,
+            truncated,
+            success,
+            new_state,
+            cache={"target_vel": tvel},
+        )
+
+    def make_renderer(self, core: Any, render_mode: str) -> Any:
+        """A chase-camera renderer of env 0 (``render_mode="rgb_array"``)."""
+        from diffaero_envs.render.frames import ChaseCamera
+
+        return ChaseCamera(core)
+
+
+def _render_region(task: ObstacleAvoidance, ts: ObstacleAvoidanceState, position, quat) -> Tensor:
+    """Render every env at the post-step pose (the ray caster's ragged path)."""
+    return task.render(ts.scene, position, quat, ts.mount, ts.noise)
+
+
+def _refresh_rows(
+    task: ObstacleAvoidance, state, ts: ObstacleAvoidanceState, mask: Tensor | None
+) -> ObstacleAvoidanceState:
+    """Target, obstacles, geometry and first image of the rows ``mask`` (all for ``None``)."""
+    with torch.no_grad():
+        if mask is None:
+            rows = None
+        else:
+            rows = mask.nonzero().squeeze(-1)  # host sync: build only the reset rows
+            if not torch.compiler.is_compiling() and rows.shape[0] == 0:
+                return ts
+
+        def pick(x: Tensor) -> Tensor:
+            return x if rows is None else x.index_select(0, rows)
+
+        def put(old: Tensor, new: Tensor) -> Tensor:
+            return new if rows is None else old.index_copy(0, rows, new)
+
+        _, target, _, scene = sample_episode(task.spec, pick(ts.pending).T, task.config.randomize)
+        position, quat = pick(state.position), pick(state.quat)
+        nearest, dist = task.geometry(scene, position)
+        target = target.unsqueeze(1).expand(-1, task.n_agents, 3)
+        changes = {
+            "target": put(ts.target, target),
+            "scene": scene if rows is None else ts.scene.put(rows, scene),
+            "nearest": put(ts.nearest, nearest),
+            "dist": put(ts.dist, dist),
+        }
+        if task.sensor is not None:
+            image = task.render(scene, position, quat, pick(ts.mount), None)  # noise-free
+            changes["perception"] = put(ts.perception, image)
+    return dataclasses.replace(ts, **changes)
+
+
+@dataclass(frozen=True)
+class ObstacleAvoidanceRoomConfig(ObstacleAvoidanceConfig):
+    """:class:`ObstacleAvoidanceConfig` with ``scene="room"`` (``…ObstacleAvoidanceRoom-v0``)."""
+
+    scene: str = "room"
+
+
+class ObstacleAvoidanceRoom(ObstacleAvoidance):
+    """Obstacle Avoidance in the indoor room (``DiffAero/ObstacleAvoidanceRoom-v0``)."""
+
+    config_cls = ObstacleAvoidanceRoomConfig

@@ -1,0 +1,336 @@
+"""ObstacleAvoidance (SPEC.md 7.3): Gymnasium conformance, observations, events, rewards,
+gradients, autoreset semantics (the first image shows the new scene), rendering, bad configs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from conftest import DYNAMICS
+from gymnasium.utils.env_checker import check_env
+
+import diffaero_envs  # noqa: F401
+from diffaero_envs.math.rotations import quat_to_rotmat
+from diffaero_envs.scene.obstacles import PRESETS, nearest_points, sample_episode
+from diffaero_envs.tasks.obstacle_avoidance import oa_shaping
+from diffaero_envs.testing import check_vector_env
+
+OA = "DiffAero/ObstacleAvoidance-v0"
+ROOM = "DiffAero/ObstacleAvoidanceRoom-v0"
+SENSORS = ["camera", "lidar", "relpos"]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: one intra-op thread avoids OpenMP stalls on a shared 2-core CPU."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def make(env_id=OA, n=4, **kw):
+    return gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point", **kw)
+
+
+# ----------------------------------------------------------------------------------------------
+# conformance
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("sensor", SENSORS)
+def test_check_env_for_each_sensor(sensor):
+    env = gym.make(OA, sensor=sensor)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+        obs, _ = env.reset(seed=1)
+        assert env.observation_space.contains(obs)
+    assert [str(w.message) for w in caught] == []
+
+
+@pytest.mark.parametrize("dynamics", DYNAMICS)
+def test_check_env_room_every_dynamics(dynamics):
+    env = gym.make(ROOM, dynamics=dynamics)
+    check_env(env.unwrapped)
+    assert env.unwrapped.core.task.spec.room
+
+
+@pytest.mark.parametrize("sensor", SENSORS)
+def test_check_vector_env(sensor):
+    check_vector_env(make(n=6, sensor=sensor, max_episode_steps=6), seed=0, steps=10)
+
+
+def test_shapes_and_layouts():
+    cases = [
+        (OA, {}, (1, 9, 16), 247, 9),
+        (OA, {"camera_height": 64, "camera_width": 64}, (1, 64, 64), 4199, 9),
+        (ROOM, {}, (1, 9, 16), 208, 9),
+        (OA, {"sensor": "lidar", "dynamics": "quad"}, (1, 5, 36), 13 + 180 + 90, 10),
+        (OA, {"sensor": "relpos", "relpos_k": 5}, (5, 3), 13 + 15 + 90, 9),
+        (OA, {"imu_in_obs": True, "obs_frame": "world"}, (1, 9, 16), 247, 16),
+    ]
+    for env_id, kw, perception, state_dim, obs_dim in cases:
+        env = make(env_id, n=3, **kw)
+        obs, info = env.reset(seed=0)
+        assert env.single_observation_space["perception"].shape == perception
+        assert obs["perception"].shape == (3, *perception)
+        assert obs["state"].shape == (3, obs_dim)
+        assert info["state"].shape == (3, state_dim) == (3, *env.single_state_space.shape)
+        assert env.metadata["render_modes"] == ["rgb_array"]
+
+
+def test_privileged_state_layout():
+    env = make(n=3)
+    obs, info = env.reset(seed=2)
+    core = env.unwrapped.core
+    priv = info["state"]
+    assert torch.equal(priv[:, :144], obs["perception"].flatten(1))
+    ts = core.task_state
+    points, _ = nearest_points(ts.scene, core.state.position, include_ceiling=False)
+    rel = (points - core.state.position.unsqueeze(2))[:, 0].flatten(1)
+    torch.testing.assert_close(priv[:, 144:234], rel)
+    torch.testing.assert_close(priv[:, 234:237], (ts.target - core.state.position)[:, 0])
+
+
+# ----------------------------------------------------------------------------------------------
+# autoreset and the first image of an episode (SPEC.md 6 step 11, 12.12)
+# ----------------------------------------------------------------------------------------------
+def fresh_render(core, rows):
+    """Perception of ``rows`` rendered from scratch at the current pose."""
+    task, ts = core.task, core.task_state
+    scene = ts.scene.select(rows)
+    q = core.state.quat[rows]
+    return task.sensor.render(scene, core.state.position[rows], quat_to_rotmat(q), ts.mount[rows])
+
+
+@pytest.mark.parametrize("sensor", ["camera", "lidar"])
+def test_first_observation_shows_the_new_scene(sensor):
+    env = make(n=6, sensor=sensor, max_episode_steps=3, seed=4)
+    obs, _ = env.reset(seed=4)
+    core = env.unwrapped.core
+    all_rows = torch.arange(6)
+    assert obs["perception"].abs().sum() > 0  # reset() renders (no all-zero image)
+    torch.testing.assert_close(obs["perception"][:, 0], fresh_render(core, all_rows)[:, 0])
+    old_scene = core.task_state.scene.box_center.clone()
+    zero = torch.zeros(6, 3)
+    with torch.no_grad():
+        for _ in range(3):
+            obs, _, term, trunc, info = env.step(zero)
+    done = term | trunc
+    assert done.all()  # the time limit
+    # New episodes: new scenes, and the returned image is a fresh render of the new start.
+    assert not torch.equal(core.task_state.scene.box_center, old_scene)
+    torch.testing.assert_close(obs["perception"][:, 0], fresh_render(core, all_rows)[:, 0])
+    assert not torch.equal(info["final_obs"]["perception"], obs["perception"])
+    torch.testing.assert_close(info["state"][:, : obs["perception"][0].numel()],
+                               obs["perception"].flatten(1))  # fmt: skip
+
+
+def test_partial_reset_rebuilds_only_the_reset_rows_like_a_full_rebuild():
+    env = make(n=8, seed=5, autoreset=False)
+    env.reset(seed=5)
+    core = env.unwrapped.core
+    before = core.task_state
+    mask = torch.tensor([True, False, False, True, False, True, False, False])
+    env.reset(options={"reset_mask": mask})
+    after = core.task_state
+    keep = ~mask
+    assert torch.equal(after.scene.box_center[keep], before.scene.box_center[keep])
+    assert torch.equal(after.perception[keep], before.perception[keep])
+    assert not torch.equal(after.scene.box_center[mask], before.scene.box_center[mask])
+    # The rows built in after_reset equal the full-batch sampler on the same draws.
+    start, target, half, scene = sample_episode(core.task.spec, after.pending.T, True)
+    assert torch.equal(scene.box_center[mask], after.scene.box_center[mask])
+    assert torch.equal(target[mask], after.target[mask, 0])
+    assert torch.equal(start[mask], core.state.position[mask, 0])
+    torch.testing.assert_close(after.perception, fresh_render(core, torch.arange(8)))
+
+
+def test_seeding_is_deterministic():
+    def rollout():
+        env = make(n=4, seed=7, max_episode_steps=5)
+        env.reset(seed=7)
+        gen = torch.Generator().manual_seed(0)
+        out = []
+        with torch.no_grad():
+            for _ in range(8):
+                obs, r, *_ = env.step(torch.rand(4, 3, generator=gen) * 2 - 1)
+                out += [obs["perception"], obs["state"], r]
+        return out
+
+    a, b = rollout(), rollout()
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+# ----------------------------------------------------------------------------------------------
+# events and rewards
+# ----------------------------------------------------------------------------------------------
+def place(env, position):
+    core = env.unwrapped.core
+    pos = torch.as_tensor(position, dtype=core.dtype).view(-1, 1, 3).expand_as(core.state.position)
+    core.state = dataclasses.replace(core.state, position=pos.clone())
+
+
+def test_collisions_terminate():
+    env = make(n=2, seed=3)
+    env.reset(seed=3)
+    core = env.unwrapped.core
+    sphere = core.task_state.scene.sphere_center[:, 0]
+    place(env, sphere)  # inside an obstacle
+    _, reward, term, trunc, info = env.step(torch.zeros(2, 3))
+    assert term.all() and not trunc.any()
+    assert torch.all(info["reward_terms"]["coll"] == 1.0)
+    env.reset(seed=3)
+    ground = core.task_state.scene.ground_z
+    place(env, torch.stack([torch.zeros(2), torch.zeros(2), ground + 0.05], -1))
+    assert env.step(torch.zeros(2, 3))[2].all()
+    room = make(ROOM, n=2, seed=1)
+    room.reset(seed=1)
+    rc = room.unwrapped.core
+    ceiling = rc.task_state.scene.ceiling_z
+    place(room, torch.stack([torch.zeros(2), torch.zeros(2), ceiling - 0.05], -1))
+    assert room.step(torch.zeros(2, 3))[2].all()
+
+
+def test_out_of_bounds_truncates():
+    env = make(n=2, seed=3)
+    env.reset(seed=3)
+    place(env, [[40.0, 0.0, 0.0], [0.0, -40.0, 0.0]])  # |x|, |y| > 1.5 L = 37.5
+    _, _, term, trunc, _ = env.step(torch.zeros(2, 3))
+    assert trunc.all() and not term.any()
+
+
+@pytest.mark.parametrize(
+    "dynamics,preset", [("pmc", "default"), ("quad", "default"), ("pmd", "rl")]
+)
+def test_weighted_terms_give_both_channels(dynamics, preset):
+    env = make(n=4, dynamics=dynamics, reward_preset=preset, seed=2)
+    env.reset(seed=2)
+    task = env.unwrapped.core.task
+    _, reward, _, _, info = env.step(torch.rand(4, env.single_action_space.shape[0]) * 2 - 1)
+    terms, loss_terms = info["reward_terms"], info["diff_reward_terms"]
+    want_r = task.reward_constant - sum(w * terms[k] for k, w in task.reward_weights.items())
+    want_l = sum(w * loss_terms[k] for k, w in task.loss_weights.items())
+    torch.testing.assert_close(reward, want_r)
+    torch.testing.assert_close(info["diff_reward"].detach(), -want_l)
+    expected = {"vel", "oa", "jerk", "pos", "coll"} | (
+        {"z", "arrive"} if dynamics != "quad" else set()
+    )
+    assert set(terms) == expected
+    if dynamics == "pmd":  # the "rl" weights of SPEC.md 7.3
+        assert task.reward_weights["oa"] == 0.6 and task.reward_constant == 1.0
+
+
+# ----------------------------------------------------------------------------------------------
+# gradients (SPEC.md 7.3: the shaping term's geometry is detached, gradient through v only)
+# ----------------------------------------------------------------------------------------------
+def test_oa_shaping_gradient_flows_through_velocity_only():
+    torch.manual_seed(0)
+    nearest = torch.tensor(
+        [[[[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, -0.5]]]], dtype=torch.float64
+    )
+    dist = nearest.norm(dim=-1)
+    nearest.requires_grad_(True)
+    v = torch.tensor([[[2.0, 0.5, -0.3]]], dtype=torch.float64, requires_grad=True)
+    oa = oa_shaping(nearest, dist, v, 0.2)
+    # j* = obstacle 0 (approached fastest, closest): P = v_x κ, κ = exp(−(1 − 0.4)).
+    kappa = math.exp(-0.6)
+    tang = math.hypot(0.5, 0.3)
+    assert oa.item() == pytest.approx(2.0 * kappa - 0.5 * tang * kappa)
+    (g_v, g_n) = torch.autograd.grad(oa.sum(), (v, nearest), allow_unused=True)
+    want = torch.tensor([kappa, -0.5 * kappa * 0.5 / tang, 0.5 * kappa * 0.3 / tang])
+    torch.testing.assert_close(g_v[0, 0], want.double())
+    assert g_n is None or torch.all(g_n == 0)
+    assert torch.autograd.gradcheck(lambda x: oa_shaping(nearest, dist, x, 0.2), (v,))
+
+
+@pytest.mark.parametrize("dynamics", ["pmc", "quad"])
+def test_diff_reward_has_a_graph_to_the_action(dynamics):
+    env = make(n=3, dynamics=dynamics, seed=6)
+    env.reset(seed=6)
+    a = (torch.rand(3, env.single_action_space.shape[0]) * 0.5).requires_grad_(True)
+    _, reward, _, _, info = env.step(a)
+    obs, *_ = env.step(torch.zeros_like(a))
+    assert not reward.requires_grad and not obs["perception"].requires_grad
+    (g,) = torch.autograd.grad(info["diff_reward"].sum(), a)
+    assert torch.isfinite(g).all() and g.abs().sum() > 0
+    assert info["final_obs"]["state"].requires_grad
+    assert not info["final_obs"]["perception"].requires_grad  # rendering has no gradient
+
+
+# ----------------------------------------------------------------------------------------------
+# rendering, configs
+# ----------------------------------------------------------------------------------------------
+def test_rgb_array_frames():
+    env = gym.make(OA, render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (144, 192, 3) and frame.dtype == np.uint8
+    assert frame.std() > 10  # a scene, not a blank image
+    venv = make(ROOM, n=3, render_mode="rgb_array")
+    venv.reset(seed=0)
+    frames = venv.render()
+    assert len(frames) == 3 and all(f.shape == (144, 192, 3) for f in frames)
+    assert not np.array_equal(frames[0], frames[1])
+    assert make(n=2).render() is None
+    with pytest.raises(ValueError, match="render_mode"):
+        gym.make(OA, render_mode="human")
+
+
+@pytest.mark.parametrize(
+    "kw, error, match",
+    [
+        ({"sensor": "sonar"}, ValueError, "unknown sensor"),
+        ({"scene": "forest"}, ValueError, "unknown scene"),
+        ({"camera_height": 0}, ValueError, "camera_height"),
+        ({"camera_width": 0}, ValueError, "camera_width"),
+        ({"camera_hfov_deg": 180.0}, ValueError, "camera_hfov_deg"),
+        ({"camera_max_range": -1.0}, ValueError, "camera_max_range"),
+        ({"lidar_max_range": -2.0}, ValueError, "lidar_max_range"),
+        ({"lidar_width": 0}, ValueError, "lidar_width"),
+        ({"n_boxes": 100000}, ValueError, "more obstacles than fit"),
+        ({"relpos_k": 31}, ValueError, "relpos_k"),
+        ({"r_drone": -0.1}, ValueError, "r_drone"),
+        ({"camera_heigth": 9}, TypeError, "camera_height"),
+        ({"imu_acc_noise_std": -1.0}, ValueError, "imu_acc_noise_std"),
+    ],
+)
+def test_bad_configs_raise_clear_errors(kw, error, match):
+    with pytest.raises(error, match=match):
+        make(n=1, **kw)
+
+
+def test_scene_presets_and_counts():
+    env = make(n=2, scene="outdoor_mixed")
+    assert env.unwrapped.core.task_state.scene.counts == (10, 10, 10)
+    env = make(n=2, n_spheres=3, n_boxes=4, n_cylinders=2)
+    env.reset(seed=0)
+    assert env.unwrapped.core.task_state.scene.counts == (3, 4, 2)
+    assert env.single_state_space.shape == (13 + 144 + 27,)
+    assert PRESETS["room"].n_obstacles == 17
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    not os.environ.get("DIFFAERO_SLOW_COMPILE"),
+    reason="compiling the obstacle step takes minutes on a 2-core CPU; set DIFFAERO_SLOW_COMPILE=1",
+)
+def test_compiled_step_matches_eager_until_a_reset():
+    envs = [make(n=16, seed=3, compile=c) for c in (False, True)]
+    for env in envs:
+        env.reset(seed=3)
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for _ in range(6):
+            a = torch.rand((16, 3), generator=gen) * 0.2 - 0.1
+            out_e, out_c = envs[0].step(a), envs[1].step(a)
+            assert not (out_e[2] | out_e[3]).any()
+            for key in ("state", "perception"):
+                torch.testing.assert_close(out_e[0][key], out_c[0][key], rtol=1e-4, atol=1e-4)
+            torch.testing.assert_close(out_e[1], out_c[1], rtol=1e-4, atol=1e-4)
