@@ -166,6 +166,12 @@ def grid(quick: bool) -> list[dict]:
     return pts
 
 
+SMOKE = [  # tests/integration: one tiny point per sensor, eager
+    {"sensor": "camera", "h": 9, "w": 16, "n": 32, "compile": False},
+    {"sensor": "lidar", "h": 5, "w": 36, "n": 32, "compile": False},
+]
+
+
 def plot(results: list[dict], path: Path, title: str) -> None:
     """Images/s against env count (camera) and the resolution / obstacle sweeps."""
     import matplotlib
@@ -224,6 +230,7 @@ def main() -> None:
         help="intra-op thread counts to try (best kept); default: 1 and os.cpu_count()",
     )  # fmt: skip
     parser.add_argument("--quick", action="store_true", help="1024-env points only")
+    parser.add_argument("--smoke", action="store_true", help="two tiny points (tests)")
     parser.add_argument("--out", default=None, help="output stem (default results/render_<dev>)")
     parser.add_argument("--point", nargs=8, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -242,7 +249,7 @@ def main() -> None:
     if args.device.startswith("cuda"):
         threads = [os.cpu_count() or 1]
     results = []
-    for point in grid(args.quick):
+    for point in SMOKE if args.smoke else grid(args.quick):
         r = best_of(point, args.device, args.steps, threads, args.repeats)
         r["sweep"] = point.get("sweep")
         results.append(r)
