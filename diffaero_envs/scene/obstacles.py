@@ -71,14 +71,16 @@ class Scene:
             }
         )
 
-    def put(self, rows: Tensor, sub: Scene) -> Scene:
-        """A copy with the env rows ``rows`` replaced by the rows of ``sub``."""
-        return Scene(
-            **{
-                f.name: getattr(self, f.name).index_copy(0, rows, getattr(sub, f.name))
-                for f in dataclasses.fields(self)
-            }
-        )
+    def put(self, rows: Tensor, sub: Scene, inplace: bool = False) -> Scene:
+        """The scene with the env rows ``rows`` replaced by the rows of ``sub``.
+
+        ``inplace`` writes into this scene's tensors (only for tensors nobody else holds).
+        """
+        out = {}
+        for f in dataclasses.fields(self):
+            x, y = getattr(self, f.name), getattr(sub, f.name)
+            out[f.name] = x.index_copy_(0, rows, y) if inplace else x.index_copy(0, rows, y)
+        return Scene(**out)
 
 
 def build_scene(
@@ -175,49 +177,50 @@ def nearest_points(scene: Scene, p: Tensor, include_ceiling: bool) -> tuple[Tens
     when ``p`` is inside. Disabled obstacles report the point ``p`` and distance ``+inf``.
     No gradient (geometry is detached, SPEC.md 7.3).
     """
+    offsets, dist = nearest_offsets(scene, p, include_ceiling)
+    return p.detach().unsqueeze(2) + offsets, dist
+
+
+def nearest_offsets(scene: Scene, p: Tensor, include_ceiling: bool) -> tuple[Tensor, Tensor]:
+    """``nearest point − p`` ``[N, A, M, 3]`` (component-major storage) and the distances.
+
+    As :func:`nearest_points`, written per component on contiguous ``[N, A, M]`` slices (the
+    step path calls it every step): disabled obstacles read a zero offset and ``+inf``.
+    """
     with torch.no_grad():
-        p = p.detach()
-        q = p.unsqueeze(2)  # [N, A, 1, 3]
-        parts, enabled = [], []
-        # Spheres: c + (p − c) min(1, r/‖p − c‖).
-        delta = q - scene.sphere_center.unsqueeze(1)  # [N, A, S, 3]
-        dn = dot(delta, delta).sqrt()
-        r = scene.sphere_radius.unsqueeze(1)
-        scale = (r / dn.clamp_min(1e-30)).clamp_max(1.0)
-        parts.append(scene.sphere_center.unsqueeze(1) + delta * scale.unsqueeze(-1))
-        enabled.append(scene.sphere_enabled)
-        # Boxes: clamp R_boxᵀ (p − c) to ±half, map back (per component, see rotate()).
-        delta = (q - scene.box_center.unsqueeze(1)).unbind(-1)  # [N, A, B] each
+        px, py, pz = (x.unsqueeze(2) for x in p.detach().unbind(-1))  # [N, A, 1]
+        parts: list[tuple[Tensor, Tensor, Tensor]] = []
+        # Spheres: nearest − p = (p − c)(min(1, r/‖p − c‖) − 1); 0 inside.
+        cx, cy, cz = (c.unsqueeze(1) for c in scene.sphere_center.unbind(-1))
+        dx, dy, dz = px - cx, py - cy, pz - cz
+        dn = (dx * dx + dy * dy + dz * dz).sqrt()
+        k = (scene.sphere_radius.unsqueeze(1) / dn.clamp_min(1e-30)).clamp_max(1.0) - 1.0
+        parts.append((dx * k, dy * k, dz * k))
+        # Boxes: R (clamp(local) − local), local = R_boxᵀ (p − c); 0 inside.
+        cx, cy, cz = (c.unsqueeze(1) for c in scene.box_center.unbind(-1))
         rot = [r.unsqueeze(1) for r in scene.box_rot.flatten(-2).unbind(-1)]  # R_ij, row-major
-        hx, hy, hz = (h.unsqueeze(1) for h in scene.box_half.unbind(-1))
-        local = rotate(rot, delta, transpose=True)
-        # p + R (clamp(local) − local): exactly p when p is inside.
-        step = [lk.clamp(-hk, hk) - lk for lk, hk in zip(local, (hx, hy, hz), strict=True)]
-        back = rotate(rot, step, transpose=False)
-        px, py, pz = q.unbind(-1)
-        parts.append(stack_last((px + back[0], py + back[1], pz + back[2])))
-        enabled.append(scene.box_enabled)
+        half = [h.unsqueeze(1) for h in scene.box_half.unbind(-1)]
+        local = rotate(rot, (px - cx, py - cy, pz - cz), transpose=True)
+        step = [lk.clamp(-hk, hk) - lk for lk, hk in zip(local, half, strict=True)]
+        parts.append(tuple(rotate(rot, step, transpose=False)))
         # Vertical cylinders: clamp the horizontal offset to r and z to the span.
-        c = scene.cyl_center.unsqueeze(1)
-        dx, dy, _ = (q - c).unbind(-1)
+        cx, cy, cz = (c.unsqueeze(1) for c in scene.cyl_center.unbind(-1))
+        dx, dy = px - cx, py - cy
         hn = (dx * dx + dy * dy).sqrt()
-        scale = (scene.cyl_radius.unsqueeze(1) / hn.clamp_min(1e-30)).clamp_max(1.0)
-        cx, cy, cz = c.unbind(-1)
+        k = (scene.cyl_radius.unsqueeze(1) / hn.clamp_min(1e-30)).clamp_max(1.0) - 1.0
         hh = scene.cyl_half_height.unsqueeze(1)
-        pz = q[..., 2].expand_as(dx)
-        parts.append(stack_last((cx + dx * scale, cy + dy * scale, pz.clamp(cz - hh, cz + hh))))
-        enabled.append(scene.cyl_enabled)
-        if include_ceiling:
-            px, py, pz = p.unbind(-1)
-            zc = scene.ceiling_z.unsqueeze(1).expand_as(pz)
-            parts.append(stack_last((px, py, torch.maximum(pz, zc))).unsqueeze(2))
+        parts.append((dx * k, dy * k, torch.maximum(torch.minimum(pz, cz + hh), cz - hh) - pz))
+        enabled = [scene.sphere_enabled, scene.box_enabled, scene.cyl_enabled]
+        if include_ceiling:  # the solid above z_c: (0, 0, max(z_c − p_z, 0))
+            up = (scene.ceiling_z.view(-1, 1, 1) - pz).clamp_min(0.0)
+            zero = torch.zeros_like(up)
+            parts.append((zero, zero, up))
             enabled.append(torch.isfinite(scene.ceiling_z).unsqueeze(1))
-        points = torch.cat(parts, dim=2)
-        on = torch.cat(enabled, dim=1).unsqueeze(1)  # [N, 1, M]
-        points = torch.where(on.unsqueeze(-1), points, q)
-        offset = points - q
-        dist = torch.where(on, dot(offset, offset).sqrt(), math.inf)
-    return points, dist
+        off = ~torch.cat(enabled, dim=1).unsqueeze(1)  # [N, 1, M] disabled
+        comps = [torch.cat([q[k] for q in parts], dim=2).masked_fill_(off, 0.0) for k in range(3)]
+        ox, oy, oz = comps
+        dist = (ox * ox + oy * oy + oz * oz).sqrt_().masked_fill_(off, math.inf)
+    return stack_last(comps), dist
 
 
 def rotate(rot: list[Tensor], v: list[Tensor] | tuple[Tensor, ...], transpose: bool) -> list:
@@ -546,14 +549,18 @@ def sample_episode(
     scene = build_scene(s_c, s_rad, b_c, b_half, b_rot, c_c, c_rad, c_hh, ground, ceiling)
     # Disable random obstacles that touch the clearance balls of the start and the target.
     ends = torch.stack((start, target), dim=1)  # [N, 2, 3]
-    _, dist = nearest_points(scene, ends, include_ceiling=False)
+    _, dist = nearest_offsets(scene, ends, include_ceiling=False)
     free = (dist >= spec.clearance).all(1)  # [N, S + walls + B + C]
     walls = spec.n_walls
-    s_on, b_on, c_on = free.split((S, walls + B, C), dim=1)
     if walls:  # the walls stay (the start box keeps 0.45 m from them)
-        b_on = torch.cat((torch.ones_like(b_on[:, :walls]), b_on[:, walls:]), dim=1)
-    scene = build_scene(
-        s_c, s_rad, b_c, b_half, b_rot, c_c, c_rad, c_hh, ground, ceiling, s_on, b_on, c_on
+        free[:, S : S + walls] = True
+    s_on, b_on, c_on = free.split((S, walls + B, C), dim=1)
+    scene = dataclasses.replace(  # the same scene with the masks (cheaper than a rebuild)
+        scene,
+        sphere_enabled=s_on,
+        box_enabled=b_on,
+        cyl_enabled=c_on,
+        cull_radius=torch.where(free, scene.cull_radius, -math.inf),
     )
     return start, target, L, scene
 

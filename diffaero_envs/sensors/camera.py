@@ -217,7 +217,8 @@ class DepthCamera:
         pattern, cos_gamma = camera_pattern(cfg)
         self.pattern = pattern.to(device, dtype)
         self.caster = RayCaster(self.pattern, cfg.strategy, compile=compile)
-        self.depth_scale = cos_gamma.to(device, dtype) if cfg.depth_mode == "z" else None
+        scale = self.pattern.to_image(cos_gamma.to(device, dtype))  # [H, W]
+        self.depth_scale = scale if cfg.depth_mode == "z" else None
         mount = torch.tensor(cfg.mount_pos, device=device, dtype=dtype)
         self.mount_pos = mount if any(v != 0 for v in cfg.mount_pos) else None
         self.shape = (cfg.height, cfg.width)
@@ -228,13 +229,12 @@ class DepthCamera:
         cfg = self.cfg
         return mount_rotation(u, cfg.mount_rpy_deg, cfg.mount_randomization_deg, randomize)
 
-    def metric(self, scene: Scene, origin: Tensor, rot: Tensor) -> tuple[Tensor, Tensor]:
-        """Metric depth ``[N, A, T, R_t]`` capped at ``max_range``, and the hit mask."""
-        t = self.caster.cast(scene, origin, rot)
+    def metric(self, scene: Scene, origin: Tensor, rot: Tensor) -> Tensor:
+        """Metric depth ``[N, A, H, W]`` capped at ``max_range`` (no hit: ``max_range``)."""
+        t = self.caster.cast(scene, origin, rot, cap=False)  # clamped here instead
         if self.depth_scale is not None:
             t = t * self.depth_scale
-        hit = t < self.cfg.max_range
-        return t.clamp_max(self.cfg.max_range), hit
+        return t.clamp_max_(self.cfg.max_range)
 
     def render(
         self,
@@ -250,10 +250,15 @@ class DepthCamera:
         ``[2, N, A, H, W]`` when the camera has noise (else ignored).
         """
         origin, rot = sensor_pose(position, rotation, mount_rot, self.mount_pos)
-        value, hit = self.metric(scene, origin, rot)
-        value = self.pattern.to_image(value)
-        if noise is not None and self.cfg.has_noise:
-            value = apply_depth_noise(value, noise, self.cfg, self.pattern.to_image(hit))
-        if self.cfg.normalize:
-            return 1.0 - value * (1.0 / self.cfg.max_range)
+        cfg = self.cfg
+        if noise is not None and cfg.has_noise:
+            value = self.metric(scene, origin, rot)
+            value = apply_depth_noise(value, noise, cfg, value < cfg.max_range)
+        elif cfg.normalize and self.depth_scale is None:  # fused: 1 − min(t, R)/R in 2 passes
+            t = self.caster.cast(scene, origin, rot, cap=False)
+            return torch.add(1.0, t, alpha=-1.0 / cfg.max_range).clamp_min_(0.0)
+        else:
+            value = self.metric(scene, origin, rot)
+        if cfg.normalize:
+            return torch.add(1.0, value, alpha=-1.0 / cfg.max_range)
         return value

@@ -114,8 +114,7 @@ class Lidar:
         """Range images ``[N, A, H, W]`` (normalized unless ``normalize=False``)."""
         del noise  # the LiDAR model has no noise options
         origin, rot = _sensor_pose(position, rotation, mount_rot, self.mount_pos)
-        t = self.caster.cast(scene, origin, rot).clamp_max(self.cfg.max_range)
-        value = self.pattern.to_image(t)
-        if self.cfg.normalize:
-            return 1.0 - value * (1.0 / self.cfg.max_range)
-        return value
+        t = self.caster.cast(scene, origin, rot, cap=False)  # [N, A, H, W]
+        if self.cfg.normalize:  # 1 − min(t, R)/R
+            return torch.add(1.0, t, alpha=-1.0 / self.cfg.max_range).clamp_min_(0.0)
+        return t.clamp_max_(self.cfg.max_range)

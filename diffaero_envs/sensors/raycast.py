@@ -182,8 +182,9 @@ def sphere_kernel(cx: Tensor, cy: Tensor, cz: Tensor, kappa: Tensor, d: tuple) -
     w = cx * dx + cy * dy + cz * dz
     disc = w * w - kappa
     t = w - disc.clamp_min(0.0).sqrt()
-    t = torch.where((w > 0) & (disc >= 0), t, math.inf)
-    return torch.where(kappa <= 0, 0.0, t)
+    # masked_fill with Python scalars: no 0-dim tensor per call (measurable in eager mode)
+    t = t.masked_fill_((w <= 0) | (disc < 0), math.inf)
+    return t.masked_fill_(kappa <= 0, 0.0)
 
 
 def box_kernel(o: tuple, m: tuple, h: tuple, d: tuple) -> Tensor:
@@ -207,8 +208,8 @@ def box_kernel(o: tuple, m: tuple, h: tuple, d: tuple) -> Tensor:
         s_min = s_k if s_min is None else torch.minimum(s_min, s_k)
         f_min = f_k if f_min is None else torch.minimum(f_min, f_k)
     # t_in = −s_min, t_out = f_min: hit iff t_in <= t_out and t_out >= 0; t = max(t_in, 0).
-    hit = (s_min + f_min >= 0) & (f_min >= 0)
-    return torch.where(hit, s_min.neg().clamp_min(0.0), math.inf)
+    miss = (s_min + f_min < 0) | (f_min < 0)
+    return s_min.neg().clamp_min_(0.0).masked_fill_(miss, math.inf)
 
 
 def cylinder_kernel(m: tuple, u: tuple, mzw: Tensor, c: Tensor, hh: Tensor, d: tuple) -> Tensor:
@@ -226,11 +227,12 @@ def cylinder_kernel(m: tuple, u: tuple, mzw: Tensor, c: Tensor, hh: Tensor, d: t
     zs = mzw + ts * dz
     side = (a > 0) & (disc >= 0) & (ts >= 0) & (zs.abs() <= hh)
     # The cap facing the ray: the only cap that can be the first hit from outside.
-    tc = (torch.where(dz > 0, -hh, hh) - mzw) / torch.where(dz == 0, 1.0, dz)
-    cap = (dz != 0) & (tc >= 0) & (c + tc * (2.0 * b + tc * a) <= 0)
-    t = torch.minimum(torch.where(side, ts, math.inf), torch.where(cap, tc, math.inf))
+    flat = dz == 0
+    tc = (torch.where(dz > 0, -hh, hh) - mzw) / dz.masked_fill(flat, 1.0)
+    no_cap = flat | (tc < 0) | (c + tc * (2.0 * b + tc * a) > 0)
+    t = torch.minimum(ts.masked_fill_(~side, math.inf), tc.masked_fill_(no_cap, math.inf))
     inside = (c <= 0) & (mzw.abs() <= hh)
-    return torch.where(inside, 0.0, t)
+    return t.masked_fill_(inside, 0.0)
 
 
 def plane_kernel(u: tuple, above_ground: Tensor, below_ceiling: Tensor, d: tuple) -> Tensor:
@@ -241,8 +243,9 @@ def plane_kernel(u: tuple, above_ground: Tensor, below_ceiling: Tensor, d: tuple
     """
     dx, dy, dz_s = d
     dz = u[0] * dx + u[1] * dy + u[2] * dz_s
-    t = torch.where(dz < 0, above_ground / -dz, torch.where(dz > 0, below_ceiling / dz, math.inf))
-    return torch.where((above_ground <= 0) | (below_ceiling <= 0), 0.0, t)
+    t = torch.where(dz < 0, -above_ground, below_ceiling) / dz  # ±0 -> ±inf; -inf: a miss
+    t = t.masked_fill_(t < 0, math.inf)
+    return t.masked_fill_((above_ground <= 0) | (below_ceiling <= 0), 0.0)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -314,9 +317,16 @@ class RayCaster:
         self.pieces = pieces
         d = pattern.directions
         self._dirs = tuple(d[..., k] for k in range(3))  # [T, R_t] each
-        self._flat_dirs = tuple(x.reshape(1, -1) for x in self._dirs)  # [1, T·R_t] each
+        # Image-ordered rays (dense strategy) and, per tile ray, its pixel index: every
+        # strategy writes its distances straight into the [V, H·W] image layout.
+        self._flat_dirs = tuple(pattern.to_image(x).reshape(1, -1) for x in self._dirs)
         self._dirs_rows = d.transpose(1, 2).reshape(d.shape[0], -1)  # [T, 3·R_t], for gathers
         self._range = pattern.ray_range
+        self._range_img = pattern.to_image(pattern.ray_range)  # [H, W]
+        n_pix = pattern.num_rays
+        self._pix = pattern.from_image(
+            torch.arange(n_pix, device=d.device).view(pattern.image_shape)
+        )
         self._outer = pattern.outer_planes.tolist()  # Python constants of the capsule tests
         # Bounding cone of every tile (axis, cos/sin of the half-angle widened by 1e-4 rad) and
         # its largest ray range: the ground/ceiling test per (view, tile).
@@ -327,11 +337,13 @@ class RayCaster:
         self._tile_range = pattern.ray_range.amax(1) * (1.0 + CULL_MARGIN)
 
     # -- public ---------------------------------------------------------------------------
-    def cast(self, scene: Scene, origin: Tensor, rot: Tensor) -> Tensor:
-        """Distances ``[N, A, T, R_t]`` (tile-major, see :meth:`RayPattern.to_image`).
+    def cast(self, scene: Scene, origin: Tensor, rot: Tensor, cap: bool = True) -> Tensor:
+        """Distances ``[N, A, H, W]`` of every ray (image layout).
 
         ``origin`` ``[N, A, 3]`` (world) and ``rot`` ``[N, A, 3, 3]`` (sensor -> world) are the
-        detached sensor poses; ``+inf`` marks rays without a hit within their range.
+        detached sensor poses; ``+inf`` marks rays without a hit within their range. With
+        ``cap=False`` hits beyond a ray's range may be reported too (whether they are depends
+        on culling), for callers that clamp at the range themselves.
         """
         n, a = origin.shape[:2]
         with torch.no_grad():
@@ -344,9 +356,10 @@ class RayCaster:
                 out = self._dense(scene, views, self._planes(scene, views))
             else:
                 out = _ragged_region(self, scene, views)
-            t = out.view(n * a, *self._range.shape)
-            t = torch.where(t <= self._range, t, math.inf)
-        return t.view(n, a, *self._range.shape)
+            t = out.view(n, a, *self.pattern.image_shape)
+            if cap:
+                t = t.masked_fill(t > self._range_img, math.inf)
+        return t
 
     # -- shared pieces --------------------------------------------------------------------
     def _planes(self, scene: Scene, views: _Views) -> Tensor:
@@ -378,8 +391,8 @@ class RayCaster:
         ax, ay, az, cb, sb = self._cone
         c = u[0] * ax + u[1] * ay + u[2] * az  # [V, T]
         s = (1.0 - c * c).clamp_min(0.0).sqrt()
-        dz_min = torch.where(c <= -cb, -1.0, c * cb - s * sb)
-        dz_max = torch.where(c >= cb, 1.0, c * cb + s * sb)
+        dz_min = (c * cb - s * sb).masked_fill_(c <= -cb, -1.0)
+        dz_max = (c * cb + s * sb).masked_fill_(c >= cb, 1.0)
         reach = self._tile_range
         ground = (dz_min * reach < -above) | (above <= 0)
         ceiling = (dz_max * reach > below) | (below <= 0)
@@ -448,16 +461,16 @@ class RayCaster:
         n_views = views.origin[0].shape[0]
         vis, geom, planes = self.pieces["front"](scene, views)
         rho_all = geom[2]
-        out = torch.full(
-            (n_views, n_tiles * r_t), math.inf, dtype=rho_all.dtype, device=rho_all.device
-        )
-        out_rows = out.view(n_views * n_tiles, r_t)  # [V·T, R_t]
+        n_pix = n_tiles * r_t
+        out = torch.full((n_views, n_pix), math.inf, dtype=rho_all.dtype, device=rho_all.device)
+        flat_out = out.view(n_views * n_pix)
         # Ground and ceiling, only where a tile can see them (no duplicates: a plain copy).
         hits = planes[0].nonzero()  # host sync: ragged path (SPEC.md 2.2); [G, 2] = (view, tile)
         for chunk in self._chunks(hits):
             v, tile = chunk.unbind(-1)
             t = self.pieces["planes"](planes[1:], v, tile, self._dirs_rows)
-            out_rows.index_copy_(0, v * n_tiles + tile, t)
+            pos = (v * n_pix).unsqueeze(-1) + self._pix.index_select(0, tile)
+            flat_out.index_copy_(0, pos.view(-1), t.view(-1))
         tw_n = self.pattern.grid[1]
         n_prims = vis.shape[0]
         m0 = 0
@@ -475,8 +488,9 @@ class RayCaster:
                 p_idx = chunk[:, 0]
                 tile = chunk[:, 1] * tw_n + chunk[:, 2]
                 t = self.pieces[kind](params, p_idx, tile, self._dirs_rows)
-                rows = view.index_select(0, p_idx) * n_tiles + tile
-                out_rows.scatter_reduce_(0, rows.unsqueeze(-1).expand_as(t), t, "amin")
+                start = (view.index_select(0, p_idx) * n_pix).unsqueeze(-1)
+                pos = start + self._pix.index_select(0, tile)
+                flat_out.scatter_reduce_(0, pos.view(-1), t.view(-1), "amin")
             m0 += m_type
         return out
 

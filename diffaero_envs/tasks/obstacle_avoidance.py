@@ -37,13 +37,13 @@ import torch
 from torch import Tensor
 
 from diffaero_envs.core.config import EnvConfig, check_positive, check_range
-from diffaero_envs.math.rotations import quat_body_z, quat_to_rotmat, rotate_z_cs
+from diffaero_envs.math.rotations import quat_body_z, quat_to_rotmat, rotate_z_cs, stack_last
 from diffaero_envs.scene.obstacles import (
     PRESETS,
     Scene,
     SceneSpec,
     build_scene,
-    nearest_points,
+    nearest_offsets,
     sample_episode,
     scene_noise,
     start_from_noise,
@@ -207,24 +207,24 @@ def oa_shaping(nearest: Tensor, dist: Tensor, velocity: Tensor, radius: float) -
 
     ``n_j`` = unit vector to obstacle j's nearest point (0 inside), ``κ_j = exp(−max(d_j −
     (r + 0.2), 0))``, ``v_j = n_j·v``, ``P_j = [v_j > 0] v_j κ_j``, ``j* = argmax P_j``;
-    ``oa = P_j* − 0.5 [v_j* > 0] ‖v − sg(v_j*) n_j*‖ κ_j*``.
+    ``oa = P_j* − 0.5 [v_j* > 0] ‖v − sg(v_j*) n_j*‖ κ_j*``. Written per component.
     """
     d = dist.detach()
-    n = (nearest.detach() / d.clamp_min(1e-9).unsqueeze(-1)).nan_to_num(0.0)
-    n = torch.where((d < 1e-9).unsqueeze(-1), 0.0, n)  # inside (or disabled: inf -> 0 above)
-    kappa = torch.exp(-(d - (radius + 0.2)).clamp_min(0.0))  # inf distance -> 0
-    nx, ny, nz = n.unbind(-1)
-    vx, vy, vz = (c.unsqueeze(-1) for c in velocity.unbind(-1))
-    vj = nx * vx + ny * vy + nz * vz  # [N, A, M], graph through v
-    approach = vj > 0
-    p = torch.where(approach, vj * kappa, 0.0)
+    inv = torch.where(d < 1e-9, 0.0, d.clamp_min(1e-9).reciprocal())  # 0 inside; inf -> 0
+    nx, ny, nz = (c.detach() * inv for c in nearest.unbind(-1))
+    kappa = torch.exp((radius + 0.2) - d).clamp_max(1.0)  # exp(−max(d − (r + 0.2), 0))
+    vx, vy, vz = velocity.unbind(-1)
+    vj = nx * vx.unsqueeze(-1) + ny * vy.unsqueeze(-1) + nz * vz.unsqueeze(-1)  # grad via v
+    p = (vj * kappa).masked_fill(vj <= 0, 0.0)
     best = p.detach().argmax(-1, keepdim=True)  # [N, A, 1]
-    p_best = p.gather(-1, best).squeeze(-1)
-    vj_best = vj.gather(-1, best).squeeze(-1)
-    n_best = n.gather(2, best.unsqueeze(-1).expand(*best.shape, 3)).squeeze(2)
-    k_best = kappa.gather(-1, best).squeeze(-1)
-    tangential = velocity - vj_best.detach().unsqueeze(-1) * n_best
-    side = torch.where(vj_best.detach() > 0, 0.5 * safe_norm(tangential) * k_best, 0.0)
+
+    def at(x: Tensor) -> Tensor:
+        return x.gather(-1, best).squeeze(-1)
+
+    p_best, vj_best, k_best = at(p), at(vj).detach(), at(kappa)
+    n_best = (at(nx), at(ny), at(nz))
+    tangential = velocity - stack_last(tuple(vj_best * c for c in n_best))
+    side = (0.5 * safe_norm(tangential) * k_best).masked_fill(vj_best <= 0, 0.0)
     return p_best - side
 
 
@@ -400,8 +400,7 @@ class ObstacleAvoidance(Task):
 
     def geometry(self, scene: Scene, position: Tensor) -> tuple[Tensor, Tensor]:
         """Nearest point − p ``[N, A, M, 3]`` and distance ``[N, A, M]`` of every obstacle."""
-        points, dist = nearest_points(scene, position, include_ceiling=self.room)
-        return points - position.detach().unsqueeze(2), dist
+        return nearest_offsets(scene, position, include_ceiling=self.room)
 
     def render(
         self, scene: Scene, position: Tensor, quat: Tensor, mount: Tensor, noise: Tensor | None
@@ -547,7 +546,9 @@ def _refresh_rows(
             return x if rows is None else x.index_select(0, rows)
 
         def put(old: Tensor, new: Tensor) -> Tensor:
-            return new if rows is None else old.index_copy(0, rows, new)
+            # In place: after a masked reset every field is a fresh output of the merge
+            # (tree_where), owned by this state alone, so no copy of the whole batch is needed.
+            return new if rows is None else old.index_copy_(0, rows, new)
 
         _, target, _, scene = sample_episode(task.spec, pick(ts.pending).T, task.config.randomize)
         position, quat = pick(state.position), pick(state.quat)
@@ -555,7 +556,7 @@ def _refresh_rows(
         target = target.unsqueeze(1).expand(-1, task.n_agents, 3)
         changes = {
             "target": put(ts.target, target),
-            "scene": scene if rows is None else ts.scene.put(rows, scene),
+            "scene": scene if rows is None else ts.scene.put(rows, scene, inplace=True),
             "nearest": put(ts.nearest, nearest),
             "dist": put(ts.dist, dist),
         }

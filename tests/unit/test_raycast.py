@@ -198,7 +198,7 @@ def test_float64_caster_matches_reference(sensor):
     pattern = SENSORS[sensor](F64).pattern
     t = RayCaster(pattern, "ragged").cast(scene, p, rot)
     ref = reference_cast(scene, p, world_rays(pattern, rot), pattern.ray_range.reshape(-1))
-    ref = ref.view_as(t)
+    ref = pattern.to_image(ref.view(*ref.shape[:2], *pattern.ray_range.shape))  # image layout
     assert torch.equal(torch.isinf(t), torch.isinf(ref))
     finite = torch.isfinite(t)
     assert (t[finite] - ref[finite]).abs().max() <= 1e-9
@@ -212,7 +212,7 @@ def test_vectorized_reference_matches_scalar_brute_force():
         d = world_rays(pattern, rot)
         rng = pattern.ray_range.reshape(-1)
         ref = reference_cast(scene, p, d, rng)
-        t = RayCaster(pattern, "ragged").cast(scene, p, rot).reshape(ref.shape)
+        t = pattern.from_image(RayCaster(pattern, "ragged").cast(scene, p, rot)).reshape(ref.shape)
         for env in range(3):
             for r in range(0, d.shape[2], 2):
                 want = brute_force(scene, env, p[env, 0].tolist(), d[env, 0, r].tolist(), rng[r])
