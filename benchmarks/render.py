@@ -224,7 +224,10 @@ def main() -> None:
     )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--steps", type=int, default=60, help="timed steps per point")
-    parser.add_argument("--repeats", type=int, default=3, help="runs per point; best is kept")
+    parser.add_argument("--repeats", type=int, default=2, help="runs per point; best is kept")
+    parser.add_argument(
+        "--compile-repeats", type=int, default=1, help="runs per compiled point (minutes each)"
+    )
     parser.add_argument(
         "--threads", type=int, nargs="+", default=None,
         help="intra-op thread counts to try (best kept); default: 1 and os.cpu_count()",
@@ -250,7 +253,8 @@ def main() -> None:
         threads = [os.cpu_count() or 1]
     results = []
     for point in SMOKE if args.smoke else grid(args.quick):
-        r = best_of(point, args.device, args.steps, threads, args.repeats)
+        repeats = args.compile_repeats if point["compile"] else args.repeats
+        r = best_of(point, args.device, args.steps, threads, repeats)
         r["sweep"] = point.get("sweep")
         results.append(r)
         h, w = r["resolution"]

@@ -55,7 +55,9 @@ def frame_rays(height: int, width: int, hfov_deg: float) -> Tensor:
     return (d / d.norm(dim=-1, keepdim=True)).reshape(-1, 3)
 
 
-def _with_markers(scene: Scene, env: int, drone: Tensor, nose: Tensor, target: Tensor, r: float):
+def _with_markers(
+    scene: Scene, env: int, drone: Tensor, nose: Tensor, target: Tensor, r: float
+) -> Scene:
     """Env ``env`` of the scene with the drone, its nose and the target appended as spheres."""
     one = scene.select(torch.tensor([env]))
     f64 = {k: v.double() if v.is_floating_point() else v for k, v in vars(one).items()}

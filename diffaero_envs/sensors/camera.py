@@ -206,7 +206,8 @@ class DepthCamera:
     Args:
         cfg: the camera options.
         device, dtype: of the env.
-        compile: compile the ray caster's kernels (``compile=True`` envs).
+        compile: the camera renders inside compiled steps (``compile=True`` envs), see
+            :class:`~diffaero_envs.sensors.raycast.RayCaster`.
 
     """
 

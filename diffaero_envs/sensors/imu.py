@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -98,7 +99,7 @@ def initial_imu_state(cfg: ImuConfig, u: Tensor, randomize: bool) -> ImuState:
     return ImuState(zeros, zeros.clone(), mount, reading, noise)
 
 
-def body_rate(prev_state, state, dt: float) -> Tensor:
+def body_rate(prev_state: Any, state: Any, dt: float) -> Tensor:
     """Body rates ``[N, A, 3]``: the model's ω, or the finite difference of the attitude."""
     if state.body_rate is not None:
         return state.body_rate
@@ -107,7 +108,12 @@ def body_rate(prev_state, state, dt: float) -> Tensor:
 
 
 def imu_step(
-    cfg: ImuConfig, imu: ImuState, prev_state, state, dt: float, finite_diff_acc: bool
+    cfg: ImuConfig,
+    imu: ImuState,
+    prev_state: Any,
+    state: Any,
+    dt: float,
+    finite_diff_acc: bool,
 ) -> ImuState:
     """One IMU step at the post-step state: bias walk, then the measurement with noise."""
     acc_w = (state.velocity - prev_state.velocity) / dt if finite_diff_acc else state.acc_total

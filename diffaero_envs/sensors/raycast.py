@@ -25,9 +25,11 @@ cylinders) lies outside the sensor's range or entirely on the outer side of a bo
 ``1e-4 (t_max + ρ)`` so that rounding cannot cull a grazing hit. Hits beyond a ray's range are
 always reported as misses, so culling never changes an output.
 
-With ``compile=True`` the per-primitive kernels are compiled with dynamic shapes and the
-host-synchronising part runs as a ``torch.compiler.disable``'d region: inside a compiled step
-the static parts (capsule tests, planes, finishing) fuse into the step's graphs around it.
+Compilation: the ragged strategy is written without host-side integers, so an enclosing
+``torch.compile`` traces it whole (``nonzero`` with dynamic output shapes) once dynamo captures
+data-dependent shapes; ``RayCaster(compile=True)`` (and ``compile=True`` envs) turn that on
+(``torch._dynamo.config.capture_dynamic_output_shape_ops``). Eagerly, the triples are processed
+in cache-sized chunks.
 """
 
 from __future__ import annotations
@@ -266,10 +268,12 @@ class RayCaster:
     Args:
         pattern: the sensor's rays (on the env's device and dtype).
         strategy: ``"auto"`` (= ``"ragged"``), ``"ragged"`` or ``"dense"``.
-        chunk_elements: bound on the elements of one ``[rows, rays]`` intersection block
-            (memory stays bounded at any batch size); ``None`` picks a cache-sized block in
-            eager mode and a larger one when compiled.
-        compile: compile the per-primitive kernels (dynamic shapes).
+        chunk_elements: bound on the elements of one ``[rows, rays]`` intersection block in
+            eager mode (memory stays bounded and blocks stay in cache at any batch size);
+            ``None``: 65536. Traced (compiled) code runs one fused block.
+        compile: the caster will run inside ``torch.compile``d code: let dynamo capture the
+            data-dependent shapes of ``nonzero`` so that the caster traces into one graph
+            (process-wide dynamo setting, only ever turned on).
 
     """
 
@@ -291,19 +295,18 @@ class RayCaster:
         check_pattern(pattern)
         self.pattern = pattern
         self.strategy = "ragged" if strategy == "auto" else strategy
-        default_chunk = 1 << 20 if compile else 1 << 16
-        self.chunk_elements = chunk_elements or default_chunk
-        self.compiled = compile
+        self.chunk_elements = chunk_elements or 1 << 16  # eager: cache-sized blocks
+        if compile:
+            torch._dynamo.config.capture_dynamic_output_shape_ops = True
         kernels: dict[str, Callable] = {
             "sphere": _sphere_block,
             "box": _box_block,
             "cylinder": _cylinder_block,
         }
-        self.kernels = kernels  # the dense strategy traces these inside the caller's graph
-        # The ragged strategy runs eagerly (it synchronizes) and calls these pieces; with
-        # ``compile`` each is compiled on its own with dynamic shapes (batch sizes vary: all
-        # envs, or the few that reset), so every piece is one fused kernel.
-        pieces: dict[str, Callable] = {
+        self.kernels = kernels
+        # The stages of the ragged strategy (plain functions; a table so that profilers and
+        # tests can wrap them).
+        self.pieces: dict[str, Callable] = {
             "front": self._front,
             "tiles": self._tile_visibility,
             "planes": _plane_hits,
@@ -312,9 +315,6 @@ class RayCaster:
             "box": _triples_box,
             "cylinder": _triples_cylinder,
         }
-        if compile:
-            pieces = {k: torch.compile(f, dynamic=True) for k, f in pieces.items()}
-        self.pieces = pieces
         d = pattern.directions
         self._dirs = tuple(d[..., k] for k in range(3))  # [T, R_t] each
         # Image-ordered rays (dense strategy) and, per tile ray, its pixel index: every
@@ -613,7 +613,9 @@ def _beyond_band(band: tuple[float, float], dl: list, sl: list, rho: Tensor) -> 
     return out
 
 
-def _pair_params(scene: Scene, views: _Views, pairs: tuple | None, kind: str | None = None):
+def _pair_params(
+    scene: Scene, views: _Views, pairs: tuple | None, kind: str | None = None
+) -> tuple | dict[str, tuple]:
     """Kernel parameters per (view, primitive) pair.
 
     ``pairs = (env, view, primitive-of-type)`` index tensors for the ragged path (``kind``

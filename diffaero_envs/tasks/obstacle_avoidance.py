@@ -37,6 +37,7 @@ import torch
 from torch import Tensor
 
 from diffaero_envs.core.config import EnvConfig, check_positive, check_range
+from diffaero_envs.dynamics.base import DynamicsModel
 from diffaero_envs.math.rotations import quat_body_z, quat_to_rotmat, rotate_z_cs, stack_last
 from diffaero_envs.scene.obstacles import (
     PRESETS,
@@ -234,7 +235,13 @@ class ObstacleAvoidance(Task):
     config_cls = ObstacleAvoidanceConfig
     render_modes = ("rgb_array",)
 
-    def __init__(self, config: ObstacleAvoidanceConfig, model, device, dtype) -> None:
+    def __init__(
+        self,
+        config: ObstacleAvoidanceConfig,
+        model: DynamicsModel,
+        device: torch.device,
+        dtype: torch.dtype,
+    ) -> None:
         super().__init__(config, model, device, dtype)
         self.max_time = config.max_time
         self.spec = config.scene_spec()
@@ -253,9 +260,9 @@ class ObstacleAvoidance(Task):
         self.sensor_kind = config.sensor
         self.sensor: DepthCamera | Lidar | None = None
         if config.sensor == "camera":
-            self.sensor = DepthCamera(config.camera_config(), device, dtype)
+            self.sensor = DepthCamera(config.camera_config(), device, dtype, config.compile)
         elif config.sensor == "lidar":
-            self.sensor = Lidar(config.lidar_config(), device, dtype)
+            self.sensor = Lidar(config.lidar_config(), device, dtype, config.compile)
         if config.compile:
             # The ragged ray caster and the reset-row rebuild call ``nonzero``: let dynamo
             # capture data-dependent shapes so that the compiled step stays one graph (instead
@@ -377,7 +384,7 @@ class ObstacleAvoidance(Task):
         return dataclasses.replace(task_state, noise=draws)
 
     def after_reset(
-        self, state, task_state: ObstacleAvoidanceState, mask: Tensor | None
+        self, state: Any, task_state: ObstacleAvoidanceState, mask: Tensor | None
     ) -> ObstacleAvoidanceState:
         """Target, obstacles, geometry and first image of the rows that start new episodes.
 
@@ -387,12 +394,12 @@ class ObstacleAvoidance(Task):
         """
         return _refresh_rows(self, state, task_state, mask)
 
-    def heading(self, state, task_state: ObstacleAvoidanceState) -> Tensor:
+    def heading(self, state: Any, task_state: ObstacleAvoidanceState) -> Tensor:
         """Target velocity, for ``align_yaw='target'``."""
         return self.target_velocity(state, task_state)
 
     # -- geometry and sensors -------------------------------------------------------------
-    def target_velocity(self, state, task_state: ObstacleAvoidanceState) -> Tensor:
+    def target_velocity(self, state: Any, task_state: ObstacleAvoidanceState) -> Tensor:
         """``(p* − p) / max(‖p* − p‖ / v_max, 1)`` (detached), ``[N, A, 3]``."""
         delta = (task_state.target - state.position).detach()
         scale = (safe_norm(delta) / task_state.v_max).clamp_min(1.0)
@@ -411,7 +418,7 @@ class ObstacleAvoidance(Task):
         return self.sensor.render(scene, position.detach(), rotation, mount, draws)
 
     # -- observations ---------------------------------------------------------------------
-    def perception(self, state, task_state: ObstacleAvoidanceState) -> Tensor:
+    def perception(self, state: Any, task_state: ObstacleAvoidanceState) -> Tensor:
         """The perception entry ``[N, A, 1, H, W]`` (or ``[N, A, K, 3]`` for relpos)."""
         if self.sensor is not None:
             return task_state.perception.unsqueeze(2)
@@ -419,7 +426,11 @@ class ObstacleAvoidance(Task):
         return relative_positions(task_state.nearest, task_state.dist, cos_sin, self.relpos_k)
 
     def observe(
-        self, state, task_state: ObstacleAvoidanceState, last_action: Tensor | None, cache=None
+        self,
+        state: Any,
+        task_state: ObstacleAvoidanceState,
+        last_action: Tensor | None,
+        cache: Any = None,
     ) -> dict[str, Tensor]:
         """``{"state": [N, A, D], "perception": ...}`` (SPEC.md 7.3)."""
         tvel = self.target_velocity(state, task_state) if cache is None else cache["target_vel"]
@@ -438,7 +449,7 @@ class ObstacleAvoidance(Task):
             parts.append(last_action)
         return {"state": torch.cat(parts, dim=-1), "perception": self.perception(state, task_state)}
 
-    def privileged_state(self, state, task_state: ObstacleAvoidanceState) -> Tensor:
+    def privileged_state(self, state: Any, task_state: ObstacleAvoidanceState) -> Tensor:
         """``[perception, nearest − p (3M), p* − p, q, v, a_total | ω]`` (SPEC.md 7.3)."""
         perception = self.perception(state, task_state).detach().flatten(2)
         rel = (task_state.target - state.position).detach()
@@ -449,7 +460,13 @@ class ObstacleAvoidance(Task):
 
     # -- rewards and events ---------------------------------------------------------------
     def terms(
-        self, state, dist_g: Tensor, tvel: Tensor, nearest: Tensor, dist: Tensor, target: Tensor
+        self,
+        state: Any,
+        dist_g: Tensor,
+        tvel: Tensor,
+        nearest: Tensor,
+        dist: Tensor,
+        target: Tensor,
     ) -> dict[str, Tensor]:
         """Unweighted loss terms ``[N, A]`` (SPEC.md 7.1, 7.3); ``coll``/``arrive`` added later."""
         ebar = state.vel_ema if self.point_mass else state.velocity
@@ -469,7 +486,7 @@ class ObstacleAvoidance(Task):
         return terms
 
     def evaluate(
-        self, prev_state, state, task_state: ObstacleAvoidanceState, step_count: Tensor
+        self, prev_state: Any, state: Any, task_state: ObstacleAvoidanceState, step_count: Tensor
     ) -> StepOutcome:
         """Collisions, truncations and both reward channels; renders the post-step image."""
         ts = task_state
@@ -525,13 +542,15 @@ class ObstacleAvoidance(Task):
         return ChaseCamera(core)
 
 
-def _render_region(task: ObstacleAvoidance, ts: ObstacleAvoidanceState, position, quat) -> Tensor:
+def _render_region(
+    task: ObstacleAvoidance, ts: ObstacleAvoidanceState, position: Tensor, quat: Tensor
+) -> Tensor:
     """Render every env at the post-step pose (the ray caster's ragged path)."""
     return task.render(ts.scene, position, quat, ts.mount, ts.noise)
 
 
 def _refresh_rows(
-    task: ObstacleAvoidance, state, ts: ObstacleAvoidanceState, mask: Tensor | None
+    task: ObstacleAvoidance, state: Any, ts: ObstacleAvoidanceState, mask: Tensor | None
 ) -> ObstacleAvoidanceState:
     """Target, obstacles, geometry and first image of the rows ``mask`` (all for ``None``)."""
     with torch.no_grad():

@@ -8,6 +8,7 @@ The brute-force oracle at the bottom is an independent scalar implementation of 
 from __future__ import annotations
 
 import math
+import os
 
 import pytest
 import torch
@@ -236,6 +237,24 @@ def test_agents_axis_and_subsets():
     rows = torch.tensor([4, 1])
     sub = caster.cast(scene.select(rows), p[rows], rot[rows])
     assert torch.equal(sub, caster.cast(scene, p, rot)[rows])
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    not os.environ.get("DIFFAERO_SLOW_COMPILE"),
+    reason="compiling the ray caster takes about 30 s on a 2-core CPU; DIFFAERO_SLOW_COMPILE=1",
+)
+def test_compiled_caster_equals_eager():
+    """The ragged caster traced whole by torch.compile (nonzero captured) equals eager."""
+    scene, p, rot = random_views("outdoor_mixed", 8, seed=7)
+    caster = RayCaster(SENSORS["camera9x16"](torch.float32).pattern, "ragged", compile=True)
+    compiled = torch.compile(caster.cast, dynamic=False)
+    for seed in (7, 8):  # a second scene: other nonzero sizes, no recompilation needed
+        scene, p, rot = random_views("outdoor_mixed", 8, seed=seed)
+        got, want = compiled(scene, p, rot), caster.cast(scene, p, rot)
+        assert torch.equal(torch.isinf(got), torch.isinf(want))
+        finite = torch.isfinite(want)
+        assert (got[finite] - want[finite]).abs().max() <= 1e-6
 
 
 def test_bad_caster_arguments():
