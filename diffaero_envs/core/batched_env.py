@@ -83,6 +83,8 @@ class BatchedEnv:
         self._seed = seed
         self._make_cores()
         self._reset_rows(None)
+        if self.config.compile:
+            self._warm_caches()
 
     # ------------------------------------------------------------------------------------------
     # public API
@@ -339,6 +341,18 @@ class BatchedEnv:
         )  # fmt: skip
         self.action_low, self.action_scale = bounds
         return step
+
+    def _warm_caches(self) -> None:
+        """Run one eager transition (result discarded) before tracing.
+
+        Lazily built per-device caches of the model and task then exist already; a cache filled
+        inside the compiled graph fails its guards and forces recompiles (quad ran 15x slower).
+        """
+        hover = self.model.hover_action(self.params)
+        with torch.no_grad():
+            self._transition(
+                self.state, self.params, self.task_state, self.counters.step_count, hover, None
+            )
 
     def _draw_reset_noise(self, force_params: bool) -> tuple[Tensor, Tensor | None]:
         """Random draws for a reset of every row (parameters only if they vary)."""
