@@ -169,6 +169,15 @@ def _max_err(a: list[np.ndarray], b: list[np.ndarray]) -> float:
     return max(float(np.abs(x - y).max()) for x, y in zip(a, b, strict=True))
 
 
+def _max_scaled_err(a: list[np.ndarray], b: list[np.ndarray]) -> float:
+    """Max abs error, relative where an output exceeds 1 (physical commands reach ~40 m/s^2,
+    where 1e-5 absolute is a few float32 ulps)."""
+    assert len(a) == len(b)
+    return max(
+        float((np.abs(x - y) / np.maximum(1.0, np.abs(y))).max()) for x, y in zip(a, b, strict=True)
+    )
+
+
 @pytest.mark.parametrize("arch", list(CASES))
 def test_random_inputs_match_pytorch(exported, arch: str) -> None:
     ex = exported(arch)
@@ -204,7 +213,7 @@ def test_real_observations_match_pytorch_and_env(exported, arch: str) -> None:
         inputs = policy_inputs(env, obs, hidden)
         out = ex.policy.run(None, inputs)
         ref = ex.reference({**inputs, **({"hidden_in": hidden_ref} if ex.recurrent else {})})
-        assert _max_err(out, ref) <= TOL
+        assert _max_scaled_err(out, ref) <= TOL
         if ex.recurrent:
             hidden, hidden_ref = out[-1], ref[-1]
         # the exported command is the env's physical action of the PyTorch policy
