@@ -126,24 +126,35 @@ def build_scene(
     cyl_axis = stack_last((zeros_c, zeros_c, cyl_half_height))
     radius = torch.cat((sphere_radius, box_rad, cyl_radius), dim=1)
     enabled = torch.cat((sphere_enabled, box_enabled, cyl_enabled), dim=1)
-    return Scene(
-        sphere_center=sphere_center,
-        sphere_radius=sphere_radius,
-        sphere_enabled=sphere_enabled,
-        box_center=box_center,
-        box_half=box_half,
-        box_rot=box_rot,
-        box_enabled=box_enabled,
-        cyl_center=cyl_center,
-        cyl_radius=cyl_radius,
-        cyl_half_height=cyl_half_height,
-        cyl_enabled=cyl_enabled,
-        ground_z=ground_z,
-        ceiling_z=ceiling_z,
-        cull_center=torch.cat((sphere_center, box_center, cyl_center), dim=1),
-        cull_axis=torch.cat((torch.zeros_like(sphere_center), box_axis, cyl_axis), dim=1),
-        cull_radius=torch.where(enabled, radius, -math.inf),
-    )
+    fields = {
+        "sphere_center": sphere_center,
+        "sphere_radius": sphere_radius,
+        "sphere_enabled": sphere_enabled,
+        "box_center": box_center,
+        "box_half": box_half,
+        "box_rot": box_rot,
+        "box_enabled": box_enabled,
+        "cyl_center": cyl_center,
+        "cyl_radius": cyl_radius,
+        "cyl_half_height": cyl_half_height,
+        "cyl_enabled": cyl_enabled,
+        "ground_z": ground_z,
+        "ceiling_z": ceiling_z,
+        "cull_center": torch.cat((sphere_center, box_center, cyl_center), dim=1),
+        "cull_axis": torch.cat((torch.zeros_like(sphere_center), box_axis, cyl_axis), dim=1),
+        "cull_radius": radius.masked_fill(~enabled, -math.inf),
+    }
+    # One (row-major) layout for every field, whatever built it: compiled steps guard on
+    # strides, and a scene built eagerly must look like one that came out of a graph.
+    return Scene(**{k: _row_major(v) for k, v in fields.items()})
+
+
+def _row_major(x: Tensor) -> Tensor:
+    """``x`` in row-major layout (an empty tensor counts as contiguous whatever its strides).
+
+    A type without primitives is empty along the static dim 1 and gets fresh strides.
+    """
+    return x.new_empty(x.shape) if x.dim() > 1 and x.shape[1] == 0 else x.contiguous()
 
 
 def rotation_zyx(roll: Tensor, pitch: Tensor, yaw: Tensor) -> Tensor:
@@ -394,6 +405,60 @@ def scene_noise(spec: SceneSpec, generator: torch.Generator, num_envs: int, **kw
     return torch.cat((u, n))
 
 
+# splitmix64 constants as signed int64 (0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB)
+_GOLDEN = -7046029254386353131
+_MIX1 = -4658895280553007687
+_MIX2 = -7723592293110705685
+
+
+def _shift_right(x: Tensor, s: int) -> Tensor:
+    """Logical right shift of int64 (torch's ``>>`` is arithmetic)."""
+    return (x >> s) & ((1 << (64 - s)) - 1)
+
+
+# The splitmix64 stream offsets (i + 1)·γ mod 2^64 as a constant table (compiled code must not
+# see ``arange * γ``: inductor folds it into an index expression that overflows int64).
+_STREAM_ROWS = 1 << 14
+_STREAM = torch.arange(1, _STREAM_ROWS + 1, dtype=torch.int64) * _GOLDEN
+_STREAM_BY_DEVICE: dict[torch.device, Tensor] = {}
+
+
+def _stream(first: int, rows: int, device: torch.device) -> Tensor:
+    if first + rows > _STREAM_ROWS:
+        raise ValueError(f"at most {_STREAM_ROWS} keyed draws per env, asked for {first + rows}")
+    table = _STREAM_BY_DEVICE.get(device)
+    if table is None:
+        table = _STREAM_BY_DEVICE[device] = _STREAM.to(device)
+    return table[first : first + rows]
+
+
+def hash_uniform(key: Tensor, rows: int, dtype: torch.dtype, first: int = 0) -> Tensor:
+    """``[rows, N]`` uniforms in (0, 1) from per-env int64 keys ``[N]`` (splitmix64 stream).
+
+    Row ``i`` is the ``(first + i)``-th output of the splitmix64 generator seeded with each
+    key (24 random bits per value, ``(bits + 0.5) / 2^24``), so any subset of rows or envs can
+    be regenerated on its own: a reset draws one key per env from the env's generator and the
+    episode's scene is expanded from it only for the rows that reset.
+    """
+    z = key.view(1, -1) + _stream(first, rows, key.device).view(-1, 1)  # wraps mod 2^64
+    z = (z ^ _shift_right(z, 30)) * _MIX1
+    z = (z ^ _shift_right(z, 27)) * _MIX2
+    z = z ^ _shift_right(z, 31)
+    return (_shift_right(z, 40).to(dtype) + 0.5) * (1.0 / (1 << 24))
+
+
+def scene_noise_from_key(spec: SceneSpec, key: Tensor, dtype: torch.dtype) -> Tensor:
+    """The draws of :func:`scene_noise` (same layout) expanded from per-env keys ``[N]``.
+
+    Normals come from the uniforms by the Box-Muller transform (pairs of rows).
+    """
+    n_u, n_n = spec.n_uniform, spec.n_random
+    u = hash_uniform(key, n_u + 2 * n_n, dtype)
+    radius = (-2.0 * torch.log(u[n_u : n_u + n_n])).sqrt()
+    angle = (2.0 * math.pi) * u[n_u + n_n :]
+    return torch.cat((u[:n_u], radius * torch.cos(angle), radius * torch.sin(angle)))
+
+
 def _pick(table: tuple[float, ...], index: Tensor, like: Tensor) -> Tensor:
     return torch.tensor(table, dtype=like.dtype, device=like.device)[index]
 
@@ -554,7 +619,7 @@ def sample_episode(
     walls = spec.n_walls
     if walls:  # the walls stay (the start box keeps 0.45 m from them)
         free[:, S : S + walls] = True
-    s_on, b_on, c_on = free.split((S, walls + B, C), dim=1)
+    s_on, b_on, c_on = (_row_major(x) for x in free.split((S, walls + B, C), dim=1))
     scene = dataclasses.replace(  # the same scene with the masks (cheaper than a rebuild)
         scene,
         sphere_enabled=s_on,

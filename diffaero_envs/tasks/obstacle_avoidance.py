@@ -37,16 +37,17 @@ import torch
 from torch import Tensor
 
 from diffaero_envs.core.config import EnvConfig, check_positive, check_range
-from diffaero_envs.dynamics.base import DynamicsModel
+from diffaero_envs.dynamics.base import DynamicsModel, tree_map
 from diffaero_envs.math.rotations import quat_body_z, quat_to_rotmat, rotate_z_cs, stack_last
 from diffaero_envs.scene.obstacles import (
     PRESETS,
     Scene,
     SceneSpec,
     build_scene,
+    hash_uniform,
     nearest_offsets,
     sample_episode,
-    scene_noise,
+    scene_noise_from_key,
     start_from_noise,
 )
 from diffaero_envs.sensors.camera import CameraConfig, DepthCamera
@@ -180,7 +181,7 @@ class ObstacleAvoidanceState:
     dist: Tensor  # [N, A, M] m, distance to each obstacle (+inf: disabled)
     perception: Tensor | None  # [N, A, H, W] current image (camera, lidar), else None
     noise: Tensor | None  # [N, A, 2, H, W] camera noise draws of the coming step, or None
-    pending: Tensor  # [N, K] the episode's scene draws (target, obstacles; see after_reset)
+    pending: Tensor  # [N] int64 key of the episode's draws (target, obstacles: after_reset)
 
 
 # (loss weights, reward weights, reward constant C) of SPEC.md 7.3 by (family, room, preset).
@@ -303,35 +304,39 @@ class ObstacleAvoidance(Task):
         }
 
     # -- episodes -------------------------------------------------------------------------
-    def episode_noise(self, generator: torch.Generator, num_envs: int) -> tuple[Tensor, Tensor]:
-        """Scene draws ``[K, N]`` and ``[4, N, A]`` uniforms (speed cap, sensor mount)."""
-        kw = {"device": self.device, "dtype": self.dtype}
-        scene = scene_noise(self.spec, generator, num_envs, **kw)
-        extra = torch.rand((4, num_envs, self.n_agents), generator=generator, **kw)
-        return scene, extra
+    def episode_noise(self, generator: torch.Generator, num_envs: int) -> Tensor:
+        """One 62-bit key per env ``[N]`` (int64): every draw of the episode derives from it.
 
-    def episodes_from_noise(
-        self, noise: tuple[Tensor, Tensor]
-    ) -> tuple[Tensor, ObstacleAvoidanceState]:
+        The scene needs about 190 numbers per env; drawing them all for every row at every
+        reset (and storing them until the rows are built) cost more than the rest of a reset,
+        so the generator draws a key and :func:`~diffaero_envs.scene.obstacles.hash_uniform`
+        expands it, for the reset rows only (SPEC.md 4.2: the same seed and N give the same
+        trajectories).
+        """
+        return torch.randint(
+            0, 1 << 62, (num_envs,), generator=generator, device=self.device, dtype=torch.int64
+        )
+
+    def episodes_from_noise(self, keys: Tensor) -> tuple[Tensor, ObstacleAvoidanceState]:
         """Start (SPEC.md 7.3), speed cap and sensor mount of every row.
 
-        Target and obstacles depend on the start and are the expensive part, so they are
-        drawn here (``pending``) but built in :meth:`after_reset`, for the reset rows only:
-        the returned state holds placeholders there.
+        Target and obstacles depend on the start and are the expensive part, so the rows
+        keep their keys (``pending``) and :meth:`after_reset` builds them for the reset rows
+        only: the returned state holds placeholders there.
         """
-        scene_u, extra = noise
-        half, start = start_from_noise(self.spec, scene_u, self.config.randomize)
-        n, a = start.shape[0], self.n_agents
+        n, a = keys.shape[0], self.n_agents
+        head = hash_uniform(keys, 5, self.dtype)  # rows 0-4 of the scene draws: L, target, start
+        half, start = start_from_noise(self.spec, head, self.config.randomize)
+        first = self.spec.n_uniform + 2 * self.spec.n_random  # past the scene's own draws
+        extra = hash_uniform(keys, 4 * a, self.dtype, first).view(4, a, n).transpose(1, 2)
         lo, hi = self.v_max_range
-        v_max = lo + (hi - lo) * extra[0]
-        if self.sensor is not None:
-            mount = self.sensor.mount_from_noise(extra[1:], self.config.randomize)
+        v_max = (lo + (hi - lo) * extra[0]).contiguous()
+        if self.sensor is not None:  # row-major: compiled steps guard on strides
+            mount = self.sensor.mount_from_noise(extra[1:], self.config.randomize).contiguous()
         else:
             mount = torch.eye(3, device=start.device, dtype=start.dtype).expand(n, a, 3, 3)
         blank = self._blank(n, start)
-        state = dataclasses.replace(
-            blank, v_max=v_max, half_size=half, mount=mount, pending=scene_u.T
-        )
+        state = dataclasses.replace(blank, v_max=v_max, half_size=half, mount=mount, pending=keys)
         return start.unsqueeze(1).expand(n, a, 3), state
 
     def _blank(self, n: int, like: Tensor) -> ObstacleAvoidanceState:
@@ -366,7 +371,7 @@ class ObstacleAvoidance(Task):
                 dist=z(n, a, m),
                 perception=image,
                 noise=noise,
-                pending=z(n, self.spec.n_uniform + 2 * self.spec.n_random),
+                pending=torch.zeros(n, dtype=torch.int64, device=like.device),
             )
             self._blank_cache = cached
         return cached[key]
@@ -520,8 +525,12 @@ class ObstacleAvoidance(Task):
         perception = ts.perception
         if self.sensor is not None:
             perception = _render_region(self, ts, state.position, state.quat)
-        new_state = dataclasses.replace(
-            ts, arrive_time=arrive_time, nearest=nearest, dist=dist, perception=perception
+        new_state = dataclasses.replace(  # row-major nearest: one layout eager and compiled
+            ts,
+            arrive_time=arrive_time,
+            nearest=nearest.contiguous(),
+            dist=dist,
+            perception=perception,
         )
         return StepOutcome(
             loss,
@@ -567,9 +576,10 @@ def _refresh_rows(
         def put(old: Tensor, new: Tensor) -> Tensor:
             # In place: after a masked reset every field is a fresh output of the merge
             # (tree_where), owned by this state alone, so no copy of the whole batch is needed.
-            return new if rows is None else old.index_copy_(0, rows, new)
+            return new.contiguous() if rows is None else old.index_copy_(0, rows, new)
 
-        _, target, _, scene = sample_episode(task.spec, pick(ts.pending).T, task.config.randomize)
+        draws = scene_noise_from_key(task.spec, pick(ts.pending), task.dtype)
+        _, target, _, scene = sample_episode(task.spec, draws, task.config.randomize)
         position, quat = pick(state.position), pick(state.quat)
         nearest, dist = task.geometry(scene, position)
         target = target.unsqueeze(1).expand(-1, task.n_agents, 3)
@@ -582,7 +592,12 @@ def _refresh_rows(
         if task.sensor is not None:
             image = task.render(scene, position, quat, pick(ts.mount), None)  # noise-free
             changes["perception"] = put(ts.perception, image)
-    return dataclasses.replace(ts, **changes)
+        out = dataclasses.replace(ts, **changes)
+        if rows is None:
+            # Built eagerly (first reset): give every tensor the standard strides a compiled
+            # step returns (size-1 and empty dims included), or its guards recompile once.
+            out = tree_map(lambda x: x.new_empty(x.shape).copy_(x), out)
+    return out
 
 
 @dataclass(frozen=True)

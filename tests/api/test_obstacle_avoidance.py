@@ -18,7 +18,12 @@ from gymnasium.utils.env_checker import check_env
 
 import diffaero_envs  # noqa: F401
 from diffaero_envs.math.rotations import quat_to_rotmat
-from diffaero_envs.scene.obstacles import PRESETS, nearest_points, sample_episode
+from diffaero_envs.scene.obstacles import (
+    PRESETS,
+    nearest_points,
+    sample_episode,
+    scene_noise_from_key,
+)
 from diffaero_envs.tasks.obstacle_avoidance import oa_shaping
 from diffaero_envs.testing import check_vector_env
 
@@ -111,7 +116,7 @@ def fresh_render(core, rows):
 
 @pytest.mark.parametrize("sensor", ["camera", "lidar"])
 def test_first_observation_shows_the_new_scene(sensor):
-    env = make(n=6, sensor=sensor, max_episode_steps=3, seed=4)
+    env = make(n=6, sensor=sensor, max_episode_steps=3, seed=4, camera_max_range=25.0)
     obs, _ = env.reset(seed=4)
     core = env.unwrapped.core
     all_rows = torch.arange(6)
@@ -145,7 +150,8 @@ def test_partial_reset_rebuilds_only_the_reset_rows_like_a_full_rebuild():
     assert torch.equal(after.perception[keep], before.perception[keep])
     assert not torch.equal(after.scene.box_center[mask], before.scene.box_center[mask])
     # The rows built in after_reset equal the full-batch sampler on the same draws.
-    start, target, half, scene = sample_episode(core.task.spec, after.pending.T, True)
+    draws = scene_noise_from_key(core.task.spec, after.pending, torch.float32)
+    start, target, half, scene = sample_episode(core.task.spec, draws, True)
     assert torch.equal(scene.box_center[mask], after.scene.box_center[mask])
     assert torch.equal(target[mask], after.target[mask, 0])
     assert torch.equal(start[mask], core.state.position[mask, 0])

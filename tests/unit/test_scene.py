@@ -16,12 +16,14 @@ from diffaero_envs.scene.obstacles import (
     ROOM,
     SceneSpec,
     build_scene,
+    hash_uniform,
     nearest_points,
     obstacle_counts,
     rotation_zyx,
     sample_episode,
     sample_target,
     scene_noise,
+    scene_noise_from_key,
 )
 
 
@@ -234,3 +236,21 @@ def test_bad_scene_configs_raise():
     with pytest.raises(ValueError, match="sphere_radii"):
         dataclasses.replace(OUTDOOR, sphere_radii=(0.0, 1.0))
     assert isinstance(OUTDOOR, SceneSpec)
+
+
+def test_keyed_draws_are_uniform_independent_and_reproducible():
+    keys = torch.randint(0, 1 << 62, (20000,), generator=torch.Generator().manual_seed(0))
+    u = hash_uniform(keys, 6, torch.float64)
+    assert ((u > 0) & (u < 1)).all()
+    assert u.mean().item() == pytest.approx(0.5, abs=0.01)
+    assert u.var().item() == pytest.approx(1 / 12, abs=0.003)
+    corr = torch.corrcoef(u)
+    assert (corr - torch.eye(6, dtype=torch.float64)).abs().max() < 0.03  # rows independent
+    assert torch.corrcoef(torch.stack((u[0, :-1], u[0, 1:])))[0, 1].abs() < 0.03  # envs too
+    # Any subset of rows and envs regenerates exactly (reset rows are built alone).
+    assert torch.equal(hash_uniform(keys[5:9], 3, torch.float64, first=2), u[2:5, 5:9])
+    spec = PRESETS["outdoor_mixed"]
+    noise = scene_noise_from_key(spec, keys, torch.float64)
+    normal = noise[spec.n_uniform :]
+    assert normal.mean().abs().item() < 0.01 and normal.std().item() == pytest.approx(1, abs=0.01)
+    assert torch.equal(scene_noise_from_key(spec, keys[:7], torch.float64), noise[:, :7])
