@@ -15,6 +15,7 @@ import gymnasium as gym
 from diffaero_envs.core.single_env import DiffAeroEnv
 from diffaero_envs.core.vector_env import DiffAeroVectorEnv
 from diffaero_envs.tasks.base import Task
+from diffaero_envs.tasks.multi_agent_obstacle_avoidance import MultiAgentObstacleAvoidance
 from diffaero_envs.tasks.obstacle_avoidance import ObstacleAvoidance, ObstacleAvoidanceRoom
 from diffaero_envs.tasks.position_control import MultiAgentPositionControl, PositionControl
 from diffaero_envs.tasks.racing import Racing
@@ -27,6 +28,7 @@ ENV_TABLE: dict[str, type[Task]] = {
     "DiffAero/Racing-v0": Racing,
     "DiffAero/RacingDepth-v0": RacingDepth,
     "DiffAero/MultiAgentPositionControl-v0": MultiAgentPositionControl,
+    "DiffAero/MultiAgentObstacleAvoidance-v0": MultiAgentObstacleAvoidance,
 }
 
 

@@ -44,17 +44,18 @@ class DiffAeroParallelEnv(ParallelEnv):
     (``state()``, for centralized critics).
 
     **One-world view** (``num_envs=None``, the default; PettingZoo's API): numpy float32
-    observations ``(D,)`` and states, Python ``float`` rewards and ``bool`` terminations /
-    truncations, actions are per-agent arrays ``(act_dim,)``. Episodes end for all agents
-    together (termination and truncation are per world): finished agents are removed from
-    ``agents``, there is no autoreset, and ``step`` after the end raises (call ``reset``).
-    ``max_cycles`` (settable) is the episode step limit. ``infos[agent]`` holds ``diff_reward``
-    and ``team_reward`` (floats), ``success`` and ``reward_terms`` (floats per term). ``reset``
-    accepts and ignores ``options`` (PettingZoo's tests pass arbitrary ones). Runs under
-    ``torch.no_grad()``.
+    observations ``(D,)`` (or dicts of arrays, e.g. ``{"state", "perception"}``) and states,
+    Python ``float`` rewards and ``bool`` terminations / truncations, actions are per-agent
+    arrays ``(act_dim,)``. Episodes end for all agents together (termination and truncation
+    are per world): finished agents are removed from ``agents``, there is no autoreset, and
+    ``step`` after the end raises (call ``reset``). ``max_cycles`` (settable) is the episode
+    step limit. ``infos[agent]`` holds ``diff_reward`` and ``team_reward`` (floats),
+    ``success`` and ``reward_terms`` (floats per term). ``reset`` accepts and ignores
+    ``options`` (PettingZoo's tests pass arbitrary ones). Runs under ``torch.no_grad()``.
 
     **Batched extension** (``num_envs=N``): every value is a torch tensor with a leading env
-    axis on the env device: observations ``[N, D]`` per agent, rewards ``[N]``, terminations /
+    axis on the env device: observations ``[N, D]`` per agent (dict observations: a dict of
+    such tensors), rewards ``[N]``, terminations /
     truncations ``[N]`` bool (identical for all agents of a world), actions ``[N, act_dim]``
     tensors per agent (they may carry grad). ``agents == possible_agents`` always: finished
     worlds are reset in the same step (same-step autoreset), their terminal observation is in
@@ -169,12 +170,8 @@ class DiffAeroParallelEnv(ParallelEnv):
             obs, info = self.core.reset(seed=seed)
         self.agents = list(self.possible_agents)
         self._state = info["state"]
-        if self.batched:
-            return dict(zip(self.possible_agents, obs.unbind(1), strict=True)), {
-                a: {} for a in self.agents
-            }
-        obs_np = _numpy(obs[0])
-        return {a: obs_np[i] for i, a in enumerate(self.agents)}, {a: {} for a in self.agents}
+        per_agent = _per_agent(obs) if self.batched else _world_numpy(obs)
+        return dict(zip(self.possible_agents, per_agent, strict=True)), {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         """Advance every world one step with one action per live agent."""
@@ -238,7 +235,7 @@ class DiffAeroParallelEnv(ParallelEnv):
     def _world_out(self, obs: Tensor, reward: Tensor, term: Tensor, trunc: Tensor, info: dict):
         """The one-world numpy/Python view of a batched step of one world."""
         agents = self.possible_agents
-        obs_np, rew = _numpy(obs[0]), reward[0].tolist()
+        obs_np, rew = _world_numpy(obs), reward[0].tolist()
         diff, team = info["diff_reward"][0].tolist(), float(info["team_reward"][0])
         terms = {k: v[0].tolist() for k, v in info["reward_terms"].items()}
         success = bool(info["success"][0])
@@ -266,7 +263,7 @@ class DiffAeroParallelEnv(ParallelEnv):
         """Per-agent views of the batched step (tensors with a leading env axis)."""
         agents = self.possible_agents
         shared = {k: info[k] for k in _SHARED_INFO}
-        final_obs = info["final_obs"].unbind(1)
+        final_obs = _per_agent(info["final_obs"])
         diff = info["diff_reward"].unbind(1)
         terms = {k: v.unbind(1) for k, v in info["reward_terms"].items()}
         infos = {
@@ -279,7 +276,7 @@ class DiffAeroParallelEnv(ParallelEnv):
             for i, a in enumerate(agents)
         }
         return (
-            dict(zip(agents, obs.unbind(1), strict=True)),
+            dict(zip(agents, _per_agent(obs), strict=True)),
             dict(zip(agents, reward.unbind(1), strict=True)),
             dict.fromkeys(agents, term),
             dict.fromkeys(agents, trunc),
@@ -306,6 +303,25 @@ def _check_agent_action(agent: str, value: Any, shape: tuple[int, ...]) -> None:
 
 def _numpy(x: Tensor) -> np.ndarray:
     return x.detach().cpu().numpy().astype(np.float32, copy=True)
+
+
+def _per_agent(obs: Tensor | dict[str, Tensor]) -> list[Any]:
+    """``[N, n, ...]`` observations (or a dict of them) -> one ``[N, ...]`` entry per agent."""
+    if isinstance(obs, dict):
+        parts = {k: v.unbind(1) for k, v in obs.items()}
+        n = len(next(iter(parts.values())))
+        return [{k: v[i] for k, v in parts.items()} for i in range(n)]
+    return list(obs.unbind(1))
+
+
+def _world_numpy(obs: Tensor | dict[str, Tensor]) -> list[Any]:
+    """World 0 of ``[1, n, ...]`` observations (or a dict of them) as numpy, per agent."""
+    if isinstance(obs, dict):
+        arrays = {k: _numpy(v[0]) for k, v in obs.items()}
+        n = len(next(iter(arrays.values())))
+        return [{k: a[i] for k, a in arrays.items()} for i in range(n)]
+    world = _numpy(obs[0])
+    return [world[i] for i in range(world.shape[0])]
 
 
 def parallel_env(

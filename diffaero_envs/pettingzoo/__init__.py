@@ -10,6 +10,6 @@ as PettingZoo's own environment modules do::
     env = position_control_v0.parallel_env(n_agents=4)
 """
 
-from diffaero_envs.pettingzoo import position_control_v0
+from diffaero_envs.pettingzoo import obstacle_avoidance_v0, position_control_v0
 
-__all__ = ["position_control_v0"]
+__all__ = ["obstacle_avoidance_v0", "position_control_v0"]
