@@ -74,11 +74,32 @@ WEIGHTS = {
     ),
 }
 
+# reward_preset="rl" (for PPO & co.; SPEC.md 7.2): per family (weights, C, arrival bonus) of
+# r = C·exp(−Σ_k w_k·term_k) + bonus·[arrived]: positive and bounded every step, so leaving the
+# box early (termination) forfeits reward instead of saving penalties, and hovering inside the
+# arrival radius is worth twice a step anywhere else.
+RL_REWARD = {
+    "point_mass": ({"vel": 0.5, "jerk": 0.01, "pos": 0.5}, 1.0, 1.0),
+    "quadrotor": ({"vel": 0.5, "jerk": 0.001, "pos": 1.0, "att": 0.1}, 1.0, 1.0),
+}
+
 VEL_BOUND = 1e3  # finite observation bound for velocities [m/s]
 
 
 class PositionControl(Task):
-    """Single-agent Position Control with any dynamics model (``DiffAero/PositionControl-v0``)."""
+    """Single-agent Position Control with any dynamics model (``DiffAero/PositionControl-v0``).
+
+    Reward presets (``info["diff_reward"]`` = −loss is the same for both):
+
+    * ``"default"``: ``C − Σ_k wᴿ_k·term_k`` with the weights of SPEC.md 7.2 (the original's
+      shaped reward; the SHA2C critic trains on it). Far from the target it is negative, so an
+      RL agent that maximizes it learns to leave the box early (termination is free).
+    * ``"rl"`` (for PPO and other model-free learners): ``C·exp(−Σ_k w_k·term_k) +
+      b·[‖p − p*‖ < arrive_radius]``, point mass ``w = (vel 0.5, jerk 0.01, pos 0.5)``, quads
+      ``(vel 0.5, jerk 0.001, pos 1, att 0.1)``, ``C = b = 1`` (:data:`RL_REWARD`). Every step is
+      worth ``(0, 2]``, so termination forfeits reward and hovering inside the arrival radius
+      pays double; ``info["reward_terms"]`` gains the ``arrive`` term (``1 − [arrived]``).
+    """
 
     config_cls = PositionControlConfig
 
@@ -88,6 +109,7 @@ class PositionControl(Task):
         self.point_mass = model.family == "point_mass"
         self.local = config.obs_frame == "local"
         self.loss_weights, self.reward_weights, self.reward_constant = WEIGHTS[model.family]
+        self.rl_reward = RL_REWARD[model.family] if config.reward_preset == "rl" else None
         base = 9 if (self.point_mass and self.local) else 10
         self.act_dim = model.action_dim
         self.obs_dim = base + (self.act_dim if config.last_action_in_obs else 0)
@@ -219,7 +241,10 @@ class PositionControl(Task):
         terms = self.terms(state, task_state, dist_g, tvel)
         loss = weighted_sum(terms, self.loss_weights)
         detached = {k: v.detach() for k, v in terms.items()}
-        reward = self.reward_constant - weighted_sum(detached, self.reward_weights)
+        if self.rl_reward is None:
+            reward = self.reward_constant - weighted_sum(detached, self.reward_weights)
+        else:
+            reward = self.positive_reward(detached, dist)
         new_task_state = PositionControlState(task_state.target, task_state.v_max, arrive_time)
         return StepOutcome(
             loss,
@@ -232,6 +257,16 @@ class PositionControl(Task):
             new_task_state,
             cache={"target_vel": tvel},
         )
+
+    def positive_reward(self, detached: dict[str, Tensor], dist: Tensor) -> Tensor:
+        """``reward_preset="rl"``: ``C·exp(−Σ w_k term_k) + bonus·[‖p − p*‖ < r]`` ``[N, A]``.
+
+        Adds the detached ``arrive`` term (``1 − [arrived]``, SPEC.md 7.1) to ``detached``.
+        """
+        weights, constant, bonus = self.rl_reward
+        detached["arrive"] = (dist >= self.config.arrive_radius).to(dist.dtype)
+        shaped = constant * torch.exp(-weighted_sum(detached, weights))
+        return shaped + bonus * (1.0 - detached["arrive"])
 
 
 # ----------------------------------------------------------------------------------------------

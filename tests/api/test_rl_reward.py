@@ -1,0 +1,40 @@
+"""PositionControl ``reward_preset="rl"``: positive, bounded, the documented formula, same loss."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import pytest
+import torch
+
+import diffaero_envs  # noqa: F401  (registers the ids)
+from diffaero_envs.tasks.position_control import RL_REWARD
+
+ENV_ID = "DiffAero/PositionControl-v0"
+
+
+def rollout(preset: str, dynamics: str, steps: int = 40) -> list[tuple]:
+    """``(reward, diff_reward, reward_terms)`` of ``steps`` seeded random-action steps."""
+    env = gym.make_vec(ENV_ID, num_envs=64, seed=3, dynamics=dynamics, reward_preset=preset)
+    env.reset(seed=3)
+    gen = torch.Generator().manual_seed(0)
+    out = []
+    with torch.no_grad():
+        for _ in range(steps):
+            action = torch.rand(64, env.single_action_space.shape[0], generator=gen) * 2 - 1
+            _, reward, _, _, info = env.step(action)
+            out.append((reward, info["diff_reward"], info["reward_terms"]))
+    return out
+
+
+@pytest.mark.parametrize("dynamics", ["pmc", "quad"])
+def test_rl_reward_formula_and_unchanged_loss(dynamics: str) -> None:
+    family = "point_mass" if dynamics == "pmc" else "quadrotor"
+    weights, constant, bonus = RL_REWARD[family]
+    default, rl = rollout("default", dynamics), rollout("rl", dynamics)
+    for (r_def, l_def, _), (r_rl, l_rl, terms) in zip(default, rl, strict=True):
+        torch.testing.assert_close(l_rl, l_def)  # the differentiable channel is the same
+        assert not torch.equal(r_rl, r_def)
+        assert bool((r_rl > 0).all()) and bool((r_rl <= constant + bonus).all())
+        shaped = constant * torch.exp(-sum(w * terms[k] for k, w in weights.items()))
+        torch.testing.assert_close(r_rl, shaped + bonus * (1.0 - terms["arrive"]))
+        assert "arrive" not in default[0][2]
