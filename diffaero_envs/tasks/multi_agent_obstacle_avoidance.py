@@ -578,8 +578,9 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
         p = state.position.detach()
         px, py, pz = p.unbind(-1)
         ground = ts.scene.ground_z.unsqueeze(1)
-        hit = (dist.amin(-1) < self.r_drone) | (pz - self.r_drone < ground)  # [N, n]
-        hit = hit | self.collisions(p)
+        hit = (pz - self.r_drone < ground) | self.collisions(p)  # [N, n]
+        if self.n_obstacles:  # a scene may have no obstacles at all
+            hit = hit | (dist.amin(-1) < self.r_drone)
         terminated = hit.any(-1)
         half = ts.half_size.unsqueeze(1)
         height = self.spec.height_scale * half
