@@ -87,6 +87,11 @@ ALLOWED: dict[tuple[str, str, str], tuple[int | None, str]] = {
     # measured faster than rebuilding and rendering every row; tests/api/test_obstacle_
     # avoidance.py checks the result against a full rebuild).
     ("tasks/obstacle_avoidance.py", "_refresh_rows", "nonzero"): (1, "reset rows only"),
+    # Multi-agent obstacle avoidance builds the reset rows the same way (one nonzero).
+    ("tasks/multi_agent_obstacle_avoidance.py", "_refresh_formation_rows", "nonzero"): (
+        1,
+        "reset rows only",
+    ),
 }
 
 
