@@ -8,7 +8,6 @@ The brute-force oracle at the bottom is an independent scalar implementation of 
 from __future__ import annotations
 
 import math
-import os
 
 import pytest
 import torch
@@ -239,11 +238,7 @@ def test_agents_axis_and_subsets():
     assert torch.equal(sub, caster.cast(scene, p, rot)[rows])
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(
-    not os.environ.get("DIFFAERO_SLOW_COMPILE"),
-    reason="compiling the ray caster takes about 30 s on a 2-core CPU; DIFFAERO_SLOW_COMPILE=1",
-)
+@pytest.mark.slow  # about 30 s of compilation on a 2-core CPU; the only trace of the caster
 def test_compiled_caster_equals_eager():
     """The ragged caster traced whole by torch.compile (nonzero captured) equals eager."""
     scene, p, rot = random_views("outdoor_mixed", 8, seed=7)
