@@ -415,6 +415,9 @@ class MultiAgentPositionControl(PositionControl):
     ``pos``, quads also ``att``) plus ``coll`` = [agent i is closer than ``collision_radius``
     to another agent]; weights of SPEC.md 7.5 (loss ``coll`` 5, reward ``coll`` 16, C = 4).
     ``info["team_reward"]`` and ``info["team_diff_reward"]`` sum over agents.
+    ``reward_preset="rl"``: each agent gets the single-agent positive reward (see
+    :class:`PositionControl`; no ``coll`` weight: a collision ends the episode and forfeits the
+    rest of it).
 
     Starting state: hover at n distinct cells of the lattice, uniformly random and in random
     agent order, with the law of the n smallest of 125 uniform keys (:func:`distinct_cells`).
@@ -563,7 +566,10 @@ class MultiAgentPositionControl(PositionControl):
         terms["coll"] = collided.to(dist.dtype)
         loss = weighted_sum(terms, self.loss_weights)
         detached = {k: v.detach() for k, v in terms.items()}
-        reward = self.reward_constant - weighted_sum(detached, self.reward_weights)
+        if self.rl_reward is None:
+            reward = self.reward_constant - weighted_sum(detached, self.reward_weights)
+        else:  # reward_preset="rl": the single-agent positive reward, per agent
+            reward = self.positive_reward(detached, dist)
         new_task_state = PositionControlState(task_state.target, task_state.v_max, arrive_time)
         return StepOutcome(
             loss,

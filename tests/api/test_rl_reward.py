@@ -10,6 +10,7 @@ import diffaero_envs  # noqa: F401  (registers the ids)
 from diffaero_envs.tasks.position_control import RL_REWARD
 
 ENV_ID = "DiffAero/PositionControl-v0"
+MA_ID = "DiffAero/MultiAgentPositionControl-v0"
 
 
 def rollout(preset: str, dynamics: str, steps: int = 40) -> list[tuple]:
@@ -38,3 +39,24 @@ def test_rl_reward_formula_and_unchanged_loss(dynamics: str) -> None:
         shaped = constant * torch.exp(-sum(w * terms[k] for k, w in weights.items()))
         torch.testing.assert_close(r_rl, shaped + bonus * (1.0 - terms["arrive"]))
         assert "arrive" not in default[0][2]
+
+
+def test_multi_agent_rl_reward_is_the_per_agent_positive_reward() -> None:
+    from diffaero_envs import parallel_env
+
+    weights, constant, bonus = RL_REWARD["point_mass"]
+    kw = {"n_agents": 3, "num_envs": 16, "seed": 1}
+    envs = {p: parallel_env(MA_ID, reward_preset=p, **kw) for p in ("default", "rl")}
+    for env in envs.values():
+        env.reset(seed=1)
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for _ in range(20):
+            action = {a: torch.rand(16, 3, generator=gen) * 2 - 1 for a in envs["rl"].agents}
+            out = {p: env.step(action) for p, env in envs.items()}
+            for agent in envs["rl"].agents:
+                r_rl, info = out["rl"][1][agent], out["rl"][4][agent]
+                torch.testing.assert_close(
+                    info["diff_reward"], out["default"][4][agent]["diff_reward"]
+                )
+                assert bool((r_rl > 0).all()) and bool((r_rl <= constant + bonus).all())
