@@ -8,8 +8,10 @@
   (SPEC.md 3.4) and ``acc_norm``; quadrotors output the physical ``[c (g), ω_des (rad/s)]``.
   Recurrent policies take ``hidden_in [1, B, H]`` and return ``hidden_out``.
 * ``observation.onnx``: the observation function ``(target_vel_w, v_w, quat_wxyz[, last_action]
-  [, imu]) -> obs [B, D]`` of SPEC.md 7.2 / 7.3 (the perception image is passed to the policy
-  unchanged).
+  [, imu]) -> obs [B, D]`` of SPEC.md 7.2 / 7.3; for racing (SPEC.md 7.4) ``(p_w, v_w,
+  quat_wxyz, gate_pos_w, gate_yaw, next_gate_pos_w, next_gate_yaw[, ...])`` (state observation)
+  or ``(v_w, quat_wxyz[, ...])`` (depth observation), see :mod:`diffaero_envs.export.racing`.
+  The perception image is passed to the policy unchanged.
 * ``contract.json``: the deployment contract (frames, quaternion convention, observation layout,
   action semantics, input/output names and shapes, ...). The same JSON string is stored in
   ``metadata_props["diffaero_contract"]`` of both ONNX files; :func:`load_contract` reads it
@@ -38,6 +40,7 @@ from torch import Tensor, nn
 
 from diffaero_envs.dynamics.base import GRAVITY
 from diffaero_envs.dynamics.point_mass import point_mass_attitude
+from diffaero_envs.export import racing
 from diffaero_envs.math.rotations import (
     quat_body_z,
     quat_yaw_cos_sin,
@@ -133,35 +136,71 @@ def _check_supported(core: Any) -> None:
     from diffaero_envs.tasks.position_control import PositionControl
 
     task = _inner_task(core)
-    if not isinstance(task, (PositionControl, ObstacleAvoidance)):
+    if not isinstance(task, (PositionControl, ObstacleAvoidance)) and not racing.is_racing(task):
         raise ExportError(
-            f"export_onnx supports Position Control and Obstacle Avoidance; "
+            f"export_onnx supports Position Control, Obstacle Avoidance and Racing; "
             f"{type(task).__name__} has no exportable observation function yet"
         )
 
 
+def _is_racing(core: Any) -> bool:
+    return racing.is_racing(_inner_task(core))
+
+
 def _has_perception(core: Any) -> bool:
-    return hasattr(_inner_task(core), "perception_shape")
+    task = _inner_task(core)
+    if racing.is_racing(task):
+        return racing.is_depth(task)
+    return hasattr(task, "perception_shape")
 
 
 def _perception_shape(core: Any) -> tuple[int, int]:
     """Perception as the policy sees it, without the channel axis: ``(H, W)`` or ``(K, 3)``."""
-    shape = tuple(_inner_task(core).perception_shape)
+    task = _inner_task(core)
+    if racing.is_racing(task):
+        return racing.perception_camera(task)[1]
+    shape = tuple(task.perception_shape)
     return (shape[1], shape[2]) if len(shape) == 3 else (shape[0], shape[1])
+
+
+def _observation_frame(core: Any) -> str:
+    """The frame of the observation's vector entries: ``gate``, ``local`` or ``world``."""
+    task = _inner_task(core)
+    if racing.is_racing(task):
+        return "local" if racing.is_depth(task) else "gate"
+    return "local" if task.local else "world"
+
+
+def _observation_names(core: Any) -> list[str]:
+    """Inputs of ``observation.onnx`` in order."""
+    task = _inner_task(core)
+    names = racing.input_names(task) if racing.is_racing(task) else [
+        "target_vel_w", "v_w", "quat_wxyz"]  # fmt: skip
+    names += ["last_action"] if core.config.last_action_in_obs else []
+    names += ["imu"] if core.config.imu_in_obs else []
+    return names
 
 
 # ----------------------------------------------------------------------------------------------
 # contract
 # ----------------------------------------------------------------------------------------------
-def _observation_layout(core: Any) -> list[dict[str, Any]]:
+def _task_layout(core: Any) -> list[tuple[str, int, str, str, bool]]:
+    """``(name, size, frame, units, grad)`` of the task's own entries (before last action, IMU)."""
     task = _inner_task(core)
-    frame = "local" if task.local else "world"
+    if racing.is_racing(task):
+        return racing.layout_entries(task)
+    frame = _observation_frame(core)
     entries: list[tuple[str, int, str, str, bool]] = [("target_vel", 3, frame, "m/s", False)]
     if task.point_mass and task.local:
         entries.append(("z_B", 3, "world", "unit vector", False))
     else:
         entries.append(("quat_wxyz", 4, "body->world", "unit quaternion", not task.point_mass))
     entries.append(("velocity", 3, frame, "m/s", True))
+    return entries
+
+
+def _observation_layout(core: Any) -> list[dict[str, Any]]:
+    entries = _task_layout(core)
     if core.config.last_action_in_obs:
         entries.append(("last_action", core.action_dim, "action", "normalized [-1, 1]", False))
     if core.config.imu_in_obs:
@@ -187,14 +226,16 @@ def _perception_contract(core: Any) -> dict[str, Any] | None:
         return None
     task = _inner_task(core)
     h, w = _perception_shape(core)
-    if task.sensor is None:
+    if racing.is_racing(task):
+        cfg, kind = racing.perception_camera(task)[0], "camera"
+    elif task.sensor is None:
         return {
             "type": "relpos", "H": h, "W": w, "frame": "local", "units": "m",
             "normalization": "none",
             "meaning": "nearest-point - p of the K nearest obstacles, sorted by distance",
         }  # fmt: skip
-    cfg = task.sensor.cfg
-    kind = task.sensor_kind
+    else:
+        cfg, kind = task.sensor.cfg, task.sensor_kind
     info: dict[str, Any] = {"type": kind, "H": h, "W": w, "max_range": float(cfg.max_range)}
     if kind == "camera":
         hfov = float(cfg.hfov_deg)
@@ -276,11 +317,15 @@ def _io_contract(core: Any, recurrent: bool, hidden: int) -> dict[str, Any]:
         policy_out = [{"name": "action", "shape": ["batch", a], "units": ["g", "rad/s"]}]
     if recurrent:
         policy_out.append({"name": "hidden_out", "shape": [1, "batch", hidden]})
-    obs_in = [
-        {"name": "target_vel_w", "shape": ["batch", 3], "frame": "world", "units": "m/s"},
-        {"name": "v_w", "shape": ["batch", 3], "frame": "world", "units": "m/s"},
-        {"name": "quat_wxyz", "shape": ["batch", 4], "frame": "body->world"},
-    ]
+    task = _inner_task(core)
+    if racing.is_racing(task):
+        obs_in = racing.input_contract(task)
+    else:
+        obs_in = [
+            {"name": "target_vel_w", "shape": ["batch", 3], "frame": "world", "units": "m/s"},
+            {"name": "v_w", "shape": ["batch", 3], "frame": "world", "units": "m/s"},
+            {"name": "quat_wxyz", "shape": ["batch", 4], "frame": "body->world"},
+        ]
     if core.config.last_action_in_obs:
         obs_in.append({"name": "last_action", "shape": ["batch", a], "units": "normalized"})
     if core.config.imu_in_obs:
@@ -305,7 +350,6 @@ def build_contract(
     from diffaero_envs import __version__
 
     model, config = core.model, core.config
-    task = _inner_task(core)
     dynamics = {"model": config.dynamics, "family": model.family, "preset": config.dynamics_preset}
     if model.family == "point_mass":
         dynamics.update(action_frame=model.action_frame, align_yaw=model.align_yaw)
@@ -314,6 +358,13 @@ def build_contract(
             "velocity": "velocity (world)",
             "target": "target velocity (world)",
         }[model.align_yaw]
+    frames = {
+        "world": "z-up, gravity -z",
+        "body": "FLU (x forward, y left, z up)",
+        "local": "yaw-only, ZYX yaw of the attitude quaternion",
+    }
+    if _is_racing(core):
+        frames["gate"] = racing.GATE_FRAME
     return {
         "format_version": FORMAT_VERSION,
         "package": "diffaero_envs",
@@ -323,11 +374,7 @@ def build_contract(
         "dynamics": dynamics,
         "dt": float(config.dt),
         "gravity": {"g": GRAVITY, "vector": [0.0, 0.0, -GRAVITY], "units": "m/s^2"},
-        "frames": {
-            "world": "z-up, gravity -z",
-            "body": "FLU (x forward, y left, z up)",
-            "local": "yaw-only, ZYX yaw of the attitude quaternion",
-        },
+        "frames": frames,
         "quaternion": {
             "order": "wxyz",
             "product": "Hamilton",
@@ -336,7 +383,7 @@ def build_contract(
         },
         "observation": {
             "dim": int(core.obs_dim),
-            "frame": "local" if task.local else "world",
+            "frame": _observation_frame(core),
             "layout": _observation_layout(core),
             "normalization": normalization,
         },
@@ -551,6 +598,15 @@ def _export_one(
     prog.save(os.fspath(path), external_data=False)
 
 
+def _observation_graph(core: Any, names: Sequence[str]) -> nn.Module:
+    """The task's observation function as a module of the ``observation.onnx`` inputs."""
+    task = _inner_task(core)
+    point_mass = core.model.family == "point_mass"
+    if racing.is_racing(task):
+        return racing.RacingObservationGraph(names, point_mass, racing.is_depth(task))
+    return ObservationGraph(names, point_mass, task.local)
+
+
 def _dummy_inputs(core: Any, names: Sequence[str], hidden: int, batch: int = 2) -> dict:
     kw = {"dtype": torch.float32}
     g = torch.Generator().manual_seed(0)
@@ -577,6 +633,8 @@ def _dummy_inputs(core: Any, names: Sequence[str], hidden: int, batch: int = 2) 
             out[n] = q / q.norm(dim=-1, keepdim=True)
         elif n == "perception":
             out[n] = torch.rand(shapes[n], generator=g, **kw)
+        elif (x := racing.dummy_input(n, batch, g)) is not None:
+            out[n] = x.to(**kw)
         else:
             out[n] = torch.randn(shapes[n], generator=g, **kw)
     return out
@@ -598,7 +656,8 @@ def export_onnx(
             learner itself is accepted (its policy and training metadata are used).
         env: the env the policy was trained on (vector env or :class:`BatchedEnv`); its
             observation layout, action bounds and config go into the contract. Single-agent
-            Position Control and Obstacle Avoidance are supported.
+            Position Control, Obstacle Avoidance and Racing (state and depth observations)
+            are supported.
         path: output folder (created).
         training: training metadata for the contract (algorithm, seed, iterations, ...).
         opset: ONNX opset (>= 17).
@@ -646,9 +705,7 @@ def export_onnx(
     names += ["orientation", "Rz", "min_action", "max_action"] if point_mass else []
     outputs = ["action", "quat_wxyz_cmd", "acc_norm"] if point_mass else ["action"]
     outputs += ["hidden_out"] if recurrent else []
-    obs_names = ["target_vel_w", "v_w", "quat_wxyz"]
-    obs_names += ["last_action"] if core.config.last_action_in_obs else []
-    obs_names += ["imu"] if core.config.imu_in_obs else []
+    obs_names = _observation_names(core)
 
     dummy = _dummy_inputs(core, names + obs_names, hidden)
     was_training = policy.training
@@ -673,8 +730,7 @@ def export_onnx(
     try:
         _export_one(graph, tuple(dummy[n] for n in names), names, outputs,
                     out_dir / POLICY_FILE, contract_json, opset, optimize)  # fmt: skip
-        local = _inner_task(core).local
-        obs_graph = ObservationGraph(obs_names, point_mass, local)
+        obs_graph = _observation_graph(core, obs_names)
         _export_one(obs_graph, tuple(dummy[n] for n in obs_names), obs_names, ["obs"],
                     out_dir / OBSERVATION_FILE, contract_json, opset, optimize)  # fmt: skip
     finally:
@@ -716,7 +772,21 @@ def observation_inputs(env: Any) -> dict[str, np.ndarray]:
     """Inputs of ``observation.onnx`` measured from the env's current state (float32 numpy)."""
     core = _core(env)
     _check_supported(core)
-    task, state, ts = _inner_task(core), core.state, core.task_state
+    task, ts = _inner_task(core), core.task_state
+    if racing.is_racing(task):
+        out = {k: _np(v) for k, v in racing.measurements(core, task).items()}
+    else:
+        out = _target_measurements(core, task)
+    if core.config.last_action_in_obs:
+        out["last_action"] = _np(core.counters.last_action[:, 0])
+    if core.config.imu_in_obs:
+        out["imu"] = _np(ts.imu.reading[:, 0])
+    return out
+
+
+def _target_measurements(core: Any, task: Any) -> dict[str, np.ndarray]:
+    """``target_vel_w``, ``v_w`` and ``quat_wxyz`` of Position Control / Obstacle Avoidance."""
+    state, ts = core.state, core.task_state
     ts_inner = getattr(ts, "inner", ts)
     if hasattr(task, "target_velocity"):
         tvel = task.target_velocity(state, ts_inner)
@@ -724,16 +794,11 @@ def observation_inputs(env: Any) -> dict[str, np.ndarray]:
         from diffaero_envs.tasks.base import target_velocity
 
         tvel = target_velocity(state.position, ts_inner.target, ts_inner.v_max)
-    out = {
+    return {
         "target_vel_w": _np(tvel[:, 0]),
         "v_w": _np(state.velocity[:, 0]),
         "quat_wxyz": _np(state.quat[:, 0]),
     }
-    if core.config.last_action_in_obs:
-        out["last_action"] = _np(core.counters.last_action[:, 0])
-    if core.config.imu_in_obs:
-        out["imu"] = _np(ts.imu.reading[:, 0])
-    return out
 
 
 def policy_inputs(env: Any, obs: Any, hidden: np.ndarray | None = None) -> dict[str, np.ndarray]:

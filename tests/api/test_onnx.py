@@ -49,6 +49,16 @@ CASES = {
     "cnn": ("DiffAero/ObstacleAvoidance-v0", {"imu_in_obs": True}, "cnn", True),
     "rnn": ("DiffAero/PositionControl-v0", {"obs_frame": "world"}, "rnn", True),
     "rcnn": ("DiffAero/ObstacleAvoidance-v0", {}, "rcnn", False),
+    # racing (SPEC.md 7.4): gate-frame state (random courses: gate yaws from the gate table),
+    # depth image with the point-mass z_B and with the quadrotor's quaternion
+    "racing_mlp": (
+        "DiffAero/Racing-v0",
+        {"random_course": True, "last_action_in_obs": True},
+        "mlp",
+        True,
+    ),
+    "racing_cnn": ("DiffAero/RacingDepth-v0", {"imu_in_obs": True}, "cnn", False),
+    "racing_rcnn": ("DiffAero/RacingDepth-v0", {"dynamics": "quad"}, "rcnn", True),
 }
 
 
@@ -143,6 +153,15 @@ class Exported:
                 x = rng.normal(0.0, 1.0, shape)
             out[i.name] = np.ascontiguousarray(x, dtype=np.float32)
         return out
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_torch_thread():
+    # small networks on a shared CPU: one intra-op thread is ~10x faster than a contended pool
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
@@ -259,7 +278,11 @@ def test_contract_round_trips_and_matches_env(exported, arch: str) -> None:
         "cnn": ["target_vel", "z_B", "velocity", "imu_acc", "imu_gyro"],
         "rnn": ["target_vel", "quat_wxyz", "velocity"],
         "rcnn": ["target_vel", "z_B", "velocity"],
-    }[arch]
+        "racing_mlp": ["gate_pos", "gate_vel", "gate_rpy", "next_gate_pos", "next_gate_dyaw",
+                       "last_action"],
+        "racing_cnn": ["z_B", "velocity", "imu_acc", "imu_gyro"],
+        "racing_rcnn": ["quat_wxyz", "velocity"],
+    }[arch]  # fmt: skip
     assert names == expected
     if isinstance(space, gym.spaces.Dict):
         h, w = space["perception"].shape[-2:]
@@ -335,9 +358,9 @@ def test_mismatched_input_size_raises(tmp_path: Path) -> None:
     with pytest.raises(ExportError, match="outputs 4 actions"):
         export_onnx(nn.Sequential(nn.Linear(9, 4), nn.Tanh()), pc, tmp_path / "c")
     assert not (tmp_path / "a").exists()
-    racing = gym.make_vec("DiffAero/Racing-v0", num_envs=1, seed=0)
-    with pytest.raises(ExportError, match="Racing"):
-        export_onnx(nn.Sequential(nn.Linear(4, 4), nn.Tanh()), racing, tmp_path / "d")
+    multi = gym.make_vec("DiffAero/MultiAgentPositionControl-v0", num_envs=1, seed=0)
+    with pytest.raises(ExportError, match="single-agent"):
+        export_onnx(nn.Sequential(nn.Linear(4, 4), nn.Tanh()), multi, tmp_path / "d")
 
 
 @pytest.mark.parametrize(
