@@ -1,10 +1,11 @@
 """No host synchronisation in the step and reset paths (DESIGN.md section 5, SPEC.md 2.2).
 
-An AST scan of ``diffaero_envs/{core,dynamics,tasks,math}`` flags calls that synchronise the
-host with the device (``.item()``, ``.cpu()``, ``.tolist()``, ``.numpy()``, ``nonzero``,
-``bool/float/int`` of a non-literal, ``print``) and ``if``/``while``/``assert``/ternary tests
-that look like tensor expressions (they call ``torch.*`` or a tensor reduction, or compare a
-tensor field of a state dataclass), inside functions reachable from the env's step/reset.
+An AST scan of ``diffaero_envs/{core,dynamics,tasks,math,sensors,scene}`` flags calls that
+synchronise the host with the device (``.item()``, ``.cpu()``, ``.tolist()``, ``.numpy()``,
+``nonzero``, ``bool/float/int`` of a non-literal, ``print``) and ``if``/``while``/``assert``/
+ternary tests that look like tensor expressions (they call ``torch.*`` or a tensor reduction, or
+compare a tensor field of a state dataclass), inside functions reachable from the env's
+step/reset.
 
 Reachability is approximated by name: the roots are the functions named in ``ROOTS``, every
 closure (nested function; the step cores are closures) and every function referenced at module
@@ -31,7 +32,9 @@ import diffaero_envs
 from diffaero_envs.testing import check_vector_env
 
 PACKAGE = Path(diffaero_envs.__file__).parent
-SCANNED = ("core", "dynamics", "tasks", "math")
+# The sensors and scene modules are on the step/reset path of the obstacle and racing tasks
+# (rendering, nearest points, scene sampling for the reset rows).
+SCANNED = ("core", "dynamics", "tasks", "math", "sensors", "scene")
 ROOTS = {"step", "step_physical", "reset", "detach", "get_obs", "get_state", "rescale_action"}
 
 SYNC_METHODS = {"item", "cpu", "tolist", "numpy"}
@@ -87,6 +90,13 @@ ALLOWED: dict[tuple[str, str, str], tuple[int | None, str]] = {
     # measured faster than rebuilding and rendering every row; tests/api/test_obstacle_
     # avoidance.py checks the result against a full rebuild).
     ("tasks/obstacle_avoidance.py", "_refresh_rows", "nonzero"): (1, "reset rows only"),
+    # The ray caster's ragged culling path gathers the surviving (view, tile) and (obstacle,
+    # env, agent, tile) pairs with nonzero (SPEC.md 2.2 and 5.2: allowed because it measures
+    # faster than the dense path; tests/unit/test_raycast.py checks both equal).
+    ("sensors/raycast.py", "RayCaster._ragged", "nonzero"): (3, "ragged culling (SPEC 5.2)"),
+    # Config-time integers of frozen dataclasses (Python bools and ints, no tensor).
+    ("scene/obstacles.py", "SceneSpec.n_obstacles", "int()"): (1, "config arithmetic"),
+    ("sensors/imu.py", "ImuConfig.draws_per_step", "int()"): (2, "config arithmetic"),
     # Multi-agent obstacle avoidance builds the reset rows the same way (one nonzero).
     ("tasks/multi_agent_obstacle_avoidance.py", "_refresh_formation_rows", "nonzero"): (
         1,
@@ -352,6 +362,13 @@ def test_the_core_step_functions_are_scanned():
     assert planted != sources["core/batched_env.py"]
     findings = scan({**sources, "core/batched_env.py": planted})
     assert any(f.function == "BatchedEnv._advance" and f.kind == ".item()" for f in findings)
+    # So is one in a sensor's rendering path (reached from the obstacle task's step).
+    camera = sources["sensors/camera.py"]
+    anchor = "    return origin, rot @ mount_rot\n"
+    planted = camera.replace(anchor, "    origin.sum().item()\n" + anchor, 1)
+    assert planted != camera
+    findings = scan({**sources, "sensors/camera.py": planted})
+    assert any(f.function == "sensor_pose" and f.kind == ".item()" for f in findings)
 
 
 PLANTED = textwrap.dedent(
