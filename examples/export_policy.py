@@ -8,9 +8,13 @@ seeds. The env options must be those the checkpoint was trained with.
     python examples/train_bptt.py --num-envs 256 --steps 1e6 --save bptt.pt
     python examples/export_policy.py --checkpoint bptt.pt --out exported/
     python examples/export_policy.py --env DiffAero/ObstacleAvoidance-v0 --train-steps 0
+    python examples/export_policy.py --env DiffAero/Racing-v0 --train-steps 0 --sdf race.sdf
+    python examples/export_policy.py --env DiffAero/RacingDepth-v0 --dynamics quad --train-steps 0
 
 Without ``--checkpoint`` a BPTT policy is trained for ``--train-steps`` env steps first (0: an
-untrained policy, a smoke test of the pipeline).
+untrained policy, a smoke test of the pipeline). Position Control, Obstacle Avoidance and the
+racing ids (gate-frame state or depth image) are exportable; ``--sdf`` also writes the scene
+(obstacles or gates) of the first evaluation env as a Gazebo SDF world.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from typing import Any
 import gymnasium as gym
 
 import diffaero_envs  # noqa: F401  (registers the ids)
-from diffaero_envs.export import evaluate_onnx, export_onnx, load_contract
+from diffaero_envs.export import evaluate_onnx, export_onnx, export_scene_sdf, load_contract
 from diffaero_envs.learners import BPTT, Learner
 from diffaero_envs.learners.cli import DYNAMICS, SENSORS
 
@@ -37,10 +41,15 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--checkpoint", default=None, help="learner checkpoint (Learner.save)")
-    p.add_argument("--env", default="DiffAero/PositionControl-v0", help="Gymnasium id")
+    p.add_argument(
+        "--env",
+        default="DiffAero/PositionControl-v0",
+        help="Gymnasium id: PositionControl, ObstacleAvoidance(Room), Racing, RacingDepth",
+    )
     p.add_argument("--dynamics", default="pmc", choices=DYNAMICS)
     p.add_argument("--sensor", default=None, choices=SENSORS, help="exteroceptive sensor")
     p.add_argument("--out", default="exported", help="output folder")
+    p.add_argument("--sdf", default=None, help="also write env 0's scene as an SDF world here")
     p.add_argument("--episodes", type=int, default=64, help="evaluation episodes")
     p.add_argument("--num-envs", type=int, default=32, help="envs of the evaluation")
     p.add_argument("--seed", type=int, default=7, help="evaluation seed")
@@ -81,6 +90,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
           json.dumps([o["name"] for o in contract["io"]["policy"]["outputs"]]))  # fmt: skip
 
     eval_env = make_env(args, min(args.num_envs, args.episodes), 10_000)
+    if args.sdf:  # the scene of evaluation env 0 at its first episode
+        eval_env.reset(seed=args.seed)
+        print(f"scene of env 0: {export_scene_sdf(eval_env, 0, args.sdf)}")
     torch_stats = learner.evaluate(eval_env, args.episodes, seed=args.seed)
     onnx_stats = evaluate_onnx(args.out, eval_env, args.episodes, seed=args.seed)
     for name, s in (("pytorch", torch_stats), ("onnxruntime", onnx_stats)):
