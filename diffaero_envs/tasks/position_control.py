@@ -373,12 +373,12 @@ def distinct_cells(u: Tensor, n_cells: int) -> Tensor:
     like integrator stages.
     """
     n = u.shape[1]
-    span = n_cells - torch.arange(n, device=u.device)  # M − k
-    cells = torch.minimum((u * span).long(), span - 1)  # [N, n] Lehmer code
+    span = (n_cells - torch.arange(n, device=u.device)).unsqueeze(-1)  # M − k, [n, 1]
+    cells = torch.minimum((u.T * span).long(), span - 1)  # [n, N] Lehmer code, agent-major
     for k in range(n - 2, -1, -1):  # insertion rounds (n − 1 of them), not a loop over envs
-        later = cells[:, k + 1 :]
-        cells[:, k + 1 :] = later + (later >= cells[:, k : k + 1])
-    return cells
+        later = cells[k + 1 :]  # contiguous rows: two in-place ops per round
+        later += later >= cells[k]
+    return cells.T
 
 
 class MultiAgentPositionControl(PositionControl):
