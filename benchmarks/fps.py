@@ -15,6 +15,9 @@ Multi-agent grid (``--multi-agent``): MultiAgentPositionControl with 4 and 8 age
 timed in the same process (interleaved rounds, best round) at the same number of worlds (N envs)
 and of drones (N·n envs), with the cost per agent-step relative to both. Written to
 ``results/fps_ma_<device>.json``. On a shared CPU add ``--threads 1 --cpu-time``.
+``--ma-task oa`` times MultiAgentObstacleAvoidance against single-agent ObstacleAvoidance
+instead (default camera 9x16, outdoor scene; 256 and 1024 worlds), written to
+``results/fps_ma_oa_<device>.json``.
 
 Usage::
 
@@ -22,6 +25,7 @@ Usage::
     python benchmarks/fps.py --device cuda --steps 2000
     python benchmarks/fps.py --quick              # small grid, for a smoke run
     python benchmarks/fps.py --multi-agent        # agent-steps/s of the multi-agent task
+    python benchmarks/fps.py --multi-agent --ma-task oa --quick   # multi-agent obstacle avoidance
 """
 
 from __future__ import annotations
@@ -42,6 +46,11 @@ RESULTS = Path(__file__).resolve().parent / "results"
 DYNAMICS = ("pmc", "pmd", "quad", "simple_quad")
 PC_ID = "DiffAero/PositionControl-v0"
 MA_ID = "DiffAero/MultiAgentPositionControl-v0"
+# --ma-task: (multi-agent id, its single-agent baseline id)
+MA_TASKS = {
+    "pc": (MA_ID, PC_ID),
+    "oa": ("DiffAero/MultiAgentObstacleAvoidance-v0", "DiffAero/ObstacleAvoidance-v0"),
+}
 
 
 def machine_name(device: str) -> str:
@@ -157,8 +166,12 @@ def measure_multi_agent(
     rounds: int = 5,
     threads: int | None = None,
     cpu_time: bool = False,
+    task: str = "pc",
 ) -> dict:
     """Multi-agent PC vs single-agent PC with N and N·n envs, timed in interleaved rounds.
+
+    ``task="oa"`` compares multi-agent and single-agent Obstacle Avoidance instead (the
+    ``pc_*`` keys then name the single-agent OA baseline).
 
     The three envs live in this process; every round resets each (seed 0) and times ``steps``
     steps of each in turn, so load changes on a shared machine hit all three alike. The best
@@ -166,10 +179,11 @@ def measure_multi_agent(
     """
     torch.set_num_threads(threads or max(1, os.cpu_count() or 1))
     clock = _clock(cpu_time)
+    ma_id, single_id = MA_TASKS[task]
     cases = {
-        "ma": make_stepper(MA_ID, num_envs, mode, device, dynamics, n_agents=n_agents),
-        "pc_same_worlds": make_stepper(PC_ID, num_envs, mode, device, dynamics),
-        "pc_same_drones": make_stepper(PC_ID, num_envs * n_agents, mode, device, dynamics),
+        "ma": make_stepper(ma_id, num_envs, mode, device, dynamics, n_agents=n_agents),
+        "pc_same_worlds": make_stepper(single_id, num_envs, mode, device, dynamics),
+        "pc_same_drones": make_stepper(single_id, num_envs * n_agents, mode, device, dynamics),
     }
     agents = {"ma": num_envs * n_agents, "pc_same_worlds": num_envs}
     agents["pc_same_drones"] = num_envs * n_agents
@@ -195,6 +209,7 @@ def measure_multi_agent(
     ns = {k: min(v) / (steps * agents[k]) * 1e9 for k, v in times.items()}
     median = {k: sorted(v)[len(v) // 2] / (steps * agents[k]) * 1e9 for k, v in times.items()}
     return {
+        "task": ma_id,
         "dynamics": dynamics,
         "num_envs": num_envs,
         "n_agents": n_agents,
@@ -332,6 +347,12 @@ def main() -> None:
     )
     parser.add_argument("--agents", type=int, nargs="+", default=[4, 8], help="--multi-agent")
     parser.add_argument(
+        "--ma-task",
+        choices=sorted(MA_TASKS),
+        default="pc",
+        help="--multi-agent: position control (pc) or obstacle avoidance (oa)",
+    )
+    parser.add_argument(
         "--threads", type=int, default=None, help="torch CPU threads (default: all cores)"
     )
     parser.add_argument(
@@ -363,7 +384,7 @@ def main() -> None:
         dyn, n, agents, mode, steps = args.ma_point
         r = measure_multi_agent(
             dyn, int(n), int(agents), mode, args.device, int(steps),
-            threads=args.threads, cpu_time=args.cpu_time,
+            threads=args.threads, cpu_time=args.cpu_time, task=args.ma_task,
         )  # fmt: skip
         print(json.dumps(r))
         return
@@ -449,7 +470,8 @@ def run_multi_agent(args: argparse.Namespace) -> None:
     as single-agent PC).
     """
     dynamics = args.dynamics if args.dynamics != list(DYNAMICS) else ["pmc"]
-    num_envs = args.num_envs if args.num_envs != [256, 1024, 4096, 8192] else [1024, 4096]
+    default_envs = [256, 1024] if args.ma_task == "oa" else [1024, 4096]
+    num_envs = args.num_envs if args.num_envs != [256, 1024, 4096, 8192] else default_envs
     steps = 20 if args.quick else max(1, args.steps // 4)  # per round; 5 rounds
     results = []
     for dyn in dynamics:
@@ -457,23 +479,25 @@ def run_multi_agent(args: argparse.Namespace) -> None:
             for mode in args.modes:
                 for agents in args.agents:
                     r = _run_subprocess(
-                        [*_thread_args(args), "--device", args.device]
+                        [*_thread_args(args), "--device", args.device, "--ma-task", args.ma_task]
                         + ["--ma-point", dyn, str(n), str(agents), mode, str(steps)]
                     )
                     results.append(r)
                     print(
                         f"{dyn:12s} N={n:5d} agents={agents} {mode:8s} "
                         f"{r['agent_steps_per_s'] / 1e6:7.3f} M agent-steps/s  "
-                        f"{r['ns_per_agent_step']:6.0f} ns/agent-step  vs PC: "
+                        f"{r['ns_per_agent_step']:6.0f} ns/agent-step  vs single-agent: "
                         f"{r['vs_pc_same_worlds']:.2f}x (N envs), "
                         f"{r['vs_pc_same_drones']:.2f}x (N*n envs)  "
                         f"resets/step {r['resets_per_step']:6.1f}",
                         flush=True,
                     )
     RESULTS.mkdir(parents=True, exist_ok=True)
-    stem = Path(args.out) if args.out else RESULTS / f"fps_ma_{args.device.split(':')[0]}"
+    kind = "ma" if args.ma_task == "pc" else "ma_oa"
+    stem = Path(args.out) if args.out else RESULTS / f"fps_{kind}_{args.device.split(':')[0]}"
+    ma_id, single_id = MA_TASKS[args.ma_task]
     payload = {
-        "benchmark": "MultiAgentPositionControl agent-steps/s vs PositionControl (SPEC.md 11)",
+        "benchmark": f"{ma_id} agent-steps/s vs {single_id} (SPEC.md 11)",
         "machine": machine_name(args.device),
         "device": args.device,
         "torch": torch.__version__,
