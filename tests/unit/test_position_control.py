@@ -1,0 +1,153 @@
+"""Position Control values (SPEC.md 7.1, 7.2): observations, privileged state and reward terms.
+
+Every expected value is recomputed here from the env's post-step state with the formulas of
+SPEC.md written out in plain torch (ZYX yaw and Euler angles, the rotation matrix of a unit
+quaternion, the Huber loss), so a flipped sign, a wrong frame or a dropped term in the task
+fails. ``test_env_contract.py`` checks the weighted sums of these terms.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from conftest import DYNAMICS, POINT_MASS, make_vec, random_actions
+
+N = 6
+F64 = torch.float64
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def yaw_of(q: torch.Tensor) -> torch.Tensor:
+    w, x, y, z = q.unbind(-1)
+    return torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def roll_pitch_of(q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    w, x, y, z = q.unbind(-1)
+    roll = torch.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = torch.asin((2 * (w * y - z * x)).clamp(-1 + 1e-6, 1 - 1e-6))
+    return roll, pitch
+
+
+def body_z(q: torch.Tensor) -> torch.Tensor:
+    """Third column of R(q) for a unit q = (w, x, y, z)."""
+    w, x, y, z = q.unbind(-1)
+    return torch.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], -1)
+
+
+def to_local(yaw: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``RotZ(yaw)ᵀ v``."""
+    c, s = yaw.cos(), yaw.sin()
+    return torch.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1], v[:, 2]], -1)
+
+
+def huber(x: torch.Tensor) -> torch.Tensor:
+    return torch.where(x < 1, 0.5 * x * x, x - 0.5)
+
+
+def run(dynamics: str, obs_frame: str, steps: int = 4):
+    """An env after ``steps`` random steps, with the pre-step yaw and action of the last one."""
+    kw = {"action_frame": "local"} if dynamics in POINT_MASS else {}
+    env = make_vec(dynamics, num_envs=N, seed=3, dtype="float64", obs_frame=obs_frame, **kw)
+    env.reset(seed=3)
+    gen = torch.Generator().manual_seed(11)
+    for _ in range(steps):
+        yaw_before = yaw_of(env.core.state.quat[:, 0])
+        action = random_actions(env, gen)
+        obs, reward, terminated, truncated, info = env.step(action)
+    assert not (terminated | truncated).any()  # post-step state == env.core.state
+    return env, action, yaw_before, obs, info
+
+
+@pytest.mark.parametrize("obs_frame", ["local", "world"])
+@pytest.mark.parametrize("dynamics", DYNAMICS)
+def test_observation_and_privileged_state_values(dynamics, obs_frame):
+    env, _, _, obs, info = run(dynamics, obs_frame)
+    core = env.core
+    s, ts = core.state, core.task_state
+    p, v, q = s.position[:, 0], s.velocity[:, 0], s.quat[:, 0]
+    delta = ts.target[:, 0] - p
+    v_max = ts.v_max[:, 0]
+    tvel = delta / torch.clamp(delta.norm(dim=-1) / v_max, min=1.0).unsqueeze(-1)
+    assert (tvel.norm(dim=-1) <= v_max + 1e-12).all()
+    yaw = yaw_of(q)
+    if obs_frame == "local":
+        tv, vel = to_local(yaw, tvel), to_local(yaw, v)
+    else:
+        tv, vel = tvel, v
+    if dynamics in POINT_MASS and obs_frame == "local":
+        middle = body_z(q)  # z_B in world coordinates (SPEC.md 7.1)
+        # the body z axis of a point mass is its thrust direction (SPEC.md 3.4)
+        thrust = s.thrust_acc[:, 0]
+        torch.testing.assert_close(middle, thrust / thrust.norm(dim=-1, keepdim=True))
+    else:
+        middle = q
+    expected = torch.cat([tv, middle, vel], -1)
+    assert obs.shape == expected.shape
+    torch.testing.assert_close(obs, expected, rtol=1e-10, atol=1e-10)
+    last = s.acc_total[:, 0] if dynamics in POINT_MASS else s.body_rate[:, 0]
+    priv = torch.cat([delta, q, v, last], -1)
+    torch.testing.assert_close(info["state"], priv, rtol=1e-10, atol=1e-10)
+    # final_obs of a non-reset env is the same observation, graph-carrying
+    torch.testing.assert_close(info["final_obs"].detach(), expected, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("dynamics", DYNAMICS)
+def test_reward_term_values(dynamics):
+    env, action, yaw_before, _, info = run(dynamics, "local")
+    core = env.core
+    s, ts = core.state, core.task_state
+    p, v, q = s.position[:, 0], s.velocity[:, 0], s.quat[:, 0]
+    delta = ts.target[:, 0] - p
+    dist = delta.norm(dim=-1)
+    tvel = delta / torch.clamp(dist / ts.v_max[:, 0], min=1.0).unsqueeze(-1)
+    ebar = s.vel_ema[:, 0] if dynamics in POINT_MASS else v
+    expected = {
+        "vel": huber((ebar - tvel).norm(dim=-1)),
+        "pos": 1 - torch.exp(-dist),
+    }
+    if dynamics in POINT_MASS:
+        # jerk = ‖u_w − a'‖², u_w = RotZ(ψ_t) u: the local command rotated by the yaw at the
+        # start of the step, u = lo + (hi − lo)(a + 1)/2
+        lo, hi = core.action_low[:, 0], core.action_high[:, 0]
+        u = lo + (hi - lo) * (action.clamp(-1, 1) + 1) / 2
+        c, sn = yaw_before.cos(), yaw_before.sin()
+        u_w = torch.stack([c * u[:, 0] - sn * u[:, 1], sn * u[:, 0] + c * u[:, 1], u[:, 2]], -1)
+        expected["jerk"] = ((u_w - s.thrust_acc[:, 0]) ** 2).sum(-1)
+    else:
+        expected["jerk"] = s.body_rate[:, 0].norm(dim=-1)
+        roll, pitch = roll_pitch_of(q)
+        expected["att"] = roll**2 + pitch**2
+    assert set(info["reward_terms"]) == set(expected)
+    for name, want in expected.items():
+        assert want.abs().max() > 1e-6, name  # a meaningful value
+        for terms in (info["reward_terms"], info["diff_reward_terms"]):
+            torch.testing.assert_close(terms[name], want, rtol=1e-9, atol=1e-12, msg=name)
+
+
+def test_target_velocity_caps_at_v_max_and_points_at_the_target():
+    env = make_vec("pmc", num_envs=64, seed=5, dtype="float64", obs_frame="world")
+    obs, info = env.reset(seed=5)
+    delta = info["state"][:, :3]
+    tvel = obs[:, :3]
+    v_max = env.core.task_state.v_max[:, 0]
+    assert ((v_max >= 5) & (v_max <= 10)).all() and v_max.std() > 0.5
+    far = delta.norm(dim=-1) > v_max
+    assert far.any() and (~far).any()
+    torch.testing.assert_close(tvel.norm(dim=-1)[far], v_max[far])
+    torch.testing.assert_close(tvel[~far], delta[~far])  # near: the offset itself
+    cos = (tvel * delta).sum(-1) / (tvel.norm(dim=-1) * delta.norm(dim=-1))
+    torch.testing.assert_close(cos, torch.ones_like(cos))
+    # starts lie in [−L + 0.5, L − 0.5]^3 around the target at the origin
+    assert (delta.abs() <= 9.5).all() and delta.abs().max() > 8.0
+    assert torch.equal(env.core.task_state.target, torch.zeros_like(env.core.task_state.target))
+    assert math.isclose(env.core.dt, 1 / 30)
