@@ -403,6 +403,7 @@ def build_contract(
         ),
         "training": _jsonable(dict(training or {})),
         "onnx": {"opset": opset, "batch_axis": "batch", "files": [POLICY_FILE, OBSERVATION_FILE]},
+        **({"racing": racing.course_contract(_inner_task(core))} if _is_racing(core) else {}),
     }
 
 

@@ -106,6 +106,31 @@ def perception_camera(task: Any) -> tuple[Any, tuple[int, int]]:
     return task.perception.camera.cfg, tuple(task.perception.shape)
 
 
+def course_contract(task: Any) -> dict[str, Any]:
+    """The course and the gate rules a deployment must track (the ``racing`` contract entry)."""
+    cfg = task.config
+    return {
+        "course": [list(g) for g in cfg.gates],
+        "course_units": ["m", "m", "m", "rad"],
+        "random_course": cfg.random_course,
+        "jitter": {"position_m": cfg.gate_pos_jitter, "yaw_deg": cfg.gate_yaw_jitter_deg}
+        if cfg.random_course
+        else None,
+        "opening": cfg.opening,
+        "opening_shape": "L1 diamond |y_g| + |z_g| < opening in the gate's y-z plane",
+        "target_rule": (
+            "the target gate (inputs gate_pos_w / gate_yaw of the state observation) is the "
+            "next one to pass; it is passed when the drone crosses its plane forward (gate-frame "
+            "x from < 0 to > 0) inside the opening, then the next gate in track order (closed "
+            "loop) becomes the target; a forward crossing outside the opening is a collision. "
+            "next_gate_* is the gate after the target."
+        ),
+        "depth_gates": "4 bars per gate (scene.gates.gate_boxes) and the ground z = 0"
+        if is_depth(task)
+        else None,
+    }
+
+
 class RacingObservationGraph(nn.Module):
     """The racing observation of SPEC.md 7.4 from measured world quantities."""
 

@@ -166,6 +166,9 @@ def test_racing_contract_describes_gate_inputs(deployed) -> None:
     assert {i["name"]: i["shape"] for i in inputs}["gate_yaw"] == ["batch"]
     gates = contract["config"]["gates"]
     assert np.allclose(gates, env.core.task.base_course.numpy())
+    course = contract["racing"]
+    assert course["course"] == gates and course["opening"] == env.core.task.config.opening
+    assert course["random_course"] is False and "track order" in course["target_rule"]
     assert contract["training"] == {"algorithm": "hand-made"}
     assert contract["perception"] is None
 
