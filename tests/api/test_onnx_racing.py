@@ -36,6 +36,7 @@ from diffaero_envs.export import (  # noqa: E402
 )
 from diffaero_envs.learners import evaluate_policy  # noqa: E402
 from diffaero_envs.scene.gates import gate_boxes  # noqa: E402
+from diffaero_envs.scene.obstacles import rotation_zyx  # noqa: E402
 
 TOL = 1e-5
 ANGLES = [6, 7, 8, 12]  # rpy_g and the next gate's yaw offset: compared modulo 2π
@@ -209,9 +210,8 @@ def test_racing_onnx_policy_in_simulator_matches_pytorch(deployed) -> None:
 
 
 def _bars_of(table: torch.Tensor, yaw: torch.Tensor, opening: float) -> list[np.ndarray]:
+    """World boxes ``(centre, half size, rotation)`` of the bars of a gate table's gates."""
     centre, size, rpy = gate_boxes(table[:, :3].double(), yaw.double(), opening)
-    from diffaero_envs.scene.obstacles import rotation_zyx
-
     return [centre.numpy(), 0.5 * size.numpy(), rotation_zyx(*rpy.unbind(-1)).numpy()]
 
 
