@@ -122,12 +122,16 @@ def distinct_gates(course: Tensor) -> Tensor:
 
     The figure-eight passes its centre gate twice; yaws that differ by π give the same bars.
     """
-    keys, keep = set(), []
+    seen, keep = [], []
     for i, (x, y, z, yaw) in enumerate(course.tolist()):
-        key = tuple(round(v, 9) for v in (x, y, z, yaw % math.pi))
-        key = key[:3] + (0.0 if abs(key[3] - math.pi) < 1e-9 else key[3],)
-        if key not in keys:
-            keys.add(key)
+        # Compare with a float32-sized tolerance: ±π rounded to float32 differ in the last bit.
+        axis = yaw % math.pi
+        axis = 0.0 if math.pi - axis < 1e-5 else axis
+        if not any(
+            max(abs(x - a), abs(y - b), abs(z - c)) < 1e-5 and abs(axis - w) < 1e-5
+            for a, b, c, w in seen
+        ):
+            seen.append((x, y, z, axis))
             keep.append(i)
     return course[keep]
 

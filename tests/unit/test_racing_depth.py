@@ -131,9 +131,10 @@ def test_random_courses_move_the_bars():
 
 
 def test_distinct_gates_merges_the_twice_passed_centre_gate():
-    course = torch.tensor(RacingConfig().gates, dtype=torch.float64)
-    assert distinct_gates(course).shape == (7, 4)
-    assert distinct_gates(course[:3]).shape == (3, 4)
+    for dtype in (torch.float64, torch.float32):  # float32 rounds ±π apart in the last bit
+        course = torch.tensor(RacingConfig().gates, dtype=dtype)
+        assert distinct_gates(course).shape == (7, 4)
+        assert distinct_gates(course[:3]).shape == (3, 4)
 
 
 def test_gradients_flow_through_the_state_entry_only():
