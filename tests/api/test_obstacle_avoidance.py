@@ -340,3 +340,168 @@ def test_compiled_step_matches_eager_until_a_reset():
             for key in ("state", "perception"):
                 torch.testing.assert_close(out_e[0][key], out_c[0][key], rtol=1e-4, atol=1e-4)
             torch.testing.assert_close(out_e[1], out_c[1], rtol=1e-4, atol=1e-4)
+
+
+# ----------------------------------------------------------------------------------------------
+# reward weights and term values, recomputed from SPEC.md 7.1 and 7.3
+# ----------------------------------------------------------------------------------------------
+# (loss weights, reward weights, C) of SPEC.md 7.3, an independent copy of the table.
+_PM_REWARD = {"vel": 0, "z": 0, "oa": 0, "jerk": 0.001, "pos": 0, "arrive": 1, "coll": 50}
+_PM_OUT = ({"vel": 2, "z": 1, "oa": 5, "jerk": 0.01, "pos": 5, "coll": 0}, _PM_REWARD, 2.0)
+_PM_ROOM = ({"vel": 1, "z": 2, "oa": 4, "jerk": 0.02, "pos": 5, "coll": 0}, _PM_REWARD, 1.0)
+_PM_RL = {"vel": 0.06, "z": 0.2, "oa": 0.6, "jerk": 5e-4, "pos": 0.5, "arrive": 0, "coll": 5}
+_QUAD_LOSS = {"vel": 1, "oa": 1, "jerk": 1, "pos": 5, "coll": 0}
+_QUAD_REWARD = {"vel": 1, "oa": 1, "jerk": 1, "pos": 5, "coll": 50}
+SPEC_WEIGHTS = {
+    ("pmc", "outdoor", "default"): _PM_OUT,
+    ("pmd", "room", "default"): _PM_ROOM,
+    ("pmc", "outdoor", "rl"): (_PM_OUT[0], _PM_RL, 1.0),
+    ("pmd", "room", "rl"): (_PM_ROOM[0], _PM_RL, 1.0),
+    ("quad", "outdoor", "default"): (_QUAD_LOSS, _QUAD_REWARD, 2.0),
+    ("simple_quad", "room", "default"): (_QUAD_LOSS, _QUAD_REWARD, 1.0),
+    ("quad", "room", "rl"): (_QUAD_LOSS, _QUAD_REWARD, 1.0),  # quads: "rl" = default
+}
+
+
+def _yaw(q):
+    w, x, y, z = q.unbind(-1)
+    return torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _rot_z(yaw, v, sign=1.0):
+    """``RotZ(sign · yaw) v`` for ``v`` ``[N, 3]``."""
+    c, s = yaw.cos(), sign * yaw.sin()
+    return torch.stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1], v[:, 2]], -1)
+
+
+def _oa_term(offsets, d, v, r_drone):
+    """SPEC.md 7.3 shaping term from nearest-point offsets ``[N, M, 3]`` and distances ``[N, M]``
+    (+inf for disabled obstacles), ``v`` ``[N, 3]``."""
+    n = torch.where(d.unsqueeze(-1) < 1e-9, 0.0, offsets / d.clamp_min(1e-12).unsqueeze(-1))
+    kappa = torch.exp(-torch.clamp(d - (r_drone + 0.2), min=0.0))
+    vj = (n * v.unsqueeze(1)).sum(-1)
+    p = torch.where(vj > 0, vj * kappa, 0.0)
+    j = p.argmax(-1)
+    rows = torch.arange(len(j))
+    tang = (v - vj[rows, j].unsqueeze(-1) * n[rows, j]).norm(dim=-1)
+    return p[rows, j] - 0.5 * (vj[rows, j] > 0) * tang * kappa[rows, j]
+
+
+@pytest.mark.parametrize("case", list(SPEC_WEIGHTS), ids="-".join)
+def test_reward_terms_and_weights_follow_the_spec(case):
+    dynamics, scene, preset = case
+    n = 5
+    env = make(n=n, dynamics=dynamics, scene=scene, reward_preset=preset, seed=8,
+               dtype="float64", sensor="relpos")  # fmt: skip
+    env.reset(seed=8)
+    core = env.unwrapped.core
+    point_mass = dynamics in ("pmc", "pmd")
+    gen = torch.Generator().manual_seed(2)
+    with torch.no_grad():
+        for _ in range(4):
+            yaw_before = _yaw(core.state.quat[:, 0])
+            action = torch.rand((n, core.action_dim), generator=gen, dtype=torch.float64) * 2 - 1
+            _, reward, term, trunc, info = env.step(action)
+    assert not (term | trunc).any()  # core.state is the post-step state
+    s, ts = core.state, core.task_state
+    p, v = s.position[:, 0], s.velocity[:, 0]
+    delta = ts.target[:, 0] - p
+    dist = delta.norm(dim=-1)
+    tvel = delta / torch.clamp(dist / ts.v_max[:, 0], min=1.0).unsqueeze(-1)
+    ebar = s.vel_ema[:, 0] if point_mass else v
+    r_drone = 0.2 if scene == "outdoor" else 0.14
+    points, _ = nearest_points(ts.scene, s.position, include_ceiling=scene == "room")
+    offsets = (points - s.position.unsqueeze(2))[:, 0]
+    sc = ts.scene  # disabled obstacles (cleared from the start and target) are far away
+    enabled = [sc.sphere_enabled, sc.box_enabled, sc.cyl_enabled]
+    if scene == "room":
+        enabled.append(torch.ones_like(sc.sphere_enabled[:, :1]))  # the ceiling
+    d_all = torch.where(torch.cat(enabled, 1), offsets.norm(dim=-1), math.inf)
+    d_obst = d_all.amin(-1)
+    coll = (d_obst < r_drone) | (p[:, 2] - r_drone < ts.scene.ground_z)
+    err = (ebar - tvel).norm(dim=-1)
+    want = {
+        "vel": torch.where(err < 1, 0.5 * err**2, err - 0.5),  # Huber, β = 1
+        "oa": _oa_term(offsets, d_all, v, r_drone),
+        "coll": coll.double(),
+    }
+    if point_mass:
+        lo, hi = core.action_low[:, 0], core.action_high[:, 0]
+        u_w = _rot_z(yaw_before, lo + (hi - lo) * (action + 1) / 2)  # local action frame
+        a = s.thrust_acc[:, 0]
+        want["jerk"] = ((u_w - a) ** 2).sum(-1) + 5 * (u_w.norm(dim=-1) - a.norm(dim=-1)) ** 2
+        want["pos"] = 1 - torch.exp(-dist)
+        want["z"] = 1 - torch.exp(-(p[:, 2] - ts.target[:, 0, 2]).abs())
+        want["arrive"] = (dist >= 0.5).double()
+    else:
+        want["jerk"] = s.body_rate[:, 0].norm(dim=-1)
+        want["pos"] = -torch.exp(-dist)  # pos_q
+    assert set(info["reward_terms"]) == set(want)
+    for name, value in want.items():
+        torch.testing.assert_close(
+            info["reward_terms"][name], value, msg=lambda m, name=name: f"{name}: {m}"
+        )
+        torch.testing.assert_close(
+            info["diff_reward_terms"][name], value, msg=lambda m, name=name: f"{name}: {m}"
+        )
+    assert want["oa"].abs().max() > 1e-4 and want["jerk"].abs().max() > 1e-4
+    # Both channels are the SPEC.md 7.3 weightings of these terms.
+    loss_w, reward_w, constant = SPEC_WEIGHTS[case]
+    expect_r = constant - sum(w * want[k] for k, w in reward_w.items())
+    expect_l = sum(w * want[k] for k, w in loss_w.items())
+    torch.testing.assert_close(reward, expect_r)
+    torch.testing.assert_close(info["diff_reward"], -expect_l)
+    # The state observation is Position Control's layout (SPEC.md 7.3).
+    yaw = _yaw(s.quat[:, 0])
+    obs = core.get_obs()["state"]
+    torch.testing.assert_close(obs[:, :3], _rot_z(yaw, tvel, -1.0))
+    torch.testing.assert_close(obs[:, -3:], _rot_z(yaw, v, -1.0))
+
+
+def _sdf_distances(scene, p):
+    """Distances ``[N, M]`` from points ``p`` ``[N, 3]`` to every enabled solid, written as
+    signed-distance formulas (independent of the clamp-based nearest points of the package)."""
+    out = []
+    d = (p.unsqueeze(1) - scene.sphere_center).norm(dim=-1) - scene.sphere_radius
+    out.append(torch.where(scene.sphere_enabled, d.clamp_min(0), math.inf))
+    local = torch.einsum("nmji,nmj->nmi", scene.box_rot, p.unsqueeze(1) - scene.box_center)
+    d = (local.abs() - scene.box_half).clamp_min(0).norm(dim=-1)
+    out.append(torch.where(scene.box_enabled, d, math.inf))
+    rel = p.unsqueeze(1) - scene.cyl_center
+    dxy = (rel[..., :2].norm(dim=-1) - scene.cyl_radius).clamp_min(0)
+    dz = (rel[..., 2].abs() - scene.cyl_half_height).clamp_min(0)
+    out.append(torch.where(scene.cyl_enabled, torch.hypot(dxy, dz), math.inf))
+    out.append((scene.ceiling_z - p[:, 2]).clamp_min(0).unsqueeze(1))  # inf without a ceiling
+    return torch.cat(out, dim=1)
+
+
+@pytest.mark.parametrize("scene", ["outdoor_mixed", "room"])
+def test_collisions_against_brute_force(scene):
+    """Collision = surface distance < r_drone (any obstacle, wall or ceiling) or below the ground
+    + r_drone, checked at points scattered around the obstacles of every env."""
+    n = 16
+    env = make(n=n, scene=scene, sensor="relpos", dtype="float64", seed=12)
+    env.reset(seed=12)
+    core = env.unwrapped.core
+    ts = core.task_state
+    sc = ts.scene
+    r_drone = 0.2 if scene != "room" else 0.14
+    centres = torch.cat([sc.sphere_center, sc.box_center, sc.cyl_center], 1)  # [N, M, 3]
+    gen = torch.Generator().manual_seed(0)
+    hits = misses = 0
+    for k in range(24):
+        j = torch.randint(0, centres.shape[1], (n,), generator=gen)
+        p = centres[torch.arange(n), j] + torch.randn(n, 3, generator=gen, dtype=torch.float64)
+        if k % 4 == 0:  # near the ground (and the room's ceiling)
+            p[:, 2] = sc.ground_z + r_drone * (2 * torch.rand(n, generator=gen) - 0.5)
+        elif k % 4 == 1 and scene == "room":
+            p[:, 2] = sc.ceiling_z - r_drone * (2 * torch.rand(n, generator=gen) - 0.5)
+        dist = _sdf_distances(sc, p).amin(-1)
+        want = (dist < r_drone) | (p[:, 2] - r_drone < sc.ground_z)
+        state = dataclasses.replace(core.state, position=p.unsqueeze(1).contiguous())
+        out = core.task.evaluate(state, state, ts, torch.zeros(n, dtype=torch.long))
+        margin = (dist - r_drone).abs() > 1e-9  # skip points exactly on the boundary
+        assert torch.equal(out.terminated[margin], want[margin])
+        assert torch.equal(out.reward_terms["coll"][:, 0][margin], want[margin].double())
+        hits, misses = hits + int(want.sum()), misses + int((~want).sum())
+    assert hits > 40 and misses > 40  # both outcomes are exercised
