@@ -271,8 +271,8 @@ class SceneSpec:
     cylinder_radii: tuple[float, ...]  # m
     cylinder_heights: tuple[float, ...]  # m
     box_tilt_deg: float  # roll, pitch ~ U[±tilt]; yaw ~ U[±180°]
-    sigma_min: float  # placement spread at the path's ends [m]
-    sigma_max: float  # placement spread at the path's middle [m]
+    sigma_min: float  # placement spread at the path's middle (τ = ½) [m]
+    sigma_max: float  # placement spread at the path's ends (τ = 0, 1) [m]
     safety: float  # push distance of the start/target rule [m]
     room: bool  # four walls and a ceiling at +H
     clearance: float  # obstacles closer than this to the start or target are disabled [m]

@@ -254,3 +254,65 @@ def test_keyed_draws_are_uniform_independent_and_reproducible():
     normal = noise[spec.n_uniform :]
     assert normal.mean().abs().item() < 0.01 and normal.std().item() == pytest.approx(1, abs=0.01)
     assert torch.equal(scene_noise_from_key(spec, keys[:7], torch.float64), noise[:, :7])
+
+
+def test_rotation_zyx_is_rz_ry_rx():
+    """Box attitude R = RotZ(ψ) RotY(θ) RotX(φ) (SPEC.md 5.1, ZYX; the original used XYZ)."""
+    g = torch.Generator().manual_seed(0)
+    roll, pitch, yaw = (torch.rand(64, generator=g, dtype=torch.float64) * 4 - 2 for _ in "rpy")
+    c, s = torch.cos, torch.sin
+    one, zero = torch.ones_like(roll), torch.zeros_like(roll)
+
+    def mat(rows):
+        return torch.stack([torch.stack(r, -1) for r in rows], -2)
+
+    rx = mat([[one, zero, zero], [zero, c(roll), -s(roll)], [zero, s(roll), c(roll)]])
+    ry = mat([[c(pitch), zero, s(pitch)], [zero, one, zero], [-s(pitch), zero, c(pitch)]])
+    rz = mat([[c(yaw), -s(yaw), zero], [s(yaw), c(yaw), zero], [zero, zero, one]])
+    torch.testing.assert_close(rotation_zyx(roll, pitch, yaw), rz @ ry @ rx)
+
+
+@pytest.mark.parametrize("preset", ["outdoor", "room"])
+def test_obstacle_placement_follows_the_path_distribution(preset):
+    """Centres are ``p0 + τΔ + n1 e_h + n2 e_3`` (SPEC.md 7.3): τ ~ U(0, 1) along the path,
+    n1 ~ N(0, σ²) horizontally across it, n2 ~ N(0, (σ h)²) in the vertical plane through it,
+    σ = 2|τ − ½|(σ_max − σ_min) + σ_min (σ_max at the ends). The offset is perpendicular to Δ
+    (the push rule too moves along it), so τ and (n1, n2) are recovered by projection."""
+    spec, start, target, _, scene = episode(preset, 2048 if preset == "outdoor" else 8192, seed=6)
+    walls = spec.n_walls
+    centres = torch.cat([scene.sphere_center, scene.box_center[:, walls:], scene.cyl_center], 1)
+    delta = (target - start).unsqueeze(1)  # [N, 1, 3]
+    rel = centres - start.unsqueeze(1)
+    tau = (rel * delta).sum(-1) / (delta * delta).sum(-1)
+    assert tau.min() >= -1e-5 and tau.max() <= 1 + 1e-5
+    assert tau.mean().item() == pytest.approx(0.5, abs=0.01)
+    assert tau.var().item() == pytest.approx(1 / 12, abs=0.003)
+    e_h = torch.stack([-delta[..., 1], delta[..., 0], torch.zeros_like(delta[..., 0])], -1)
+    e_h = e_h / e_h.norm(dim=-1, keepdim=True)
+    e_3 = torch.linalg.cross(delta / delta.norm(dim=-1, keepdim=True), e_h)
+    offset = rel - tau.unsqueeze(-1) * delta
+    n1, n2 = (offset * e_h).sum(-1), (offset * e_3).sum(-1)
+    torch.testing.assert_close(offset, n1.unsqueeze(-1) * e_h + n2.unsqueeze(-1) * e_3)
+    sigma = 2 * (tau - 0.5).abs() * (spec.sigma_max - spec.sigma_min) + spec.sigma_min
+    z1, z2 = n1 / sigma, n2 / (sigma * spec.height_scale)
+    # Obstacles that the push rule cannot have moved: along the path, farther than ρ + safety
+    # from both ends whatever the offset (the selection depends on τ and ρ only, not on n).
+    rho = torch.cat(
+        [
+            scene.sphere_radius,
+            scene.box_half[:, walls:].norm(dim=-1),
+            torch.hypot(scene.cyl_radius, scene.cyl_half_height),
+        ],
+        1,
+    )
+    length = delta.norm(dim=-1)
+    unpushed = torch.minimum(tau, 1 - tau) * length > rho + spec.safety + 1e-6
+    half_normal_median = 0.6745  # median of |N(0, 1)|
+    middle = unpushed & ((tau - 0.5).abs() < 0.1)
+    ends = unpushed & ((tau - 0.5).abs() > 0.3)
+    assert middle.sum() > 3000 and ends.sum() > 1000, (middle.sum(), ends.sum())
+    for z in (z1, z2):
+        assert z[unpushed].mean().abs() < 0.03
+        for part in (middle, ends):  # the spread follows σ(τ) along the path
+            assert z[part].abs().median().item() == pytest.approx(half_normal_median, abs=0.05)
+    assert (z1 * z2)[unpushed].mean().abs() < 0.03
