@@ -3,17 +3,21 @@
 Each library is trained by its example script (``examples/train_<lib>_ppo.py``, default
 hyperparameters unless overridden here; ``torchrl_mappo``: ``examples/train_torchrl_mappo.py`` on
 4-agent PositionControl, env steps counted per world) for ``--time-budget`` seconds of training
-wall-clock. Every ``--eval-every-steps`` env steps the deterministic policy is evaluated on
-``--eval-envs`` fresh episodes (success rate = share of first episodes that end in success,
-SPEC.md 7.1); the evaluation time is excluded from the clock. Results:
-``results/learning_rl.json`` (machine, torch version, git SHA, options, one curve per library)
-and ``results/learning_rl.png``.
+wall-clock, on the ``"rl"`` reward preset (SPEC.md 7.2), one torch thread. Every
+``--eval-every-steps`` env steps the deterministic policy is evaluated on ``--eval-envs`` fresh
+episodes (success rate = share of first episodes that end in success, SPEC.md 7.1); the
+evaluation time is excluded from the clock. A library stops early once it meets its target
+(0.95; MAPPO 0.80) in ``--stop-streak`` evaluations in a row. Results:
+``results/learning_rl.json`` (machine, torch version, git SHA, options, the machine's load
+average, one curve per library; libraries not run now keep their earlier entry) and
+``results/learning_rl.png``.
 
 Usage::
 
     python benchmarks/learning_rl.py                       # 20 min per library (issue target)
     python benchmarks/learning_rl.py --time-budget 120     # a short run
     python benchmarks/learning_rl.py --libraries rsl_rl --time-budget 300
+    python benchmarks/learning_rl.py --libraries torchrl_mappo --out results/learning_rl_mappo
 """
 
 from __future__ import annotations
@@ -67,18 +71,25 @@ def _example(library: str) -> ModuleType:
     return module
 
 
+TARGETS = {"sb3": 0.95, "rsl_rl": 0.95, "torchrl": 0.95, "torchrl_mappo": 0.80}
+
+
 def example_argv(library: str, args: argparse.Namespace, logdir: Path) -> list[str]:
     """Command-line options of the example for this benchmark's budget and evaluation cadence."""
     common = [
         "--time-budget", str(args.time_budget), "--seed", str(args.seed),
         "--eval-envs", str(args.eval_envs), "--logdir", str(logdir / library), "--no-progress",
+        "--threads", str(args.threads or 1),
     ]  # fmt: skip
+    if args.stop_streak > 0:
+        common += ["--target-success", str(TARGETS[library])]
+        common += ["--target-streak", str(args.stop_streak)]
     every = args.eval_every_steps
     big = str(10**12)
     if library == "sb3":
         return [*common, "--total-steps", big, "--eval-every", str(every)]
     # the examples' default num_envs * steps_per_env (MAPPO: worlds)
-    per_iter = 512 * 32 if library == "torchrl_mappo" else 1024 * 32
+    per_iter = 1024 * 32 if library == "rsl_rl" else 512 * 32
     n = str(max(1, round(every / per_iter)))
     if library == "rsl_rl":
         return [*common, "--iterations", str(10**7), "--eval-every", n]
@@ -88,12 +99,19 @@ def example_argv(library: str, args: argparse.Namespace, logdir: Path) -> list[s
 def run_library(library: str, args: argparse.Namespace, logdir: Path) -> dict[str, Any]:
     """Train one library through its example; the example's result dict (or the error)."""
     start = time.perf_counter()
+    load_before = os.getloadavg()
     try:
         module = _example(library)
         result = module.train(module.parse_args(example_argv(library, args, logdir)))
     except Exception as err:  # keep the other libraries' results
         return {"library": library, "error": f"{err!r}", "traceback": traceback.format_exc()}
     result["total_s"] = time.perf_counter() - start
+    result["load_avg_before"] = load_before  # (1, 5, 15 min) of the shared machine
+    result["load_avg_after"] = os.getloadavg()
+    result["target"] = TARGETS[library]
+    hits = [p for p in result["curve"] if p["success_rate"] >= TARGETS[library]]
+    result["first_target_wall_s"] = hits[0]["wall_s"] if hits else None
+    result["first_target_env_steps"] = hits[0]["env_steps"] if hits else None
     return result
 
 
@@ -145,7 +163,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--eval-every-steps", type=int, default=500_000)
     p.add_argument("--eval-envs", type=int, default=256)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    p.add_argument("--threads", type=int, default=1, help="torch.set_num_threads")
+    p.add_argument(
+        "--stop-streak",
+        type=int,
+        default=2,
+        help="stop a library once its target is met this many evaluations in a row (0: never)",
+    )
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="drop the results of libraries not run now (default: keep them from --out)",
+    )
     p.add_argument("--out", default=str(RESULTS / "learning_rl"), help="output path stem")
     p.add_argument("--logdir", default="runs/learning_rl")
     args = p.parse_args(argv)
@@ -164,6 +193,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for library in args.libraries:
         print(f"== {library}: {args.time_budget:.0f} s of training", flush=True)
         res = run_library(library, args, Path(args.logdir))
+        res["git_sha"] = sha
+        res["options"] = vars(args)
         results.append(res)
         if "error" in res:
             print(f"   failed: {res['error']}", flush=True)
@@ -174,6 +205,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 f"return {res['before']['return']:.1f} -> {res['after']['return']:.1f}",
                 flush=True,
             )
+    stem = Path(args.out)
+    json_path = stem.with_suffix(".json")
+    if json_path.exists() and not args.fresh:  # keep the other libraries' earlier runs
+        ran = {r["library"] for r in results}
+        kept = [r for r in json.loads(json_path.read_text())["results"] if r["library"] not in ran]
+        results = sorted(kept + results, key=lambda r: LIBRARIES.index(r["library"]))
     payload = {
         "benchmark": "learning_rl",
         "task": "DiffAero/PositionControl-v0",
@@ -183,11 +220,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "python": sys.version.split()[0],
         "git_sha": sha,
         "options": vars(args),
+        "reward_preset": "rl",
         "target": "success rate >= 0.95 within 20 min of training per library "
-        "(torchrl_mappo, 4 agents: >= 0.80)",
+        "(torchrl_mappo, 4 agents: >= 0.80); 2-core machine shared with other jobs: "
+        "see load_avg_* and each curve point's load1",
         "results": results,
     }
-    stem = Path(args.out)
     stem.parent.mkdir(parents=True, exist_ok=True)
     stem.with_suffix(".json").write_text(json.dumps(payload, indent=2))
     plot(payload, stem.with_suffix(".png"))

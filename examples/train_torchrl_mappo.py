@@ -15,83 +15,45 @@ Needs ``pip install "diffaero-envs[torchrl]" tensorboard tqdm``.
 from __future__ import annotations
 
 import argparse
-import time
-from collections.abc import Callable
+import sys
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
-import diffaero_envs
-
-ENV_ID = "DiffAero/MultiAgentPositionControl-v0"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import (  # noqa: E402  (examples/_common.py, next to this script)
+    MULTI_AGENT_ID,
+    TrainClock,
+    base_parser,
+    env_kwargs,
+    evaluate,
+    report,
+    setup,
+)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     """Command-line options (every one has a default)."""
-    p = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    p = base_parser(
+        __doc__,
+        logdir="runs/torchrl_mappo",
+        lr=5e-4,
+        eval_every="batches",
+        eval_envs=128,
+        multi_agent=True,
     )
-    p.add_argument("--n-agents", type=int, default=4)
     p.add_argument("--total-steps", type=int, default=20_000_000, help="world steps to train")
-    p.add_argument("--time-budget", type=float, default=None, help="stop after this many s")
     p.add_argument("--num-envs", type=int, default=512, help="worlds")
     p.add_argument("--steps-per-env", type=int, default=32, help="rollout length per batch")
     p.add_argument("--hidden", type=int, default=128)
     p.add_argument("--epochs", type=int, default=5)
     p.add_argument("--minibatches", type=int, default=4)
-    p.add_argument("--lr", type=float, default=5e-4)
-    p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--lmbda", type=float, default=0.95)
     p.add_argument("--entropy-coef", type=float, default=0.0)
-    p.add_argument("--dynamics", default="pmc", choices=["pmc", "pmd", "quad", "simple_quad"])
-    p.add_argument("--device", default="cpu", help="env and training device")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    p.add_argument("--eval-envs", type=int, default=128)
-    p.add_argument("--eval-every", type=int, default=0, help="evaluate every N batches")
-    p.add_argument("--logdir", default="runs/torchrl_mappo")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--reward-scale", type=float, default=0.1, help="training reward factor")
     return p.parse_args(argv)
-
-
-@torch.no_grad()
-def evaluate(
-    act: Callable[[torch.Tensor], torch.Tensor],
-    num_envs: int,
-    n_agents: int,
-    seed: int,
-    **env_kwargs: Any,
-) -> dict[str, float]:
-    """Success rate, mean team return and length of the first episode of ``num_envs`` worlds.
-
-    ``act`` maps stacked observations ``[N, A, D]`` to actions ``[N, A, act_dim]``.
-    """
-    env = diffaero_envs.parallel_env(
-        ENV_ID, n_agents=n_agents, num_envs=num_envs, seed=seed, **env_kwargs
-    )
-    obs, _ = env.reset(seed=seed)
-    agents = env.possible_agents
-    done = torch.zeros(num_envs, dtype=torch.bool, device=env.device)
-    success, ret = torch.zeros_like(done), torch.zeros(num_envs, device=env.device)
-    length = torch.zeros(num_envs, device=env.device)
-    for _ in range(env.max_cycles):
-        action = act(torch.stack([obs[a] for a in agents], dim=1))
-        obs, _, term, trunc, infos = env.step({a: action[:, i] for i, a in enumerate(agents)})
-        info = infos[agents[0]]
-        first = (term[agents[0]] | trunc[agents[0]]) & ~done
-        success |= first & info["episode"]["success"]
-        ret = torch.where(first, info["episode"]["return"].to(ret.dtype), ret)
-        length = torch.where(first, info["episode"]["length"].to(ret.dtype), length)
-        done |= first
-        if bool(done.all()):
-            break
-    return {
-        "success_rate": success.float().mean().item(),
-        "return": ret.mean().item(),
-        "length": length.mean().item(),
-    }
 
 
 class StateCritic(nn.Module):
@@ -115,18 +77,22 @@ class StateCritic(nn.Module):
 def build(args: argparse.Namespace) -> tuple[Any, Any, Any]:
     """The multi-agent TorchRL env, the shared stochastic actor and the centralized critic."""
     from tensordict.nn import NormalParamExtractor, TensorDictModule
+    from torchrl.envs import Compose, ObservationNorm, TransformedEnv
     from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
 
     from diffaero_envs.wrappers.torchrl import make_torchrl_marl_env
 
-    env = make_torchrl_marl_env(
-        ENV_ID,
-        args.num_envs,
-        n_agents=args.n_agents,
-        device=args.device,
-        seed=args.seed,
-        dynamics=args.dynamics,
-    )
+    kw = env_kwargs(args)
+    device = kw.pop("device")
+    base = make_torchrl_marl_env(MULTI_AGENT_ID, args.num_envs, device=device, seed=args.seed, **kw)
+    # observations and state standardized with the statistics of a short random rollout
+    obs_norm = ObservationNorm(in_keys=[("agents", "observation")], standard_normal=True)
+    state_norm = ObservationNorm(in_keys=["state"], standard_normal=True)
+    env = TransformedEnv(base, Compose(obs_norm, state_norm))
+    obs_norm.init_stats(num_iter=64, reduce_dim=(0, 1, 2), cat_dim=1)
+    state_norm.init_stats(num_iter=64, reduce_dim=(0, 1), cat_dim=1)
+    for norm in (obs_norm, state_norm):  # constant entries (the box bounds) are not blown up
+        norm.scale.data.clamp_(min=1e-2)
     obs_dim = env.observation_spec["agents", "observation"].shape[-1]
     act_dim = env.full_action_spec["agents", "action"].shape[-1]
     state_dim = env.observation_spec["state"].shape[-1]
@@ -176,9 +142,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     from torchrl.objectives import ClipPPOLoss, ValueEstimators
     from tqdm import tqdm
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
+    setup(args)
     env, actor, critic = build(args)
     frames = args.num_envs * args.steps_per_env
     collector = Collector(
@@ -208,27 +172,31 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         batch_size=frames // args.minibatches,
     )
     writer = SummaryWriter(args.logdir)
-    env_kw = {"dynamics": args.dynamics, "device": args.device}
+    env_kw = env_kwargs(args)
 
     def run_eval() -> dict[str, float]:
         def act(obs: torch.Tensor) -> torch.Tensor:
             td = TensorDict(
                 {"agents": TensorDict({"observation": obs}, obs.shape[:2])}, obs.shape[:1]
             )
-            return actor(td)["agents", "action"]
+            return actor(env.transform[0](td))["agents", "action"]
 
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            return evaluate(act, args.eval_envs, args.n_agents, seed=10_000 + args.seed, **env_kw)
+            return evaluate(act, args.eval_envs, 10_000 + args.seed, **env_kw)
 
-    before = run_eval()
-    curve: list[dict[str, float]] = []
-    steps, train_s, start = 0, 0.0, time.perf_counter()
+    clock = TrainClock(args, run_eval)
+    steps = 0
+    clock.start()
     bar = tqdm(total=args.total_steps, disable=args.no_progress, unit="step", mininterval=2.0)
     for batch_idx, data in enumerate(collector):
         steps += data.numel()
         shape = data.get_item_shape(("next", "agents", "reward"))
         for key in ("done", "terminated"):  # the agent-level flags GAE expects
             data.set(("next", "agents", key), data.get(("next", key)).unsqueeze(-1).expand(shape))
+        # value targets O(1-10): the critic's l2 loss then does not dominate the clipped norm
+        data.set(
+            ("next", "agents", "reward"), data.get(("next", "agents", "reward")) * args.reward_scale
+        )
         for _ in range(args.epochs):
             with torch.no_grad():
                 loss_fn.value_estimator(data)
@@ -242,47 +210,33 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
                 optim.step()
         bar.update(data.numel())
         writer.add_scalar("train/reward", data["next", "agents", "reward"].mean().item(), steps)
-        train_s += time.perf_counter() - start
         if args.eval_every and (batch_idx + 1) % args.eval_every == 0:
-            curve.append({"env_steps": steps, "wall_s": train_s, **run_eval()})
-            writer.add_scalar("eval/success_rate", curve[-1]["success_rate"], steps)
-            bar.set_postfix(success=f"{curve[-1]['success_rate']:.2f}")
-        start = time.perf_counter()
-        if args.time_budget is not None and train_s >= args.time_budget:
+            point = clock.evaluate(steps)
+            writer.add_scalar("eval/success_rate", point["success_rate"], steps)
+            bar.set_postfix(success=f"{point['success_rate']:.2f}")
+        if clock.should_stop():
             break
     bar.close()
     collector.shutdown()
-    if curve and curve[-1]["env_steps"] == steps:  # just evaluated
-        after = {k: curve[-1][k] for k in before}
-    else:
-        after = run_eval()
-        curve.append({"env_steps": steps, "wall_s": train_s, **after})
-    writer.close()
     checkpoint = Path(args.logdir) / "checkpoint.pt"
+    result = clock.finish("torchrl_mappo", steps, str(checkpoint))
+    writer.close()
     torch.save(
-        {"actor": actor.state_dict(), "critic": critic.state_dict(), "args": vars(args)},
+        {
+            "actor": actor.state_dict(),
+            "critic": critic.state_dict(),
+            "obs_norm": env.transform.state_dict(),
+            "args": vars(args),
+        },
         checkpoint,
     )
-    return {
-        "library": "torchrl_mappo",
-        "before": before,
-        "after": after,
-        "env_steps": steps,
-        "train_s": train_s,
-        "curve": curve,
-        "checkpoint": str(checkpoint),
-    }
+    return result
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Parse options, train, print the evaluation."""
-    args = parse_args(argv)
-    result = train(args)
-    b, a = result["before"], result["after"]
-    print(f"trained {result['env_steps']} world steps in {result['train_s']:.1f} s")
-    print(f"success rate: untrained {b['success_rate']:.3f} -> trained {a['success_rate']:.3f}")
-    print(f"team return:  untrained {b['return']:.1f} -> trained {a['return']:.1f}")
-    print(f"checkpoint: {result['checkpoint']}")
+    result = train(parse_args(argv))
+    report(result, unit="world")
     return result
 
 

@@ -5,7 +5,8 @@ terminal observation is in ``("next", "observation")`` and GAE bootstraps at tru
 standard TorchRL recipe: ``ObservationNorm`` (statistics from a random rollout), a ``TanhNormal``
 actor, a critic on the observation and the privileged state, ``Collector``, ``GAE`` and
 ``ClipPPOLoss``. TensorBoard logs and the checkpoint go to ``--logdir``; the success rate of the
-untrained and the trained (deterministic) policy on fresh episodes is printed at the end. Needs
+untrained and the trained (deterministic) policy on fresh episodes is printed at the end. The
+env uses the ``"rl"`` reward preset (SPEC.md 7.2). Needs
 ``pip install "diffaero-envs[torchrl]" tensorboard tqdm``.
 
     python examples/train_torchrl_ppo.py --total-steps 10000000
@@ -15,71 +16,38 @@ untrained and the trained (deterministic) policy on fresh episodes is printed at
 from __future__ import annotations
 
 import argparse
-import time
-from collections.abc import Callable
+import sys
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import torch
 from torch import nn
 
-import diffaero_envs  # noqa: F401  (registers the ids)
-
-ENV_ID = "DiffAero/PositionControl-v0"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import (  # noqa: E402  (examples/_common.py, next to this script)
+    SINGLE_AGENT_ID,
+    TrainClock,
+    base_parser,
+    env_kwargs,
+    evaluate,
+    report,
+    setup,
+)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     """Command-line options (every one has a default)."""
-    p = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    p = base_parser(__doc__, logdir="runs/torchrl_ppo", lr=1e-3, eval_every="batches")
     p.add_argument("--total-steps", type=int, default=10_000_000, help="env steps to train")
-    p.add_argument("--time-budget", type=float, default=None, help="stop after this many s")
-    p.add_argument("--num-envs", type=int, default=1024)
+    p.add_argument("--num-envs", type=int, default=512)
     p.add_argument("--steps-per-env", type=int, default=32, help="rollout length per batch")
     p.add_argument("--hidden", type=int, default=128)
     p.add_argument("--epochs", type=int, default=5)
     p.add_argument("--minibatches", type=int, default=4)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--lmbda", type=float, default=0.95)
     p.add_argument("--entropy-coef", type=float, default=0.0)
-    p.add_argument("--dynamics", default="pmc", choices=["pmc", "pmd", "quad", "simple_quad"])
-    p.add_argument("--device", default="cpu", help="env and training device")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    p.add_argument("--eval-envs", type=int, default=256)
-    p.add_argument("--eval-every", type=int, default=0, help="evaluate every N batches")
-    p.add_argument("--logdir", default="runs/torchrl_ppo")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--reward-scale", type=float, default=0.1, help="training reward factor")
     return p.parse_args(argv)
-
-
-@torch.no_grad()
-def evaluate(
-    act: Callable[[torch.Tensor], torch.Tensor], num_envs: int, seed: int, **env_kwargs: Any
-) -> dict[str, float]:
-    """Success rate, mean return and mean length of the first episode of ``num_envs`` envs."""
-    env = gym.make_vec(ENV_ID, num_envs=num_envs, seed=seed, **env_kwargs)
-    obs, _ = env.reset(seed=seed)
-    done = torch.zeros(num_envs, dtype=torch.bool, device=env.device)
-    success, ret = torch.zeros_like(done), torch.zeros(num_envs, device=env.device)
-    length = torch.zeros(num_envs, device=env.device)
-    for _ in range(env.max_episode_steps):
-        obs, _, term, trunc, info = env.step(act(obs))
-        first = (term | trunc) & ~done
-        success |= first & info["episode"]["success"]
-        ret = torch.where(first, info["episode"]["return"].to(ret.dtype), ret)
-        length = torch.where(first, info["episode"]["length"].to(ret.dtype), length)
-        done |= first
-        if bool(done.all()):
-            break
-    return {
-        "success_rate": success.float().mean().item(),
-        "return": ret.mean().item(),
-        "length": length.mean().item(),
-    }
 
 
 def mlp(n_in: int, n_out: int, hidden: int) -> nn.Sequential:
@@ -108,17 +76,20 @@ class Critic(nn.Module):
 def build(args: argparse.Namespace) -> tuple[Any, Any, Any]:
     """The normalized TorchRL env, the stochastic actor and the critic."""
     from tensordict.nn import NormalParamExtractor, TensorDictModule
-    from torchrl.envs import Compose, ObservationNorm, TransformedEnv
+    from torchrl.envs import Compose, ObservationNorm, RewardScaling, TransformedEnv
     from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 
     from diffaero_envs.wrappers.torchrl import make_torchrl_env
 
-    base = make_torchrl_env(
-        ENV_ID, args.num_envs, args.device, seed=args.seed, dynamics=args.dynamics
-    )
+    kw = env_kwargs(args)
+    device = kw.pop("device")
+    base = make_torchrl_env(SINGLE_AGENT_ID, args.num_envs, device, seed=args.seed, **kw)
     keys = ["observation", "privileged_state"]
     norms = [ObservationNorm(in_keys=[k], standard_normal=True) for k in keys]
-    env = TransformedEnv(base, Compose(*norms))
+    # rewards scaled so that value targets stay O(1-10): the critic's l2 loss then does not
+    # dominate the gradient norm clipped jointly with the actor's
+    scale = RewardScaling(loc=0.0, scale=args.reward_scale)
+    env = TransformedEnv(base, Compose(*norms, scale))
     for norm in norms:  # statistics of a short random rollout, then fixed
         norm.init_stats(num_iter=64, reduce_dim=(0, 1), cat_dim=1)
     obs_dim = base.observation_spec["observation"].shape[-1]
@@ -139,8 +110,7 @@ def build(args: argparse.Namespace) -> tuple[Any, Any, Any]:
 
 def train(args: argparse.Namespace) -> dict[str, Any]:
     """Train, evaluate before/after (and every ``eval_every`` batches); return the results."""
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    setup(args)
     from tensordict import TensorDict
     from torch.utils.tensorboard import SummaryWriter
     from torchrl.collectors import Collector
@@ -151,7 +121,6 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     from torchrl.objectives.value import GAE
     from tqdm import tqdm
 
-    torch.manual_seed(args.seed)
     env, actor, critic = build(args)
     obs_norm = env.transform[0]
     frames = args.num_envs * args.steps_per_env
@@ -175,6 +144,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         batch_size=frames // args.minibatches,
     )
     writer = SummaryWriter(args.logdir)
+    env_kw = env_kwargs(args)
 
     def run_eval() -> dict[str, float]:
         def act(obs: torch.Tensor) -> torch.Tensor:
@@ -182,13 +152,12 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             return actor(td)["action"]
 
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            return evaluate(act, args.eval_envs, seed=10_000 + args.seed, **env_kw)
+            return evaluate(act, args.eval_envs, 10_000 + args.seed, **env_kw)
 
-    env_kw = {"dynamics": args.dynamics, "device": args.device}
-    before = run_eval()
-    curve: list[dict[str, float]] = []
-    steps, train_s, start = 0, 0.0, time.perf_counter()
+    clock = TrainClock(args, run_eval)
+    steps = 0
     bar = tqdm(total=args.total_steps, disable=args.no_progress, unit="step", mininterval=2.0)
+    clock.start()
     for batch_idx, data in enumerate(collector):
         steps += data.numel()
         for _ in range(args.epochs):
@@ -208,23 +177,17 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             writer.add_scalar("train/episode_reward_step", data["next", "reward"].mean(), steps)
             writer.add_scalar("train/success", data["next", "success"][done].float().mean(), steps)
         writer.add_scalar("loss/objective", losses["loss_objective"].item(), steps)
-        train_s += time.perf_counter() - start
         if args.eval_every and (batch_idx + 1) % args.eval_every == 0:
-            curve.append({"env_steps": steps, "wall_s": train_s, **run_eval()})
-            writer.add_scalar("eval/success_rate", curve[-1]["success_rate"], steps)
-            bar.set_postfix(success=f"{curve[-1]['success_rate']:.2f}")
-        start = time.perf_counter()
-        if args.time_budget is not None and train_s >= args.time_budget:
+            point = clock.evaluate(steps)
+            writer.add_scalar("eval/success_rate", point["success_rate"], steps)
+            bar.set_postfix(success=f"{point['success_rate']:.2f}")
+        if clock.should_stop():
             break
     bar.close()
     collector.shutdown()
-    if curve and curve[-1]["env_steps"] == steps:  # just evaluated
-        after = {k: curve[-1][k] for k in before}
-    else:
-        after = run_eval()
-        curve.append({"env_steps": steps, "wall_s": train_s, **after})
-    writer.close()
     checkpoint = Path(args.logdir) / "checkpoint.pt"
+    result = clock.finish("torchrl", steps, str(checkpoint))
+    writer.close()
     torch.save(
         {
             "actor": actor.state_dict(),
@@ -234,27 +197,13 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         },
         checkpoint,
     )
-    return {
-        "library": "torchrl",
-        "before": before,
-        "after": after,
-        "env_steps": steps,
-        "train_s": train_s,
-        "curve": curve,
-        "checkpoint": str(checkpoint),
-    }
+    return result
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Parse options, train, print the evaluation."""
-    args = parse_args(argv)
-    result = train(args)
-    b, a = result["before"], result["after"]
-    print(f"trained {result['env_steps']} env steps in {result['train_s']:.1f} s")
-    print(f"success rate: untrained {b['success_rate']:.3f} -> trained {a['success_rate']:.3f}")
-    print(f"mean return:  untrained {b['return']:.1f} -> trained {a['return']:.1f}")
-    print(f"mean length:  untrained {b['length']:.1f} -> trained {a['length']:.1f} steps")
-    print(f"checkpoint: {result['checkpoint']}")
+    result = train(parse_args(argv))
+    report(result)
     return result
 
 

@@ -136,8 +136,8 @@ class Sb3VecEnv(BatchedSlotsVecEnv):
 
     Example::
 
-        env = Sb3VecEnv(gym.make_vec("DiffAero/PositionControl-v0", num_envs=64))
-        PPO("MlpPolicy", env).learn(100_000)
+        vec = gym.make_vec("DiffAero/PositionControl-v0", num_envs=256, reward_preset="rl")
+        PPO("MlpPolicy", VecNormalize(Sb3VecEnv(vec))).learn(1_000_000)
 
     """
 

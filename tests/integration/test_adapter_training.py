@@ -1,13 +1,10 @@
-"""Short PPO trainings through each adapter improve PositionControl's return.
+"""Short PPO trainings through each adapter raise PositionControl's success rate.
 
-Each library trains through its example (``examples/train_<lib>_ppo.py``) for a fixed number of
-env steps, capped at 60 s of training on one CPU thread, and the deterministic policy is evaluated
-on the first episode of 128 fresh envs before and after. The measure is the **mean episode
-return**, not the success rate: reaching the target and hovering there for 5 s (PositionControl's
-success) takes far more than 60 s of CPU PPO, so both rates are 0 here (the benchmark
-``benchmarks/learning_rl.py`` records success over longer runs). Most of the early return gain
-comes from shorter episodes: per-step rewards are negative far from the target and leaving the box
-ends the episode without a penalty.
+Each library trains through its example (``examples/train_<lib>_ppo.py``, ``reward_preset="rl"``)
+for a fixed number of env steps, capped at 60 s of training on one CPU thread, and the
+deterministic policy is evaluated on the first episode of 128 fresh envs before and after. The
+untrained policy never succeeds (0 %); each short training must reach at least 50 % (on an idle
+2-core CPU they reach 90-100 %; ``benchmarks/learning_rl.py`` records the full curves).
 """
 
 from __future__ import annotations
@@ -20,14 +17,14 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 MAX_TRAIN_S = 60.0
-MIN_GAIN = 30.0  # required return improvement (untrained ~ -200 to -240)
+MIN_SUCCESS_GAIN = 0.5  # required success-rate improvement (the untrained policy: 0)
 
-# Fixed step budgets (about 10-35 s of training on an idle 2-core CPU).
+# Fixed step budgets (about 20-40 s of training on an idle 2-core CPU), stopped early once the
+# success rate reaches 0.9 in an evaluation.
 RUNS = {
-    "sb3": ["--total-steps", "150000", "--num-envs", "128", "--n-steps", "32",
-            "--batch-size", "1024"],
-    "rsl_rl": ["--iterations", "40", "--num-envs", "256", "--steps-per-env", "32"],
-    "torchrl": ["--total-steps", "250000", "--num-envs", "256", "--steps-per-env", "32"],
+    "sb3": ["--total-steps", "800000", "--eval-every", "200000"],
+    "rsl_rl": ["--iterations", "60", "--num-envs", "512", "--eval-every", "10"],
+    "torchrl": ["--total-steps", "1200000", "--num-envs", "512", "--eval-every", "10"],
 }  # fmt: skip
 LIBRARY_MODULE = {"sb3": "stable_baselines3", "rsl_rl": "rsl_rl", "torchrl": "torchrl"}
 
@@ -49,22 +46,23 @@ def one_thread():
 
 
 @pytest.mark.parametrize("library", list(RUNS))
-def test_short_training_improves_return(library, tmp_path, one_thread):
+def test_short_training_improves_success(library, tmp_path, one_thread):
     pytest.importorskip(LIBRARY_MODULE[library])
     pytest.importorskip("tqdm")
     module = _example(library)
     argv = [
         *RUNS[library],
         "--time-budget", str(MAX_TRAIN_S), "--threads", "1", "--eval-envs", "128",
-        "--logdir", str(tmp_path), "--no-progress",
+        "--logdir", str(tmp_path), "--no-progress", "--target-success", "0.9",
+        "--target-streak", "1",
     ]  # fmt: skip
     result = module.train(module.parse_args(argv))
     before, after = result["before"], result["after"]
     print(library, result["env_steps"], f"{result['train_s']:.1f}s", before, after)
     assert result["train_s"] <= MAX_TRAIN_S + 15.0  # the budget is checked between updates
     assert result["env_steps"] > 0 and Path(result["checkpoint"]).exists()
-    assert after["return"] > before["return"] + MIN_GAIN, (before, after)
-    assert 0.0 <= after["success_rate"] <= 1.0
+    assert after["success_rate"] >= before["success_rate"] + MIN_SUCCESS_GAIN, (before, after)
+    assert after["return"] > before["return"], (before, after)
 
 
 def test_learning_benchmark_drives_the_examples(tmp_path):
@@ -73,12 +71,15 @@ def test_learning_benchmark_drives_the_examples(tmp_path):
     spec = importlib.util.spec_from_file_location("learning_rl", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    opts = bench.argparse.Namespace(time_budget=5.0, seed=0, eval_envs=8, eval_every_steps=65536)
+    opts = bench.argparse.Namespace(
+        time_budget=5.0, seed=0, eval_envs=8, eval_every_steps=65536, threads=1, stop_streak=2
+    )
     for library in bench.LIBRARIES:
         module = bench._example(library)
         args = module.parse_args(bench.example_argv(library, opts, tmp_path))
-        assert args.time_budget == 5.0 and args.no_progress
-        assert args.eval_every >= 1
+        assert args.time_budget == 5.0 and args.no_progress and args.threads == 1
+        assert args.eval_every >= 1 and args.reward_preset == "rl"
+        assert args.target_success == bench.TARGETS[library] and args.target_streak == 2
     point = {"env_steps": 10, "wall_s": 1.0, "success_rate": 0.5, "return": 1.0}
     payload = {
         "machine": bench.machine_name(),
