@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import gymnasium as gym
@@ -119,14 +120,23 @@ def test_mount_rotation_moves_the_image():
     assert torch.equal(render(cam, scene, rpy=(0.0, 0.0, 0.3)), left)
 
 
-def test_mount_randomization_ranges():
-    cam = DepthCamera(CameraConfig(), "cpu", F64)
+@pytest.mark.parametrize(
+    ("sensor", "limits"),
+    [
+        (lambda: DepthCamera(CameraConfig(), "cpu", F64), (3.0, 5.0, 3.0)),
+        (lambda: Lidar(LidarConfig(), "cpu", F64), (3.0, 3.0, 10.0)),
+    ],
+    ids=["camera", "lidar"],
+)
+def test_mount_randomization_ranges(sensor, limits):
+    """SPEC.md 4.1: camera roll ±3°, pitch ±5°, yaw ±3°; LiDAR roll ±3°, pitch ±3°, yaw ±10°."""
+    cam = sensor()
     u = torch.rand(3, 4000, 1, dtype=F64)
     rot = cam.mount_from_noise(u, randomize=True)
     pitch = torch.asin(-rot[..., 2, 0])
     yaw = torch.atan2(rot[..., 1, 0], rot[..., 0, 0])
     roll = torch.atan2(rot[..., 2, 1], rot[..., 2, 2])
-    for angle, limit in ((roll, 3.0), (pitch, 5.0), (yaw, 3.0)):
+    for angle, limit in zip((roll, pitch, yaw), limits, strict=True):
         assert angle.abs().max().item() <= math.radians(limit) + 1e-9
         assert angle.abs().max().item() > math.radians(limit) * 0.95
     fixed = cam.mount_from_noise(u, randomize=False)
@@ -294,3 +304,88 @@ def test_imu_env_passes_the_vector_checker():
     env = gym.make_vec("DiffAero/PositionControl-v0", num_envs=4, imu_in_obs=True, dynamics="quad")
     check_vector_env(env, seed=0, steps=8)
     assert env.single_observation_space.shape == (16,)
+
+
+def test_imu_reading_at_any_attitude_with_mount_bias_and_noise():
+    """acc = R_mᵀ Rᵀ (a_total − g_vec) + b_a + n_a, gyro = R_mᵀ ω + b_g + n_g (SPEC.md 5.6),
+    with the bias updated first, b ← b + σ_bw √dt ξ, and n = σ_n / √dt ξ, on given draws."""
+    from diffaero_envs.scene.obstacles import rotation_zyx
+
+    n, dt = 64, 1.0 / 30.0
+    g = torch.Generator().manual_seed(4)
+
+    def rnd(*shape, scale=1.0):
+        return scale * torch.randn(n, 1, *shape, generator=g, dtype=F64)
+
+    class S:
+        def __init__(self, velocity):
+            quat = rnd(4)
+            self.quat = quat / quat.norm(dim=-1, keepdim=True)
+            self.velocity = velocity
+            self.acc_total = rnd(3, scale=5.0)
+            self.body_rate = rnd(3)
+
+    prev, state = S(rnd(3)), S(rnd(3))
+    angles = rnd(3, scale=0.3).unbind(-1)
+    mount = rotation_zyx(*angles)
+    base = ImuState(rnd(3), rnd(3), mount, torch.zeros(n, 1, 6, dtype=F64), rnd(12))
+    rot = quat_to_rotmat(state.quat)
+    gravity = torch.tensor([0.0, 0.0, -9.81], dtype=F64)
+    mt = mount.transpose(-1, -2)
+
+    def expected(acc_world, cfg):
+        specific = (rot.transpose(-1, -2) @ (acc_world - gravity).unsqueeze(-1)).squeeze(-1)
+        acc = (mt @ specific.unsqueeze(-1)).squeeze(-1)
+        gyro = (mt @ state.body_rate.unsqueeze(-1)).squeeze(-1)
+        xi = base.noise
+        b_a, b_g, k = base.acc_bias, base.gyro_bias, 0
+        if cfg.bias_walk:
+            b_a = b_a + cfg.acc_bias_walk_std * math.sqrt(dt) * xi[..., 0:3]
+            b_g = b_g + cfg.gyro_bias_walk_std * math.sqrt(dt) * xi[..., 3:6]
+            k = 6
+        acc, gyro = acc + b_a, gyro + b_g
+        if cfg.noise:
+            acc = acc + cfg.acc_noise_std / math.sqrt(dt) * xi[..., k : k + 3]
+            gyro = gyro + cfg.gyro_noise_std / math.sqrt(dt) * xi[..., k + 3 : k + 6]
+        return torch.cat([acc, gyro], -1), b_a, b_g
+
+    for noise, walk in ((False, False), (True, False), (False, True), (True, True)):
+        cfg = ImuConfig(noise=noise, bias_walk=walk)
+        imu = dataclasses.replace(base, noise=base.noise[..., : cfg.draws_per_step])
+        out = imu_step(cfg, imu, prev, state, dt, finite_diff_acc=False)
+        want, b_a, b_g = expected(state.acc_total, cfg)
+        torch.testing.assert_close(out.reading, want, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(out.acc_bias, b_a, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(out.gyro_bias, b_g, rtol=1e-12, atol=1e-12)
+    # pmd: the finite-difference acceleration (v' − v)/dt replaces a_total (SPEC.md 3.3)
+    cfg = ImuConfig(noise=False, bias_walk=False)
+    out = imu_step(cfg, base, prev, state, dt, finite_diff_acc=True)
+    want, _, _ = expected((state.velocity - prev.velocity) / dt, cfg)
+    torch.testing.assert_close(out.reading, want, rtol=1e-12, atol=1e-12)
+
+
+def test_depth_noise_std_grows_with_the_square_of_the_depth():
+    """std = σ_0 + σ_2 · value² on hit pixels (SPEC.md 5.3), applied before normalization."""
+    cfg = CameraConfig(normalize=False, noise_std=0.01, noise_std_quadratic=0.02)
+    cam = DepthCamera(cfg, "cpu", F64)
+    scene = wall_scene(4.0)
+    clean = render(cam, scene)
+    xi = torch.randn(1, 1, 9, 16, dtype=F64, generator=torch.Generator().manual_seed(0))
+    noise = torch.stack((xi, torch.ones(1, 1, 9, 16, dtype=F64)))  # no dropout draws hit
+    q = torch.tensor([1.0, 0, 0, 0], dtype=F64).view(1, 1, 4)
+    noisy = cam.render(
+        scene, torch.zeros(1, 1, 3, dtype=F64), quat_to_rotmat(q),
+        torch.eye(3, dtype=F64).view(1, 1, 3, 3), noise,
+    )[:, 0]  # fmt: skip
+    hit = clean < 5.0
+    assert hit.any() and (~hit).any()  # the corners see nothing within 5 m
+    want = (clean + (0.01 + 0.02 * clean**2) * xi[:, 0]).clamp(0.0, 5.0)
+    torch.testing.assert_close(noisy[hit], want[hit])
+    assert torch.equal(noisy[~hit], clean[~hit])  # no return stays no return
+    # normalized output: 1 − value / max_range of the noisy metric value
+    norm = DepthCamera(dataclasses.replace(cfg, normalize=True), "cpu", F64)
+    img = norm.render(
+        scene, torch.zeros(1, 1, 3, dtype=F64), quat_to_rotmat(q),
+        torch.eye(3, dtype=F64).view(1, 1, 3, 3), noise,
+    )[:, 0]  # fmt: skip
+    torch.testing.assert_close(img, 1.0 - noisy / 5.0)
