@@ -194,6 +194,72 @@ class TrainClock:
         }
 
 
+def sb3_learn(model: Any, venv: Any, args: argparse.Namespace, clock: TrainClock) -> str:
+    """``model.learn`` with a progress bar, evaluations off the clock and the stop rule.
+
+    Saves the model and the ``VecNormalize`` statistics; returns the model's path.
+    """
+    from pathlib import Path
+
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm import tqdm
+
+    class Progress(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.bar = tqdm(total=args.total_steps, disable=args.no_progress, mininterval=2.0)
+            self.next_eval = args.eval_every or None
+            clock.start()
+
+        def _on_step(self) -> bool:
+            self.bar.update(self.model.num_timesteps - self.bar.n)
+            if self.next_eval and self.model.num_timesteps >= self.next_eval:
+                point = clock.evaluate(self.model.num_timesteps)
+                self.logger.record("eval/success_rate", point["success_rate"])
+                self.next_eval += args.eval_every
+            return not clock.should_stop()
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    model.learn(args.total_steps, callback=Progress())
+    out = Path(model.logger.get_dir() or args.logdir)
+    model.save(out / "model.zip")
+    venv.save(str(out / "vecnormalize.pkl"))
+    return str(out / "model.zip")
+
+
+def torchrl_ppo_parts(loss_fn: Any, frames: int, args: argparse.Namespace) -> tuple[Any, Any]:
+    """Adam on the loss module's parameters and a minibatch buffer of one batch of frames."""
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+
+    optim = torch.optim.Adam(loss_fn.parameters(), lr=args.lr)
+    buffer = ReplayBuffer(
+        storage=LazyTensorStorage(frames, device=args.device),
+        sampler=SamplerWithoutReplacement(),
+        batch_size=frames // args.minibatches,
+    )
+    return optim, buffer
+
+
+def torchrl_ppo_update(
+    data: Any, advantage: Callable, loss_fn: Any, optim: Any, buffer: Any, args: argparse.Namespace
+) -> Any:
+    """``args.epochs`` PPO epochs over one batch (advantages recomputed per epoch); last losses."""
+    for _ in range(args.epochs):
+        with torch.no_grad():
+            advantage(data)
+        buffer.extend(data.reshape(-1))
+        for _ in range(args.minibatches):
+            losses = loss_fn(buffer.sample())
+            loss = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
+            optim.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(loss_fn.parameters(), 1.0)
+            optim.step()
+    return losses
+
+
 def report(result: dict[str, Any], unit: str = "env") -> None:
     """Print the before/after evaluation of a result dict."""
     b, a = result["before"], result["after"]

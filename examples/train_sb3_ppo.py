@@ -29,6 +29,7 @@ from _common import (  # noqa: E402  (examples/_common.py, next to this script)
     env_kwargs,
     evaluate,
     report,
+    sb3_learn,
     setup,
 )
 
@@ -49,9 +50,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     """Train, evaluate before/after (and every ``eval_every`` steps); return the results."""
     setup(args)
     from stable_baselines3 import PPO
-    from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import VecNormalize
-    from tqdm import tqdm
 
     from diffaero_envs.wrappers.sb3 import Sb3VecEnv
 
@@ -80,30 +79,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
 
     clock = TrainClock(args, lambda: evaluate(act, args.eval_envs, 10_000 + args.seed, **env_kw))
 
-    class Progress(BaseCallback):
-        """Progress bar, periodic evaluation (off the clock) and the stop rule."""
-
-        def _on_training_start(self) -> None:
-            self.bar = tqdm(total=args.total_steps, disable=args.no_progress, unit="step")
-            self.next_eval = args.eval_every or None
-            clock.start()
-
-        def _on_step(self) -> bool:
-            self.bar.update(self.model.num_timesteps - self.bar.n)
-            if self.next_eval and self.model.num_timesteps >= self.next_eval:
-                point = clock.evaluate(self.model.num_timesteps)
-                self.logger.record("eval/success_rate", point["success_rate"])
-                self.next_eval += args.eval_every
-            return not clock.should_stop()
-
-        def _on_training_end(self) -> None:
-            self.bar.close()
-
-    model.learn(args.total_steps, callback=Progress())
-    out = Path(model.logger.get_dir() or args.logdir)
-    model.save(out / "model.zip")
-    venv.save(str(out / "vecnormalize.pkl"))
-    return clock.finish("sb3", model.num_timesteps, str(out / "model.zip"))
+    checkpoint = sb3_learn(model, venv, args, clock)
+    return clock.finish("sb3", model.num_timesteps, checkpoint)
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

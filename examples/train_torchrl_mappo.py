@@ -31,6 +31,8 @@ from _common import (  # noqa: E402  (examples/_common.py, next to this script)
     evaluate,
     report,
     setup,
+    torchrl_ppo_parts,
+    torchrl_ppo_update,
 )
 
 
@@ -136,8 +138,6 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     from tensordict import TensorDict
     from torch.utils.tensorboard import SummaryWriter
     from torchrl.collectors import Collector
-    from torchrl.data import LazyTensorStorage, ReplayBuffer
-    from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
     from torchrl.envs.utils import ExplorationType, set_exploration_type
     from torchrl.objectives import ClipPPOLoss, ValueEstimators
     from tqdm import tqdm
@@ -165,12 +165,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         terminated=("agents", "terminated"),
     )
     loss_fn.make_value_estimator(ValueEstimators.GAE, gamma=args.gamma, lmbda=args.lmbda)
-    optim = torch.optim.Adam(loss_fn.parameters(), lr=args.lr)
-    buffer = ReplayBuffer(
-        storage=LazyTensorStorage(frames, device=args.device),
-        sampler=SamplerWithoutReplacement(),
-        batch_size=frames // args.minibatches,
-    )
+    optim, buffer = torchrl_ppo_parts(loss_fn, frames, args)
     writer = SummaryWriter(args.logdir)
     env_kw = env_kwargs(args)
 
@@ -197,17 +192,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         data.set(
             ("next", "agents", "reward"), data.get(("next", "agents", "reward")) * args.reward_scale
         )
-        for _ in range(args.epochs):
-            with torch.no_grad():
-                loss_fn.value_estimator(data)
-            buffer.extend(data.reshape(-1))
-            for _ in range(args.minibatches):
-                losses = loss_fn(buffer.sample())
-                loss = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
-                optim.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(loss_fn.parameters(), 1.0)
-                optim.step()
+        torchrl_ppo_update(data, loss_fn.value_estimator, loss_fn, optim, buffer, args)
         bar.update(data.numel())
         writer.add_scalar("train/reward", data["next", "agents", "reward"].mean().item(), steps)
         if args.eval_every and (batch_idx + 1) % args.eval_every == 0:

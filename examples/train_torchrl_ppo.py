@@ -32,6 +32,8 @@ from _common import (  # noqa: E402  (examples/_common.py, next to this script)
     evaluate,
     report,
     setup,
+    torchrl_ppo_parts,
+    torchrl_ppo_update,
 )
 
 
@@ -114,8 +116,6 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     from tensordict import TensorDict
     from torch.utils.tensorboard import SummaryWriter
     from torchrl.collectors import Collector
-    from torchrl.data import LazyTensorStorage, ReplayBuffer
-    from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
     from torchrl.envs.utils import ExplorationType, set_exploration_type
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
@@ -137,12 +137,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     loss_fn = ClipPPOLoss(
         actor, critic, clip_epsilon=0.2, entropy_coeff=args.entropy_coef, loss_critic_type="l2"
     )
-    optim = torch.optim.Adam(loss_fn.parameters(), lr=args.lr)
-    buffer = ReplayBuffer(
-        storage=LazyTensorStorage(frames, device=args.device),
-        sampler=SamplerWithoutReplacement(),
-        batch_size=frames // args.minibatches,
-    )
+    optim, buffer = torchrl_ppo_parts(loss_fn, frames, args)
     writer = SummaryWriter(args.logdir)
     env_kw = env_kwargs(args)
 
@@ -160,17 +155,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     clock.start()
     for batch_idx, data in enumerate(collector):
         steps += data.numel()
-        for _ in range(args.epochs):
-            with torch.no_grad():
-                advantage(data)
-            buffer.extend(data.reshape(-1))
-            for _ in range(args.minibatches):
-                losses = loss_fn(buffer.sample())
-                loss = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
-                optim.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(loss_fn.parameters(), 1.0)
-                optim.step()
+        losses = torchrl_ppo_update(data, advantage, loss_fn, optim, buffer, args)
         bar.update(data.numel())
         done = data["next", "done"]
         if done.any():
