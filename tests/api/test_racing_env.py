@@ -208,7 +208,6 @@ def test_render_mode_errors_name_the_supported_modes():
 # ----------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("dynamics", DYNAMICS)
 def test_depth_variant_conforms(dynamics):
-    pytest.importorskip("diffaero_envs.sensors.camera")
     # The default ("ragged") ray caster for pmc; the static-shape one (faster at tiny batches).
     strategy = {"camera_strategy": "auto" if dynamics == "pmc" else "dense"}
     env = gym.make("DiffAero/RacingDepth-v0", dynamics=dynamics, **strategy)

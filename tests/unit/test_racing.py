@@ -421,3 +421,49 @@ def test_loss_and_observation_carry_the_graph(dynamics):
     assert gp.abs().sum() > 0
     gnext = torch.autograd.grad(final[:, 9:].sum(), action, allow_unused=True)[0]
     assert gnext is None or gnext.abs().sum() == 0  # the course carries no graph
+
+
+@pytest.mark.parametrize("dynamics", DYNAMICS)
+def test_reward_term_values(dynamics):
+    """Each term recomputed from the post-step state (SPEC.md 7.1, 7.4): vel toward the target
+    gate (ē for point masses, v for quads), progress ‖p − g‖ − ‖p⁻ − g‖, jerk, pos, att."""
+    core = make_core(dynamics, num_envs=6)
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(3):
+        before = core.state.position[:, 0].clone()
+        yaw_before = core.state.yaw_cos_sin()
+        action = 2 * torch.rand((6, core.action_dim), generator=gen, dtype=torch.float64) - 1
+        _, _, terminated, truncated, info = core.step(action)
+    assert not (terminated | truncated).any()
+    s, ts = core.state, core.task_state
+    gate = torch.tensor(COURSE, dtype=torch.float64)[ts.target[:, 0], :3]
+    p, v = s.position[:, 0], s.velocity[:, 0]
+    delta = gate - p
+    dist = delta.norm(dim=-1)
+    tvel = delta / torch.clamp(dist / ts.v_max[:, 0], min=1.0).unsqueeze(-1)
+    ebar = s.vel_ema[:, 0] if dynamics in POINT_MASS else v
+    err = (ebar - tvel).norm(dim=-1)
+    want = {
+        "vel": torch.where(err < 1, 0.5 * err**2, err - 0.5),
+        "progress": dist - (gate - before).norm(dim=-1),
+        "coll": torch.zeros(6, dtype=torch.float64),
+    }
+    if dynamics in POINT_MASS:
+        lo, hi = core.action_low[:, 0], core.action_high[:, 0]
+        u = lo + (hi - lo) * (action + 1) / 2  # local action frame, yaw frozen at the step start
+        c, sn = (x[:, 0] for x in yaw_before)
+        u_w = torch.stack([c * u[:, 0] - sn * u[:, 1], sn * u[:, 0] + c * u[:, 1], u[:, 2]], -1)
+        want["jerk"] = ((u_w - s.thrust_acc[:, 0]) ** 2).sum(-1)
+    else:
+        w, x, y, z = s.quat[:, 0].unbind(-1)
+        roll = torch.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+        pitch = torch.asin(2 * (w * y - z * x))
+        want["jerk"] = s.body_rate[:, 0].norm(dim=-1)
+        want["pos"] = 1 - torch.exp(-dist)
+        want["att"] = roll**2 + pitch**2
+    assert set(info["reward_terms"]) == set(want)
+    for name, value in want.items():
+        np.testing.assert_allclose(info["reward_terms"][name], value, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(
+            info["diff_reward_terms"][name], value, rtol=1e-9, atol=1e-12, err_msg=name
+        )

@@ -12,12 +12,10 @@ import pytest
 import torch
 from conftest import POINT_MASS
 
-pytest.importorskip("diffaero_envs.sensors.camera")
-
-from diffaero_envs.core.batched_env import BatchedEnv  # noqa: E402
-from diffaero_envs.math.rotations import quat_from_yaw  # noqa: E402
-from diffaero_envs.tasks.racing import Racing, RacingConfig  # noqa: E402
-from diffaero_envs.tasks.racing_depth import (  # noqa: E402
+from diffaero_envs.core.batched_env import BatchedEnv
+from diffaero_envs.math.rotations import quat_from_yaw
+from diffaero_envs.tasks.racing import Racing, RacingConfig
+from diffaero_envs.tasks.racing_depth import (
     RacingDepth,
     RacingDepthConfig,
     distinct_gates,
