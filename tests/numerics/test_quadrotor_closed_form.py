@@ -480,3 +480,35 @@ def test_state_layout_and_shapes():
         assert state.position[..., 0].is_contiguous() and state.quat[..., 3].is_contiguous()
         lo, hi = model.action_bounds(params)
         assert lo.shape == hi.shape == (3, 2, 4)
+
+
+# ---------------------------------------------------------------------------------------------
+# 3b. Drag in the body frame (R D Rᵀ) at a tilted attitude
+# ---------------------------------------------------------------------------------------------
+
+
+def test_quad_tilted_terminal_velocity_with_anisotropic_drag():
+    """v̇ = (T/m) z_B + g_vec − (1/m) R D Rᵀ v (SPEC.md 3.5) with D_xy ≠ D_z at a fixed tilted
+    attitude (ω_des = 0 holds it): a_total matches the formula at every step and v tends to
+    v∞ = m R D⁻¹ Rᵀ ((T/m) z_B + g_vec)."""
+    from diffaero_envs.math.rotations import quat_to_rotmat
+
+    drag = {"drag_xy": 0.3, "drag_z": 0.9}
+    model, params = build(dynamics_params=drag)
+    q0 = quat_from_euler_zyx(torch.tensor([0.3, -0.4, 1.0], dtype=F64)).expand(2, 1, 4).clone()
+    state = start(model, params, quat=q0)
+    rot = quat_to_rotmat(q0)
+    d = torch.diag(torch.tensor([0.3, 0.3, 0.9], dtype=F64))
+    gravity = torch.tensor([0.0, 0.0, -GRAVITY], dtype=F64)
+    thrust = 1.2 * GRAVITY * rot[..., :, 2]  # c = 1.2, m = m̂ = 1: T/m = c g
+    drag_w = rot @ d @ rot.transpose(-1, -2)
+    for k in range(1800):
+        state = model.step(state, action(params, 1.2), params)
+        if k < 5 or k % 400 == 0:
+            v = state.velocity.unsqueeze(-1)
+            want = thrust + gravity - (drag_w @ v).squeeze(-1)
+            torch.testing.assert_close(state.acc_total, want, rtol=0, atol=1e-12)
+    torch.testing.assert_close(state.quat, q0, rtol=0, atol=1e-12)  # the attitude is held
+    v_inf = torch.linalg.solve(drag_w, (thrust + gravity).unsqueeze(-1)).squeeze(-1)
+    assert v_inf[..., :2].norm(dim=-1).min() > 1.0  # a real horizontal drift
+    torch.testing.assert_close(state.velocity, v_inf, rtol=0, atol=1e-6)
