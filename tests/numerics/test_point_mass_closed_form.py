@@ -212,3 +212,35 @@ def test_hover_attitude_is_heading_yaw(name, psi_deg):
     half = math.atan2(math.sin(psi), math.cos(psi)) / 2
     expected = const([math.cos(half), 0.0, 0.0, math.sin(half)], torch.zeros(2, 1, 4))
     assert torch.allclose(state.quat, expected, atol=TOL)
+
+
+# ---------------------------------------------------------------------------------------------
+# Read-outs (SPEC.md 3.1): velocity EMA and total acceleration at the post-step state
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["pmc", "pmd", "quad", "simple_quad"])
+def test_velocity_ema_and_total_acceleration_readouts(name):
+    """vel_ema ← vel_ema + f_ema (v' − vel_ema) with the post-step v' (f_ema randomized for point
+    masses, 0.1 for quads); point masses: a_total = a' + g_vec − D v' (pmd counts drag twice)."""
+    frame = {"action_frame": "world"} if name in ("pmc", "pmd") else {}
+    model = make_dynamics(name, DynamicsConfig(randomize=True, **frame))
+    params = model.sample_params(torch.Generator().manual_seed(1), 8, 2, torch.device("cpu"), F64)
+    g = torch.Generator().manual_seed(2)
+    shape = (8, 2)
+    state = model.initial_state(torch.randn(*shape, 3, generator=g, dtype=F64), params)
+    ema0 = torch.randn(*shape, 3, generator=g, dtype=F64)
+    state = dataclasses.replace(
+        state, velocity=torch.randn(*shape, 3, generator=g, dtype=F64), vel_ema=ema0
+    )
+    hover = model.hover_action(params)
+    act = hover + 0.3 * torch.randn(hover.shape, generator=g, dtype=F64)
+    out = model.step(state, act, params)
+    f = params.ema_factor.unsqueeze(-1) if name in ("pmc", "pmd") else 0.1
+    if name in ("pmc", "pmd"):
+        assert params.ema_factor.std() > 0  # randomized in [0.08, 0.12]
+    torch.testing.assert_close(out.vel_ema, ema0 + f * (out.velocity - ema0), rtol=0, atol=1e-13)
+    if name in ("pmc", "pmd"):
+        gravity = torch.tensor([0.0, 0.0, -GRAVITY], dtype=F64)
+        want = out.thrust_acc + gravity - params.drag.unsqueeze(-1) * out.velocity
+        torch.testing.assert_close(out.acc_total, want, rtol=0, atol=1e-12)
