@@ -505,3 +505,15 @@ def test_collisions_against_brute_force(scene):
         assert torch.equal(out.reward_terms["coll"][:, 0][margin], want[margin].double())
         hits, misses = hits + int(want.sum()), misses + int((~want).sum())
     assert hits > 40 and misses > 40  # both outcomes are exercised
+
+
+def test_time_limits_and_default_camera():
+    """max_time 30 s -> 900 steps (SPEC.md 12.11) in both scenes; default camera 9×16,
+    hfov 86°, pinhole vfov 55.35759°, 5 m range (SPEC.md 5.3)."""
+    for env_id in (OA, ROOM):
+        core = make(env_id, n=1).unwrapped.core
+        assert core.max_steps == 900
+        cfg = core.task.sensor.cfg
+        assert (cfg.height, cfg.width, cfg.hfov_deg, cfg.max_range) == (9, 16, 86.0, 5.0)
+        assert cfg.vfov_deg == pytest.approx(55.35759, abs=1e-5)
+    assert make(n=1, max_time=2.0).unwrapped.core.max_steps == 60

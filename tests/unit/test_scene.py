@@ -316,3 +316,17 @@ def test_obstacle_placement_follows_the_path_distribution(preset):
         for part in (middle, ends):  # the spread follows σ(τ) along the path
             assert z[part].abs().median().item() == pytest.approx(half_normal_median, abs=0.05)
     assert (z1 * z2)[unpushed].mean().abs() < 0.03
+
+
+@pytest.mark.parametrize("preset", ["outdoor", "room"])
+def test_starts_fill_the_start_box(preset):
+    """p_xy ~ U[−L + 0.5, L − 0.5]², p_z ~ U[−H + 0.5, H − 0.5] with the episode's L (SPEC 7.3)."""
+    spec, start, _, L, _ = episode(preset, 4096, seed=8)
+    H = spec.height_scale * L
+    u_xy = (start[:, :2] + (L - 0.5).unsqueeze(-1)) / (2 * (L - 0.5)).unsqueeze(-1)
+    u_z = (start[:, 2] + H - 0.5) / (2 * (H - 0.5))
+    for u in (u_xy[:, 0], u_xy[:, 1], u_z):
+        assert u.min() >= -1e-6 and u.max() <= 1 + 1e-6
+        assert u.min() < 0.01 and u.max() > 0.99
+        assert u.mean().item() == pytest.approx(0.5, abs=0.02)
+        assert u.var().item() == pytest.approx(1 / 12, abs=0.005)
