@@ -13,7 +13,15 @@ equal env steps; the best learner compared over the four dynamics models.
 
     python benchmarks/learning.py                                     # PC pmc, 3 learners
     python benchmarks/learning.py --algos shac --dynamics pmc pmd quad simple_quad
-    python benchmarks/learning.py --env DiffAero/ObstacleAvoidance-v0 --sensor camera
+    python benchmarks/learning.py --env DiffAero/ObstacleAvoidance-v0 --sensor camera \
+        --algos sha2c --budget-s 900 --eval-every 20 --target 0.9      # CNN actor (SPEC 9.1)
+    python benchmarks/learning.py --algos bptt --dynamics pmc pmd quad simple_quad \
+        --quad-preset crazyflie2 --budget-s 150
+
+``--budget-steps`` with ``--no-early-stop`` gives several learners the same env-step budget.
+Each run records the 1-minute load average (the CPU is shared), and with ``--save-dir`` its
+final checkpoint. The ``default`` quad preset keeps the original's K = 1/s rate loop, which a
+memoryless policy does not learn to fly within these budgets (see ``--quad-preset``).
 """
 
 from __future__ import annotations
@@ -73,14 +81,26 @@ def run_one(args: argparse.Namespace, algo: str, dynamics: str) -> dict:
     kwargs = {"dynamics": dynamics, "device": args.device}
     if args.sensor:
         kwargs["sensor"] = args.sensor
+    if dynamics == "quad":
+        kwargs["dynamics_preset"] = args.quad_preset
     env = gym.make_vec(args.env, num_envs=args.num_envs, seed=args.seed, **kwargs)
     eval_env = gym.make_vec(args.env, num_envs=args.eval_episodes, seed=10_000, **kwargs)
-    learner = ALGORITHMS[algo](env, seed=args.seed, progress=False, log_interval=10)
+    overrides = {}
+    if args.encoder:
+        overrides["encoder"] = args.encoder
+    elif "perception" in getattr(env.single_observation_space, "spaces", {}):
+        overrides["encoder"] = "cnn"  # SPEC.md 9.1: the CNN encoder for depth images
+    if args.rollout_steps:
+        overrides["rollout_steps"] = args.rollout_steps
+    if args.actor_lr:
+        overrides["actor_lr"] = args.actor_lr
+    learner = ALGORITHMS[algo](env, seed=args.seed, progress=False, log_interval=10, **overrides)
     per_chunk = learner.steps_per_iteration * args.eval_every
     untrained = learner.evaluate(eval_env, args.eval_episodes, seed=7)
     curve, elapsed, hits = [{"env_steps": 0, "time_s": 0.0, **untrained}], 0.0, 0
-    reached = None
-    while elapsed < args.budget_s:
+    reached, first = None, None
+    load = [os.getloadavg()[0]]
+    while elapsed < args.budget_s and learner.env_steps < (args.budget_steps or float("inf")):
         start = time.perf_counter()
         learner.learn(per_chunk)
         if args.device.startswith("cuda"):
@@ -88,27 +108,35 @@ def run_one(args: argparse.Namespace, algo: str, dynamics: str) -> dict:
         elapsed += time.perf_counter() - start
         stats = learner.evaluate(eval_env, args.eval_episodes, seed=7)
         point = {"env_steps": learner.env_steps, "time_s": round(elapsed, 2), **stats}
+        load.append(os.getloadavg()[0])
         curve.append(point)
         hits = hits + 1 if stats["success_rate"] >= args.target else 0
         if hits == 1 and reached is None:
             reached = {"env_steps": learner.env_steps, "time_s": round(elapsed, 2)}
         if hits == 0:
             reached = None
+        if hits == 2 and first is None:
+            first = reached
         print(
             f"{algo:6s} {dynamics:11s} {elapsed:7.1f} s {learner.env_steps:>10d} steps  "
             f"success {stats['success_rate']:.3f}  return {stats['return']:8.1f}",
             flush=True,
         )
-        if hits >= 2:
+        if hits >= 2 and not args.no_early_stop:
             break
+    if args.save_dir:
+        learner.save(Path(args.save_dir) / f"{algo}_{dynamics}.pt")
     return {
         "algorithm": algo,
         "env": args.env,
         "dynamics": dynamics,
+        "dynamics_preset": kwargs.get("dynamics_preset"),
+        "learner_config": learner.config.to_dict(),
+        "loadavg_1min": {"mean": round(sum(load) / len(load), 2), "max": round(max(load), 2)},
         "curve": curve,
         "final_success": curve[-1]["success_rate"],
         "best_success": max(p["success_rate"] for p in curve),
-        "reached_target": reached if hits >= 2 else None,
+        "reached_target": first,
     }
 
 
@@ -122,6 +150,8 @@ def plot(payload: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     for run in payload["runs"]:
         label = f"{run['algorithm']} / {run['dynamics']}"
+        if run.get("dynamics_preset") not in (None, "default"):
+            label += f" ({run['dynamics_preset']})"
         steps = [p["env_steps"] for p in run["curve"]]
         times = [p["time_s"] for p in run["curve"]]
         success = [p["success_rate"] for p in run["curve"]]
@@ -148,13 +178,25 @@ def main() -> None:
     p.add_argument("--algos", nargs="+", default=["bptt", "shac", "sha2c"])
     p.add_argument("--dynamics", nargs="+", default=["pmc"], choices=DYNAMICS)
     p.add_argument("--sensor", default=None)
+    p.add_argument(
+        "--quad-preset",
+        default="default",
+        choices=("default", "crazyflie2"),
+        help="dynamics_preset of quad runs (default: the original's 1/s rate loop)",
+    )
     p.add_argument("--num-envs", type=int, default=256)
     p.add_argument("--device", default="cpu")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--budget-s", type=float, default=120.0, help="training seconds per run")
+    p.add_argument("--budget-steps", type=int, default=None, help="env steps per run")
+    p.add_argument("--no-early-stop", action="store_true", help="use the whole budget")
+    p.add_argument("--encoder", default=None, help="actor encoder (default: cnn with images)")
+    p.add_argument("--rollout-steps", type=int, default=None, help="override T")
+    p.add_argument("--actor-lr", type=float, default=None, help="override the actor lr")
     p.add_argument("--eval-every", type=int, default=10, help="iterations between evals")
     p.add_argument("--eval-episodes", type=int, default=128)
     p.add_argument("--target", type=float, default=0.99)
+    p.add_argument("--save-dir", default=None, help="write each run's final checkpoint here")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--out", default=str(RESULTS / "learning"), help="output path stem")
     args = p.parse_args()
