@@ -517,3 +517,25 @@ def test_time_limits_and_default_camera():
         assert (cfg.height, cfg.width, cfg.hfov_deg, cfg.max_range) == (9, 16, 86.0, 5.0)
         assert cfg.vfov_deg == pytest.approx(55.35759, abs=1e-5)
     assert make(n=1, max_time=2.0).unwrapped.core.max_steps == 60
+
+
+@pytest.mark.parametrize("dynamics", ["pmc", "quad"])
+def test_privileged_state_gradient_only_through_velocity_and_acceleration(dynamics):
+    """SPEC.md 7.3: in final_state only v and a_total | ω carry gradient; perception, nearest
+    points, p* − p and q are detached. The loss's gradient reaches the action."""
+    env = make(n=3, dynamics=dynamics, seed=6, dtype="float64")
+    env.reset(seed=6)
+    a = torch.full((3, env.single_action_space.shape[0]), 0.1, dtype=torch.float64)
+    a = a.requires_grad_(True)
+    env.step(a)
+    _, _, _, _, info = env.step(torch.zeros_like(a))
+    final = info["final_state"]
+    m3 = final.shape[1] - 13
+    grads = []
+    for k in range(final.shape[1]):
+        (g,) = torch.autograd.grad(final[:, k].sum(), a, retain_graph=True, allow_unused=True)
+        grads.append(0.0 if g is None else g.abs().sum().item())
+    grads = torch.tensor(grads)
+    assert torch.all(grads[: m3 + 7] == 0)  # perception, nearest points, p* − p, q
+    assert torch.all(grads[m3 + 7 : m3 + 10] > 0)  # v
+    assert grads[m3 + 10 :].sum() > 0  # a_total (point mass) or ω (quad)

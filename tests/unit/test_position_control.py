@@ -151,3 +151,32 @@ def test_target_velocity_caps_at_v_max_and_points_at_the_target():
     assert (delta.abs() <= 9.5).all() and delta.abs().max() > 8.0
     assert torch.equal(env.core.task_state.target, torch.zeros_like(env.core.task_state.target))
     assert math.isclose(env.core.dt, 1 / 30)
+
+
+@pytest.mark.parametrize("dynamics", DYNAMICS)
+def test_gradient_flags_of_observation_and_privileged_state(dynamics):
+    """SPEC.md 7.2: in final_state p* − p and q are detached, v and a_total | ω carry gradient;
+    in final_obs the target velocity and the point-mass z_B / q are detached, v (and the quads'
+    q) carry it."""
+    env = make_vec(dynamics, num_envs=3, seed=4, dtype="float64", obs_frame="world")
+    env.reset(seed=4)
+    gen = torch.Generator().manual_seed(0)
+    a = random_actions(env, gen, -0.5, 0.5).requires_grad_(True)
+    env.step(a)
+    _, _, _, _, info = env.step(random_actions(env, gen, -0.5, 0.5))
+
+    def reaches(x: torch.Tensor) -> list[bool]:
+        out = []
+        for k in range(x.shape[1]):
+            (g,) = torch.autograd.grad(x[:, k].sum(), a, retain_graph=True, allow_unused=True)
+            out.append(g is not None and bool(g.abs().sum() > 0))
+        return out
+
+    state = reaches(info["final_state"])
+    assert state[:7] == [False] * 7 and all(state[7:10])
+    # (simple_quad without rate lag sets ω = ω_des of the last action: no path to the first)
+    assert any(state[10:13]) or dynamics == "simple_quad"
+    obs = reaches(info["final_obs"])
+    quad = dynamics not in POINT_MASS
+    assert obs[:3] == [False] * 3 and all(obs[7:10])
+    assert any(obs[3:7]) if quad else obs[3:7] == [False] * 4
