@@ -539,3 +539,39 @@ def test_privileged_state_gradient_only_through_velocity_and_acceleration(dynami
     assert torch.all(grads[: m3 + 7] == 0)  # perception, nearest points, p* − p, q
     assert torch.all(grads[m3 + 7 : m3 + 10] > 0)  # v
     assert grads[m3 + 10 :].sum() > 0  # a_total (point mass) or ω (quad)
+
+
+@pytest.mark.parametrize("scene", ["outdoor", "room"])
+def test_relpos_is_the_k_nearest_surface_points_in_the_local_frame(scene):
+    """SPEC.md 5.5: vectors to the nearest surface points of the K nearest obstacles (walls and
+    the room's ceiling included, ground excluded), ascending distance, in the local frame."""
+    k, n = 6, 5
+    env = make(n=n, scene=scene, sensor="relpos", relpos_k=k, dtype="float64", seed=9)
+    env.reset(seed=9)
+    core = env.unwrapped.core
+    gen = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for _ in range(3):
+            obs, _, term, trunc, _ = env.step(torch.rand((n, 3), generator=gen) * 2 - 1)
+    assert not (term | trunc).any()
+    s, sc = core.state, core.task_state.scene
+    points, _ = nearest_points(sc, s.position, include_ceiling=scene == "room")
+    offsets = (points - s.position.unsqueeze(2))[:, 0]  # [N, M, 3], world
+    enabled = [sc.sphere_enabled, sc.box_enabled, sc.cyl_enabled]
+    if scene == "room":
+        enabled.append(torch.ones_like(sc.sphere_enabled[:, :1]))
+    d = torch.where(torch.cat(enabled, 1), offsets.norm(dim=-1), math.inf)
+    order = d.argsort(dim=-1)[:, :k]
+    picked = offsets.gather(1, order.unsqueeze(-1).expand(n, k, 3))
+    w, x, y, z = s.quat[:, 0].unbind(-1)
+    yaw = torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    c, sn = yaw.cos()[:, None], yaw.sin()[:, None]
+    local = torch.stack(
+        [c * picked[..., 0] + sn * picked[..., 1], -sn * picked[..., 0] + c * picked[..., 1],
+         picked[..., 2]], -1,
+    )  # fmt: skip
+    torch.testing.assert_close(obs["perception"], local)
+    dist = obs["perception"].norm(dim=-1)
+    assert torch.all(dist[:, 1:] >= dist[:, :-1] - 1e-12)  # ascending
+    ground_gap = s.position[:, 0, 2] - sc.ground_z
+    assert not torch.isclose(dist, ground_gap.unsqueeze(-1)).any()  # the ground is excluded

@@ -180,3 +180,34 @@ def test_gradient_flags_of_observation_and_privileged_state(dynamics):
     quad = dynamics not in POINT_MASS
     assert obs[:3] == [False] * 3 and all(obs[7:10])
     assert any(obs[3:7]) if quad else obs[3:7] == [False] * 4
+
+
+@pytest.mark.parametrize("align_yaw", ["vel_ema", "velocity", "target"])
+@pytest.mark.parametrize("dynamics", POINT_MASS)
+def test_point_mass_heading_follows_align_yaw(dynamics, align_yaw):
+    """SPEC.md 3.4: q = (cos ψ_h/2, 0, 0, sin ψ_h/2) ⊗ q_tilt, ψ_h = atan2(e_y, e_x), with a
+    tilt about a horizontal axis (no z part); e = vel_ema, v (post-step) or the target velocity
+    (of the pre-step position)."""
+    env = make_vec(dynamics, num_envs=N, seed=6, dtype="float64", align_yaw=align_yaw)
+    env.reset(seed=6)
+    gen = torch.Generator().manual_seed(4)
+    for _ in range(3):
+        before = env.core.state.position[:, 0].clone()
+        _, _, terminated, truncated, _ = env.step(random_actions(env, gen))
+    assert not (terminated | truncated).any()
+    s = env.core.state
+    e = {
+        "vel_ema": s.vel_ema[:, 0],
+        "velocity": s.velocity[:, 0],
+        "target": env.core.task_state.target[:, 0] - before,
+    }[align_yaw]
+    half = torch.atan2(e[:, 1], e[:, 0]) / 2
+    q = s.quat[:, 0]
+    w, x, y, z = q.unbind(-1)
+    c, sn = half.cos(), half.sin()  # (c, 0, 0, −s) ⊗ q: the tilt quaternion
+    tilt = torch.stack([c * w + sn * z, c * x + sn * y, c * y - sn * x, c * z - sn * w], -1)
+    torch.testing.assert_close(tilt[:, 3], torch.zeros(N, dtype=F64), rtol=0, atol=1e-12)
+    assert tilt[:, 1:3].norm(dim=-1).min() > 1e-3  # a real tilt
+    torch.testing.assert_close(
+        body_z(q), s.thrust_acc[:, 0] / s.thrust_acc[:, 0].norm(dim=-1, keepdim=True)
+    )
