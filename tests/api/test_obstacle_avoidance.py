@@ -575,3 +575,33 @@ def test_relpos_is_the_k_nearest_surface_points_in_the_local_frame(scene):
     assert torch.all(dist[:, 1:] >= dist[:, :-1] - 1e-12)  # ascending
     ground_gap = s.position[:, 0, 2] - sc.ground_z
     assert not torch.isclose(dist, ground_gap.unsqueeze(-1)).any()  # the ground is excluded
+
+
+def test_arrival_truncates_with_success_and_height_bound():
+    """SPEC.md 7.1/7.3: arrival (‖p − p*‖ < 0.5) truncates wait_before_truncate after the first
+    arrival, with success; |p_z| > H truncates (no success), |p_x| ≤ 1.5 L does not."""
+    env = make(n=2, seed=5, randomize=False, wait_before_truncate=0.21, sensor="relpos")
+    env.reset(seed=5)
+    core = env.unwrapped.core
+    hover = torch.tensor([[0.0, 0.0, -0.5095]]).expand(2, 3)  # normalized hover (SPEC.md 12.2)
+    place(env, core.task_state.target[:, 0])
+    flags = []
+    for _ in range(8):
+        _, _, term, trunc, info = env.step(hover)
+        assert not term.any()
+        flags.append(bool(trunc.all()))
+        if trunc.any():
+            break
+    # first arrival at t = 1 (dt); truncation when t dt > dt + 0.21 s: t = 8
+    assert flags == [False] * 7 + [True]
+    assert info["success"].all() and info["episode"]["success"].all()
+    env.reset(seed=5)
+    H = core.task.spec.height_scale * core.task_state.half_size
+    place(env, torch.stack([torch.zeros(2), torch.zeros(2), H + 0.1], -1))
+    _, _, term, trunc, info = env.step(hover)
+    assert trunc.all() and not term.any() and not info["success"].any()
+    place(env, [[37.0, 0.0, 0.0], [0.0, -37.0, 0.0]])  # inside 1.5 L = 37.5
+    out = core.task.evaluate(
+        core.state, core.state, core.task_state, torch.zeros(2, dtype=torch.long)
+    )
+    assert not out.truncated.any()
