@@ -389,3 +389,35 @@ def test_depth_noise_std_grows_with_the_square_of_the_depth():
         torch.eye(3, dtype=F64).view(1, 1, 3, 3), noise,
     )[:, 0]  # fmt: skip
     torch.testing.assert_close(img, 1.0 - noisy / 5.0)
+
+
+@pytest.mark.parametrize("kind", ["camera", "lidar"])
+def test_mount_offset_moves_the_sensor_with_the_body(kind):
+    """Ray origins o = p + R r_mount (SPEC.md 5.2): a 0.5 m forward mount on a drone yawed 90°
+    sits at p + (0, 0.5, 0), 0.5 m nearer a wall whose face is the plane y = 3."""
+    wall = build_scene(
+        torch.zeros(1, 0, 3, dtype=F64),
+        torch.zeros(1, 0, dtype=F64),
+        torch.tensor([[[0.0, 53.0, 0.0]]], dtype=F64),
+        torch.tensor([[[500.0, 50.0, 500.0]]], dtype=F64),
+        torch.eye(3, dtype=F64).view(1, 1, 3, 3),
+        torch.zeros(1, 0, 3, dtype=F64),
+        torch.zeros(1, 0, dtype=F64),
+        torch.zeros(1, 0, dtype=F64),
+        torch.full((1,), -math.inf, dtype=F64),
+        torch.full((1,), math.inf, dtype=F64),
+    )
+    yawed = (0.0, 0.0, math.pi / 2)
+    if kind == "camera":
+        cfg = CameraConfig(normalize=False, depth_mode="z")
+        plain = render(DepthCamera(cfg, "cpu", F64), wall, rpy=yawed)
+        moved = CameraConfig(normalize=False, depth_mode="z", mount_pos=(0.5, 0.0, 0.0))
+        shifted = render(DepthCamera(moved, "cpu", F64), wall, rpy=yawed)
+        torch.testing.assert_close(plain, torch.full_like(plain, 3.0))
+        torch.testing.assert_close(shifted, torch.full_like(shifted, 2.5))
+    else:
+        cfg = LidarConfig(normalize=False)
+        plain = render(Lidar(cfg, "cpu", F64), wall, rpy=yawed)[0, 2, 0]  # the forward beam
+        moved = LidarConfig(normalize=False, mount_pos=(0.5, 0.0, 0.0))
+        shifted = render(Lidar(moved, "cpu", F64), wall, rpy=yawed)[0, 2, 0]
+        assert plain.item() == pytest.approx(3.0) and shifted.item() == pytest.approx(2.5)
