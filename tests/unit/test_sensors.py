@@ -421,3 +421,31 @@ def test_mount_offset_moves_the_sensor_with_the_body(kind):
         moved = LidarConfig(normalize=False, mount_pos=(0.5, 0.0, 0.0))
         shifted = render(Lidar(moved, "cpu", F64), wall, rpy=yawed)[0, 2, 0]
         assert plain.item() == pytest.approx(3.0) and shifted.item() == pytest.approx(2.5)
+
+
+def test_imu_biases_restart_at_zero_in_reset_rows_only():
+    """SPEC.md 5.6: the bias random walk restarts from zero at each env's reset."""
+    env = gym.make_vec(
+        "DiffAero/PositionControl-v0",
+        num_envs=4,
+        imu_in_obs=True,
+        imu_noise=False,
+        autoreset=False,
+        dtype="float64",
+    )
+    env.reset(seed=0)
+    core = env.unwrapped.core
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        env.step(torch.rand((4, 3), generator=gen, dtype=torch.float64) * 0.2 - 0.1)
+    before = core.task_state.imu
+    assert (before.acc_bias.abs().sum(-1) > 0).all() and (before.gyro_bias.abs().sum(-1) > 0).all()
+    mask = torch.tensor([True, False, True, False])
+    obs, _ = env.reset(options={"reset_mask": mask})
+    after = core.task_state.imu
+    for old, new in ((before.acc_bias, after.acc_bias), (before.gyro_bias, after.gyro_bias)):
+        assert torch.all(new[mask] == 0)
+        assert torch.equal(new[~mask], old[~mask])
+    # the reset rows read the fresh hover reading R_mᵀ (0, 0, g), ω = 0
+    torch.testing.assert_close(obs[mask, -6:], after.reading[mask, 0])
+    torch.testing.assert_close(obs[mask, -6:].norm(dim=-1), torch.full((2,), 9.81, dtype=F64))
