@@ -244,3 +244,31 @@ def test_velocity_ema_and_total_acceleration_readouts(name):
         gravity = torch.tensor([0.0, 0.0, -GRAVITY], dtype=F64)
         want = out.thrust_acc + gravity - params.drag.unsqueeze(-1) * out.velocity
         torch.testing.assert_close(out.acc_total, want, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(("integrator", "substeps"), [("euler", 2), ("euler", 3), ("rk4", 2)])
+def test_pmc_lag_rate_uses_the_control_period(integrator, substeps):
+    """k = (1 − e^{−λ dt})/dt with the control period dt, independent of M (SPEC.md 3.2): the
+    per-step factor of (a − u) is the M-th power of the per-sub-step one, x = k dt / M."""
+    model, params = build("pmc", action_frame="world", integrator=integrator, n_substeps=substeps)
+    k = (1 - math.exp(-2.6 * DT)) / DT
+    x = k * DT / substeps
+    per_sub = 1 - x if integrator == "euler" else rk4_factor(x)
+    u = const([1.0, -2.0, 3.0], torch.zeros(2, 1, 3))
+    state = start(model, params, thrust_acc=torch.zeros(2, 1, 3, dtype=F64))
+    for step in range(1, 4):
+        state = model.step(state, u, params)
+        expected = -u * per_sub ** (substeps * step)
+        assert torch.allclose(state.thrust_acc - u, expected, atol=TOL, rtol=0)
+
+
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_pmd_terminal_velocity_with_substeps(substeps):
+    """pmd with M sub-steps: v∞ = w_h u_x / D with w_h = 1 − e^{−λ h}, h = dt/M (SPEC.md 3.3:
+    the drag folding makes M > 1 lower v∞)."""
+    model, params = build("pmd", action_frame="world", n_substeps=substeps)
+    w = 1.0 - math.exp(-2.6 * DT / substeps)
+    u = const([10.0, 0.0, GRAVITY], torch.zeros(2, 1, 3))
+    state = run(model, start(model, params), u, params, 1800)
+    target = const([w * 10.0 / 0.375, 0.0, 0.0], u)
+    assert (state.velocity - target).abs().max() < 1e-6
