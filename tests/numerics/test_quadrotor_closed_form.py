@@ -512,3 +512,31 @@ def test_quad_tilted_terminal_velocity_with_anisotropic_drag():
     v_inf = torch.linalg.solve(drag_w, (thrust + gravity).unsqueeze(-1)).squeeze(-1)
     assert v_inf[..., :2].norm(dim=-1).min() > 1.0  # a real horizontal drift
     torch.testing.assert_close(state.velocity, v_inf, rtol=0, atol=1e-6)
+
+
+def test_quad_gyroscopic_feedback_linearisation_and_cap():
+    """τ = Ĵ K (ω_des − ω) + s_x (ω × Ĵ ω), s_x = 1/max(‖ω × Ĵ ω‖/100, 1) (SPEC.md 3.5).
+
+    From a spinning start (all three axes, so ω × J ω ≠ 0) the closed loop is exactly
+    ω̇ = K (ω_des − ω): each axis relaxes with the RK4 factor. At rates where the cap is active,
+    one Euler step leaves (1 − s_x) of the gyroscopic term uncompensated."""
+    model, params = build(controller_params="true")
+    w0 = torch.tensor([1.0, -2.0, 1.5], dtype=F64)
+    w_des = (0.5, 1.0, -1.0)
+    state = start(model, params, body_rate=w0.expand(2, 1, 3).clone())
+    phi = rk4_factor(DT)  # K = 1 on every axis (default preset)
+    target = torch.tensor(w_des, dtype=F64)
+    for k in range(1, 11):
+        state = model.step(state, action(params, 1.0, w_des), params)
+        want = target + (w0 - target) * phi**k
+        torch.testing.assert_close(state.body_rate, want.expand(2, 1, 3), rtol=0, atol=1e-12)
+    # the cap: ω = (0, 200, 200) gives ‖ω × J ω‖ = (J_z − J_xy) · 4e4 = 400 > 100, s_x = 1/4
+    model, params = build(controller_params="true", integrator="euler")
+    w0 = torch.tensor([0.0, 200.0, 200.0], dtype=F64)
+    state = model.step(start(model, params, body_rate=w0.expand(2, 1, 3).clone()),
+                       action(params, 1.0, (0.0, 200.0, 200.0)), params)  # fmt: skip
+    j = torch.tensor([0.01, 0.01, 0.02], dtype=F64)
+    gyro = torch.linalg.cross(w0, j * w0)  # (400, 0, 0)
+    assert gyro.norm().item() == pytest.approx(400.0)
+    want = w0 + DT * (0.25 - 1.0) * gyro / j  # ω_des = ω: only the uncompensated remainder
+    torch.testing.assert_close(state.body_rate, want.expand(2, 1, 3), rtol=0, atol=1e-9)
