@@ -540,3 +540,24 @@ def test_quad_gyroscopic_feedback_linearisation_and_cap():
     assert gyro.norm().item() == pytest.approx(400.0)
     want = w0 + DT * (0.25 - 1.0) * gyro / j  # ω_des = ω: only the uncompensated remainder
     torch.testing.assert_close(state.body_rate, want.expand(2, 1, 3), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("axis", "pattern"),
+    [(0, (1, 1, -1, -1)), (1, (-1, 1, 1, -1)), (2, (-1, 1, -1, 1))],
+    ids=["roll", "pitch", "yaw"],
+)
+def test_rotor_allocation_layout(axis, pattern):
+    """X layout of SPEC.md 3.5 (rotors FL, BL, BR, FR; a = (1, −1, −1, 1), b = (1, 1, −1, −1),
+    spin s = (−1, 1, −1, 1)): a positive roll, pitch or yaw rate command raises the thrust of
+    the rotors with b_i > 0, a_i < 0 or s_i > 0, seen in the lagged rotor thrusts."""
+    model, params = build(dynamics_preset="crazyflie2", motor_tau=0.072)
+    hover = get_preset("crazyflie2").hover_rotor_thrust
+    rate = [0.0, 0.0, 0.0]
+    rate[axis] = 0.5
+    state = model.step(start(model, params), action(params, 1.0, rate), params)
+    delta = state.rotor_state - hover  # [N, 1, 4]
+    assert delta.abs().min() > 1e-9
+    torch.testing.assert_close(delta.sign(), torch.tensor(pattern, dtype=F64).expand_as(delta))
+    # the collective is unchanged: the torque command redistributes thrust
+    torch.testing.assert_close(delta.sum(-1), torch.zeros_like(delta[..., 0]), rtol=0, atol=1e-12)
