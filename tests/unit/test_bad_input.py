@@ -226,3 +226,27 @@ def test_actions_that_overflow_the_env_dtype_are_rejected():
     env.reset(seed=0)
     huge = np.full(env.action_space.shape, 1e300)
     rejects_action(env, ValueError, "NaN or inf", huge, "step_physical")
+
+
+def test_configs_are_frozen():
+    """Config dataclasses are frozen (issue 2, DESIGN.md section 4): no mutation after build."""
+    import dataclasses
+
+    from diffaero_envs.dynamics import DynamicsConfig
+    from diffaero_envs.scene.obstacles import OUTDOOR
+    from diffaero_envs.sensors.camera import CameraConfig
+
+    env = make_vec("pmc", num_envs=2)
+    oa = gym.make_vec(
+        "DiffAero/ObstacleAvoidance-v0", num_envs=1, vectorization_mode="vector_entry_point"
+    )
+    for config, field in (
+        (env.core.config, "dt"),
+        (oa.unwrapped.core.config, "camera_height"),
+        (DynamicsConfig(), "alpha"),
+        (CameraConfig(), "max_range"),
+        (OUTDOOR, "n_boxes"),
+    ):
+        assert dataclasses.is_dataclass(config)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(config, field, 1)
