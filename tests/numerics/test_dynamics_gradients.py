@@ -348,3 +348,42 @@ def test_param_overrides_validated(name):
     params = model.sample_params(torch.Generator().manual_seed(0), 100, 1, torch.device("cpu"), F64)
     values = getattr(params, param)
     assert values.min() >= 0.5 and values.max() <= 0.6
+
+
+# Randomization table of SPEC.md 3.5 and 4.1, an independent copy: name -> (default, low, high).
+SPEC_RANGES = {
+    ("pmc", ()): {
+        "drag": (0.375, 0.30, 0.45), "lag_rate": (2.6, 2.5, 2.7), "ema_factor": (0.1, 0.08, 0.12),
+        "max_acc_xy": (20, 10, 20), "max_acc_z": (40, 25, 40),
+    },
+    ("pmd", ()): {
+        "drag": (0.375, 0.30, 0.45), "lag_rate": (2.6, 2.6, 2.6), "ema_factor": (0.1, 0.08, 0.12),
+        "max_acc_xy": (20, 10, 20), "max_acc_z": (40, 25, 40),
+    },
+    ("quad", ()): {
+        "mass": (1.0, 0.8, 1.2), "arm_length": (0.15, 0.10, 0.20),
+        "yaw_torque_coef": (0.0133, 0.010, 0.0166), "inertia_xy": (0.01, 0.008, 0.012),
+        "inertia_z": (0.02, 0.015, 0.025), "drag_xy": (0.6, 0.5, 0.7), "drag_z": (0.6, 0.5, 0.7),
+    },
+    ("quad", (("dynamics_preset", "crazyflie2"),)): {
+        "mass": (0.027, 0.025, 0.032), "arm_length": (0.0397, 0.0357, 0.0437),
+        "yaw_torque_coef": (0.0251266, 0.0201, 0.0302), "inertia_xy": (1.4e-5, 1.12e-5, 1.68e-5),
+        "inertia_z": (2.17e-5, 1.74e-5, 2.60e-5), "drag_xy": (5.563e-3, 4.45e-3, 6.68e-3),
+        "drag_z": (6.249e-3, 5.00e-3, 7.50e-3),
+    },
+    ("simple_quad", (("drag", True), ("rate_tau", 0.05))): {
+        "thrust_gain": (1.0, 0.833, 1.25), "drag": (0.6, 0.5, 0.7), "rate_tau": (0.05, 0.04, 0.06),
+    },
+}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "key", list(SPEC_RANGES), ids=lambda k: k[0] + "".join(str(v) for v in k[1])
+)
+def test_parameter_table_matches_the_spec(key):
+    name, options = key
+    model = make_dynamics(name, DynamicsConfig(**dict(options)))
+    specs = {k: (v.default, v.low, v.high) for k, v in model.param_specs.items()}
+    assert set(specs) == set(SPEC_RANGES[key])
+    for param, want in SPEC_RANGES[key].items():
+        assert specs[param] == pytest.approx(want, rel=1e-3), param
