@@ -330,3 +330,46 @@ def test_starts_fill_the_start_box(preset):
         assert u.min() < 0.01 and u.max() > 0.99
         assert u.mean().item() == pytest.approx(0.5, abs=0.02)
         assert u.var().item() == pytest.approx(1 / 12, abs=0.005)
+
+
+_OUTDOOR = {
+    "n_spheres": 9, "n_boxes": 21, "n_cylinders": 0, "half_size": (25.0, 25.0),
+    "height_scale": 0.25, "sphere_radii": (0.6, 1.0, 1.4, 1.8), "box_lengths": (0.6, 0.8, 1.0, 1.2),
+    "box_heights": (10, 11, 12, 13, 14), "cylinder_radii": (0.3, 0.4, 0.5, 0.6),
+    "cylinder_heights": (10, 11, 12, 13, 14), "box_tilt_deg": 15.0, "sigma_min": 6.0,
+    "sigma_max": 7.0, "safety": 1.7, "room": False,
+}  # fmt: skip
+# The scene table of SPEC.md 7.3, an independent copy (clearance is a package choice).
+SPEC_SCENES = {
+    "outdoor": _OUTDOOR,
+    "outdoor_mixed": {**_OUTDOOR, "n_spheres": 10, "n_boxes": 10, "n_cylinders": 10},
+    "room": {
+        "n_spheres": 4, "n_boxes": 8, "n_cylinders": 0, "half_size": (3.0, 7.0),
+        "height_scale": 0.25, "sphere_radii": (0.1, 0.2, 0.3, 0.4),
+        "box_lengths": (0.1, 0.2, 0.3, 0.4, 0.5), "box_heights": (3, 4),
+        "cylinder_radii": (0.1, 0.15, 0.2, 0.25), "cylinder_heights": (3, 4),
+        "box_tilt_deg": 15.0, "sigma_min": 1.0, "sigma_max": 1.5, "safety": 1.0, "room": True,
+    },
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("preset", list(SPEC_SCENES))
+def test_scene_presets_match_the_spec_table(preset):
+    spec = dataclasses.asdict(PRESETS[preset])
+    for name, want in SPEC_SCENES[preset].items():
+        assert spec[name] == pytest.approx(want), name
+
+
+def test_task_defaults_per_scene():
+    """r_drone 0.2 / 0.14 m and v_max U[3, 6] / U[2, 4] for outdoor / room (SPEC.md 7.3)."""
+    import gymnasium as gym
+
+    for env_id, r, v in (
+        ("DiffAero/ObstacleAvoidance-v0", 0.2, (3.0, 6.0)),
+        ("DiffAero/ObstacleAvoidanceRoom-v0", 0.14, (2.0, 4.0)),
+    ):
+        env = gym.make_vec(env_id, num_envs=256, vectorization_mode="vector_entry_point")
+        task, ts = env.unwrapped.core.task, env.unwrapped.core.task_state
+        assert task.r_drone == r
+        v_max = ts.v_max
+        assert v_max.min() >= v[0] and v_max.max() <= v[1] and v_max.std() > 0.4
