@@ -449,3 +449,21 @@ def test_imu_biases_restart_at_zero_in_reset_rows_only():
     # the reset rows read the fresh hover reading R_mᵀ (0, 0, g), ω = 0
     torch.testing.assert_close(obs[mask, -6:], after.reading[mask, 0])
     torch.testing.assert_close(obs[mask, -6:].norm(dim=-1), torch.full((2,), 9.81, dtype=F64))
+
+
+def test_mount_rotation_composes_after_the_body_attitude():
+    """Ray directions d = R R_mount d_s (SPEC.md 5.2): a nose-down mount on a drone yawed 90°
+    looks along RotZ(90°) RotY(0.3) e1 = (0, cos 0.3, −sin 0.3); the other order looks level."""
+    cam = DepthCamera(CameraConfig(normalize=False, max_range=10.0), "cpu", F64)
+    axis = (0.0, math.cos(0.3), -math.sin(0.3))
+    scene = wall_scene(500.0, extra_spheres=[(tuple(4.0 * a for a in axis), 0.4)])
+    mount = quat_to_rotmat(quat_from_euler_zyx(torch.tensor([0.0, 0.3, 0.0], dtype=F64)))
+    img = render(cam, scene, rpy=(0.0, 0.0, math.pi / 2), mount=mount.view(1, 1, 3, 3))[0]
+    hit = (img < 10.0).nonzero().double()
+    assert len(hit) > 0
+    # the sphere sits on the optical axis: centred in the image (row 4, between columns 7 and 8)
+    assert hit[:, 0].mean().item() == pytest.approx(4.0) and hit[:, 1].mean().item() == 7.5
+    # the two central rays are atan(tan(43°)/15) off the axis: t = 4 cos θ − sqrt(r² − 16 sin² θ)
+    theta = math.atan(math.tan(math.radians(43.0)) / 15)
+    t = 4 * math.cos(theta) - math.sqrt(0.4**2 - 16 * math.sin(theta) ** 2)
+    assert img.min().item() == pytest.approx(t, abs=1e-9)
