@@ -467,3 +467,38 @@ def test_mount_rotation_composes_after_the_body_attitude():
     theta = math.atan(math.tan(math.radians(43.0)) / 15)
     t = 4 * math.cos(theta) - math.sqrt(0.4**2 - 16 * math.sin(theta) ** 2)
     assert img.min().item() == pytest.approx(t, abs=1e-9)
+
+
+@pytest.mark.parametrize("dynamics", DYNAMICS)
+def test_env_imu_reads_the_model_acceleration(dynamics):
+    """In the env, acc = Rᵀ (a − g_vec) with a = a_total, except pmd, whose a_total counts drag
+    twice: its IMU uses (v' − v)/dt (SPEC.md 3.3); gyro = ω (point masses: the attitude rate)."""
+    env = gym.make_vec(
+        "DiffAero/PositionControl-v0",
+        num_envs=4,
+        dynamics=dynamics,
+        dtype="float64",
+        imu_in_obs=True,
+        imu_noise=False,
+        imu_bias_walk=False,
+        imu_mount_error_deg=0.0,
+    )
+    env.reset(seed=2)
+    core = env.unwrapped.core
+    gen = torch.Generator().manual_seed(5)
+    for _ in range(3):
+        v_before = core.state.velocity.clone()
+        a = torch.rand(env.action_space.shape, generator=gen, dtype=F64) * 2 - 1
+        obs, _, term, trunc, _ = env.step(a)
+    assert not (term | trunc).any()
+    s = core.state
+    acc = (s.velocity - v_before) / core.dt if dynamics == "pmd" else s.acc_total
+    gravity = torch.tensor([0.0, 0.0, -9.81], dtype=F64)
+    rot = quat_to_rotmat(s.quat)
+    want = (rot.transpose(-1, -2) @ (acc - gravity).unsqueeze(-1)).squeeze(-1)[:, 0]
+    torch.testing.assert_close(obs[:, -6:-3], want)
+    if dynamics == "pmd":  # the difference to a_total is the doubled drag, well above noise
+        other = (rot.transpose(-1, -2) @ (s.acc_total - gravity).unsqueeze(-1)).squeeze(-1)
+        assert (other[:, 0] - want).abs().max() > 1e-3
+    if s.body_rate is not None:
+        torch.testing.assert_close(obs[:, -3:], s.body_rate[:, 0])
