@@ -260,6 +260,6 @@ class DepthCamera:
             return torch.add(1.0, t, alpha=-1.0 / cfg.max_range).clamp_min_(0.0)
         else:
             value = self.metric(scene, origin, rot)
-        if cfg.normalize:
-            return torch.add(1.0, value, alpha=-1.0 / cfg.max_range)
+        if cfg.normalize:  # clamped: 1 − R·(1/R) rounds below 0 for "no return" pixels
+            return torch.add(1.0, value, alpha=-1.0 / cfg.max_range).clamp_min_(0.0)
         return value

@@ -605,3 +605,29 @@ def test_arrival_truncates_with_success_and_height_bound():
         core.state, core.state, core.task_state, torch.zeros(2, dtype=torch.long)
     )
     assert not out.truncated.any()
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"camera_depth_mode": "z", "camera_height": 16, "camera_width": 16},
+        {"camera_noise_std": 0.05, "camera_dropout": 0.1},
+        {"camera_normalize": False, "camera_max_range": 8.0},
+    ],
+    ids=["z", "noise", "metric"],
+)
+def test_check_env_camera_variants(options):
+    """The issue's flat camera overrides: observations stay inside their spaces (no-return pixels
+    of normalized z-mode / noisy images used to read −1e−8, below the Box(0, 1) bound)."""
+    env = gym.make(OA, sensor="camera", **options)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+    assert [str(w.message) for w in caught] == []
+    venv = make(n=4, seed=1, **options)
+    obs, _ = venv.reset(seed=1)
+    space = venv.single_observation_space["perception"]
+    with torch.no_grad():
+        for _ in range(3):
+            assert space.contains(obs["perception"][0].numpy())
+            obs, *_ = venv.step(torch.zeros(4, 3))

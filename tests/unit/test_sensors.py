@@ -502,3 +502,38 @@ def test_env_imu_reads_the_model_acceleration(dynamics):
         assert (other[:, 0] - want).abs().max() > 1e-3
     if s.body_rate is not None:
         torch.testing.assert_close(obs[:, -3:], s.body_rate[:, 0])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+@pytest.mark.parametrize(
+    "options",
+    [{"depth_mode": "z"}, {"noise_std": 0.05}, {"depth_mode": "z", "noise_std": 0.05}, {}],
+    ids=["z", "noise", "z_noise", "range"],
+)
+def test_normalized_images_stay_in_the_unit_interval(options, dtype):
+    """Normalized output 1 − value/max_range ∈ [0, 1] (SPEC.md 5.3): pixels with no return read
+    exactly 0, in every depth mode and with noise (1 − R·(1/R) rounds below 0 otherwise)."""
+    cam = DepthCamera(CameraConfig(**options), "cpu", dtype)
+    scene = wall_scene(4.0)  # the corners see nothing within 5 m
+    scene = type(scene)(**{k: (v.to(dtype) if v.is_floating_point() else v)
+                           for k, v in vars(scene).items()})  # fmt: skip
+    q = torch.tensor([1.0, 0, 0, 0], dtype=dtype).view(1, 1, 4)
+    noise = torch.stack(
+        (torch.randn(1, 1, 9, 16, dtype=dtype), torch.ones(1, 1, 9, 16, dtype=dtype))
+    )
+    img = cam.render(
+        scene, torch.zeros(1, 1, 3, dtype=dtype), quat_to_rotmat(q),
+        torch.eye(3, dtype=dtype).view(1, 1, 3, 3), noise,
+    )  # fmt: skip
+    assert img.min() >= 0.0 and img.max() <= 1.0
+    if options.get("depth_mode") != "z":
+        assert img[0, 0, 0, 0] == 0.0  # the corner ray has no return
+    far = wall_scene(50.0)
+    far = type(far)(
+        **{k: (v.to(dtype) if v.is_floating_point() else v) for k, v in vars(far).items()}
+    )
+    empty = cam.render(
+        far, torch.zeros(1, 1, 3, dtype=dtype), quat_to_rotmat(q),
+        torch.eye(3, dtype=dtype).view(1, 1, 3, 3), noise,
+    )  # fmt: skip
+    assert torch.all(empty == 0.0)
