@@ -189,3 +189,41 @@ def test_checker_rejects_bad_steps_argument():
 
 def test_check_vector_env_float64():
     check_vector_env(make_vec("pmc", num_envs=4, dtype="float64"), steps=4)
+
+
+@pytest.mark.parametrize(
+    ("env_id", "kw"),
+    [(ENV_ID, {"dynamics": d}) for d in DYNAMICS]
+    + [("DiffAero/ObstacleAvoidance-v0", {}), ("DiffAero/RacingDepth-v0", {})],
+    ids=DYNAMICS + ["oa", "racing_depth"],
+)
+def test_one_world_view_equals_the_batched_env(env_id, kw):
+    """``gym.make`` is the one-env batched env with numpy at the boundary (DESIGN.md section 4):
+    same seed and actions give the same observations, rewards and flags (float32 numpy)."""
+    import numpy as np
+
+    one = gym.make(env_id, max_episode_steps=12, **kw)
+    vec = gym.make_vec(env_id, num_envs=1, vectorization_mode="vector_entry_point",
+                       max_episode_steps=12, **kw)  # fmt: skip
+    o1, _ = one.reset(seed=3)
+    ov, _ = vec.reset(seed=3)
+    rng = np.random.default_rng(0)
+
+    def leaves(obs):
+        return obs.values() if isinstance(obs, dict) else [obs]
+
+    for t in range(16):  # across the time limit: the one-world view does not autoreset
+        for x, y in zip(leaves(o1), leaves(ov), strict=True):
+            assert isinstance(x, np.ndarray) and x.dtype == np.float32
+            np.testing.assert_array_equal(x, y[0].numpy())
+        a = rng.uniform(-1, 1, one.action_space.shape).astype(np.float32)
+        o1, r1, te1, tr1, _ = one.step(a)
+        ov, rv, tev, trv, info = vec.step(torch.as_tensor(a)[None])
+        assert isinstance(r1, float) and r1 == rv[0].item()
+        assert (te1, tr1) == (bool(tev[0]), bool(trv[0]))
+        if te1 or tr1:
+            assert t == 11 or te1  # the time limit of 12 steps
+            for x, y in zip(leaves(o1), leaves(info["final_obs"]), strict=True):
+                np.testing.assert_array_equal(x, y[0].detach().numpy())
+            o1, _ = one.reset(seed=4)
+            ov, _ = vec.reset(seed=4)
