@@ -145,7 +145,8 @@ def plot(payload: dict[str, Any], path: Path) -> None:
         if ax.lines:
             ax.legend(fontsize=8)
     fig.suptitle(
-        f"PPO on PositionControl (pmc), deterministic evaluation — {payload['machine']}",
+        f"PPO on {payload.get('task', 'PositionControl')} (pmc, reward_preset='rl'), "
+        f"deterministic evaluation — {payload['machine']}",
         fontsize=9,
     )
     fig.tight_layout()
