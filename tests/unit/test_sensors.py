@@ -537,3 +537,18 @@ def test_normalized_images_stay_in_the_unit_interval(options, dtype):
         torch.eye(3, dtype=dtype).view(1, 1, 3, 3), noise,
     )  # fmt: skip
     assert torch.all(empty == 0.0)
+
+
+def test_imu_mounting_error_ranges():
+    """Mounting error R_m = ZYX of roll, pitch, yaw each ~ U[±2°] (SPEC.md 4.1, 5.6)."""
+    u = torch.rand(3, 4000, 1, dtype=F64, generator=torch.Generator().manual_seed(0))
+    mount = initial_imu_state(ImuConfig(), u, randomize=True).mount
+    pitch = torch.asin(-mount[..., 2, 0])
+    yaw = torch.atan2(mount[..., 1, 0], mount[..., 0, 0])
+    roll = torch.atan2(mount[..., 2, 1], mount[..., 2, 2])
+    for angle in (roll, pitch, yaw):
+        assert angle.abs().max().item() <= math.radians(2.0) + 1e-12
+        assert angle.abs().max().item() > math.radians(2.0) * 0.95
+        assert angle.std().item() == pytest.approx(math.radians(4.0) / math.sqrt(12), rel=0.05)
+    fixed = initial_imu_state(ImuConfig(), u, randomize=False).mount
+    assert torch.equal(fixed, torch.eye(3, dtype=F64).expand_as(fixed))
