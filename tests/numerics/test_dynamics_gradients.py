@@ -387,3 +387,34 @@ def test_parameter_table_matches_the_spec(key):
     assert set(specs) == set(SPEC_RANGES[key])
     for param, want in SPEC_RANGES[key].items():
         assert specs[param] == pytest.approx(want, rel=1e-3), param
+
+
+@pytest.mark.parametrize("name", ["pmc", "pmd", "quad"])
+def test_velocity_ema_gradient_is_the_ema_of_decayed_velocity_gradients(name):
+    """vel_ema does not pass through G_α itself (SPEC.md 3.1): it is the EMA of the decayed
+    post-step velocities, so ∂ē_k/∂a_0 = Σ_j f (1 − f)^{k−j} e^{−α j dt} ∂v_j/∂a_0|_{α=0}."""
+    k = 5
+    kw = {"action_frame": "world"} if name in ("pmc", "pmd") else {}
+    decayed, params = build(name, randomize=False, **kw)
+    plain, _ = build(name, alpha=0.0, randomize=False, **kw)
+    f = 0.1  # f_ema with randomization off
+    state = random_state(decayed, params)
+    gen = torch.Generator().manual_seed(3)
+    actions = [random_action(decayed, params, gen) for _ in range(k)]
+    weights = torch.randn(first_param(params).shape + (3,), generator=gen, dtype=F64)
+
+    def grads(model, field):
+        a0 = actions[0].clone().requires_grad_()
+        s, out = state, []
+        for a in [a0, *actions[1:]]:
+            s = model.step(s, a, params)
+            out.append((getattr(s, field) * weights).sum())
+        return [torch.autograd.grad(x, a0, retain_graph=True)[0] for x in out]
+
+    v0 = grads(plain, "velocity")  # ∂v_j/∂a_0 without decay, j = 1..k
+    ema = grads(decayed, "vel_ema")[-1]
+    # the EMA starts from the given vel_ema (no graph to a_0), so only the v_j terms remain
+    want = sum(f * (1 - f) ** (k - j) * math.exp(-decayed.alpha * j * DT) * v0[j - 1]
+               for j in range(1, k + 1))  # fmt: skip
+    assert want.norm() > 1e-6
+    torch.testing.assert_close(ema, want, rtol=1e-10, atol=1e-14)
