@@ -552,3 +552,29 @@ def test_imu_mounting_error_ranges():
         assert angle.std().item() == pytest.approx(math.radians(4.0) / math.sqrt(12), rel=0.05)
     fixed = initial_imu_state(ImuConfig(), u, randomize=False).mount
     assert torch.equal(fixed, torch.eye(3, dtype=F64).expand_as(fixed))
+
+
+def test_point_mass_gyro_across_the_heading_wrap():
+    """ω = Log(q_tᶜ ⊗ q_{t+1}) / dt with the relative quaternion standardized to w ≥ 0
+    (SPEC.md 3.4): a 0.2° heading step across ±180° reads 0.2°/dt, not a −2π turn; identity
+    reads exactly 0."""
+    from diffaero_envs.math.rotations import quat_from_yaw
+    from diffaero_envs.sensors.imu import body_rate
+
+    class S:
+        body_rate = None
+
+        def __init__(self, yaw):
+            self.quat = quat_from_yaw(torch.tensor([[yaw]], dtype=F64))
+
+    dt = 1.0 / 30.0
+    step = math.radians(0.2)
+    rate = body_rate(S(math.pi - step / 2), S(-math.pi + step / 2), dt)
+    torch.testing.assert_close(rate[0, 0], torch.tensor([0.0, 0.0, step / dt], dtype=F64))
+    # q and −q are the same attitude: the standardized step is still +0.2°
+    prev, post = S(0.3), S(0.3 + step)
+    post.quat = -post.quat
+    torch.testing.assert_close(
+        body_rate(prev, post, dt)[0, 0, 2], torch.tensor(step / dt, dtype=F64)
+    )
+    assert torch.equal(body_rate(prev, prev, dt), torch.zeros(1, 1, 3, dtype=F64))
