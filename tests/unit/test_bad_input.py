@@ -250,3 +250,22 @@ def test_configs_are_frozen():
         assert dataclasses.is_dataclass(config)
         with pytest.raises(dataclasses.FrozenInstanceError):
             setattr(config, field, 1)
+
+
+@pytest.mark.parametrize(
+    "env_id", ["DiffAero/ObstacleAvoidance-v0", "DiffAero/Racing-v0", "DiffAero/RacingDepth-v0"]
+)
+def test_bad_actions_leave_other_tasks_untouched(env_id, generator):
+    """The same validation guards the obstacle and racing tasks (scene, images, gates)."""
+    e = gym.make_vec(env_id, num_envs=N, vectorization_mode="vector_entry_point", seed=0)
+    e.reset(seed=0)
+    core = e.unwrapped.core
+    shape = e.action_space.shape
+    with torch.no_grad():
+        e.step(torch.rand(shape, generator=generator) * 2 - 1)
+    env = type("Env", (), {"core": core, "step": e.step})()  # what rejects_action needs
+    bad = torch.zeros(shape)
+    bad[2, 0] = float("nan")
+    assert "[2]" in rejects_action(env, ValueError, "NaN or inf", bad)
+    rejects_action(env, ValueError, "shape", torch.zeros(shape[0], shape[1] + 1))
+    rejects_action(env, TypeError, "action", torch.zeros(shape, dtype=torch.int64))
