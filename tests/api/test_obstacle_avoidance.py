@@ -631,3 +631,25 @@ def test_check_env_camera_variants(options):
         for _ in range(3):
             assert space.contains(obs["perception"][0].numpy())
             obs, *_ = venv.step(torch.zeros(4, 3))
+
+
+def test_reset_seed_replays_noisy_sensors_and_autoresets():
+    """reset(seed) alone fixes the trajectory (SPEC.md 4.2, 12.11): depth noise, dropout, IMU
+    noise and autoreset scenes come from the env's generator, whatever the construction seed."""
+
+    def rollout(ctor_seed, seed):
+        env = make(n=4, seed=ctor_seed, camera_noise_std=0.05, camera_dropout=0.1,
+                   imu_in_obs=True, max_episode_steps=4)  # fmt: skip
+        obs, _ = env.reset(seed=seed)
+        out = [obs["perception"].clone(), obs["state"].clone()]
+        gen = torch.Generator().manual_seed(0)
+        with torch.no_grad():
+            for _ in range(9):  # two autoresets
+                obs, r, *_ = env.step(torch.rand(4, 3, generator=gen) * 2 - 1)
+                out += [obs["perception"].clone(), obs["state"].clone(), r.clone()]
+        return out
+
+    a, b = rollout(1, 7), rollout(2, 7)
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+    c = rollout(1, 8)
+    assert not torch.equal(a[0], c[0]) and not torch.equal(a[-3], c[-3])
