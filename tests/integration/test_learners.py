@@ -276,3 +276,22 @@ def test_learning_benchmark_smoke(tmp_path: Path) -> None:
     assert steps == [8 * 32 * i for i in range(len(steps))]
     assert all(0.0 <= p["success_rate"] <= 1.0 for p in run["curve"])
     assert stem.with_suffix(".png").stat().st_size > 1000
+
+
+def test_learning_benchmark_step_budget_and_run_metadata(tmp_path: Path) -> None:
+    """``--budget-steps`` stops at the env-step budget; each run records load and config."""
+    import json
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "learning.py"
+    stem = tmp_path / "learning"
+    cmd = [sys.executable, str(script), "--algos", "bptt", "--num-envs", "8", "--budget-s", "600"]
+    cmd += ["--budget-steps", "512", "--no-early-stop", "--eval-every", "1", "--eval-episodes", "8"]
+    cmd += ["--rollout-steps", "32", "--save-dir", str(tmp_path), "--out", str(stem)]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    (run,) = json.loads(stem.with_suffix(".json").read_text())["runs"]
+    assert [p["env_steps"] for p in run["curve"]] == [0, 256, 512]
+    assert run["learner_config"]["rollout_steps"] == 32 and run["loadavg_1min"]["max"] >= 0
+    assert (tmp_path / "bptt_pmc.pt").stat().st_size > 1000
