@@ -211,3 +211,25 @@ def test_point_mass_heading_follows_align_yaw(dynamics, align_yaw):
     torch.testing.assert_close(
         body_z(q), s.thrust_acc[:, 0] / s.thrust_acc[:, 0].norm(dim=-1, keepdim=True)
     )
+
+
+@pytest.mark.parametrize("dynamics", ["pmc", "quad"])
+def test_last_action_is_zero_after_every_reset(dynamics):
+    """last_action_in_obs appends the last normalized action, zero after a reset (SPEC.md 7.1):
+    after reset(), after a same-step autoreset (final_obs keeps it) and in masked-reset rows."""
+    env = make_vec(dynamics, num_envs=4, seed=0, last_action_in_obs=True, max_episode_steps=2)
+    obs, _ = env.reset(seed=0)
+    width = env.single_action_space.shape[0]
+    assert torch.all(obs[:, -width:] == 0)
+    a = torch.linspace(-0.6, 0.6, 4 * width).view(4, width)
+    obs, *_ = env.step(a)
+    assert torch.equal(obs[:, -width:], a)
+    obs, _, _, truncated, info = env.step(a)
+    assert truncated.all() and torch.all(obs[:, -width:] == 0)
+    assert torch.equal(info["final_obs"][:, -width:].detach(), a)
+    env = make_vec(dynamics, num_envs=4, seed=0, last_action_in_obs=True, autoreset=False)
+    env.reset(seed=0)
+    env.step(a)
+    mask = torch.tensor([True, False, True, False])
+    obs, _ = env.reset(options={"reset_mask": mask})
+    assert torch.all(obs[mask, -width:] == 0) and torch.equal(obs[~mask, -width:], a[~mask])
