@@ -378,3 +378,23 @@ def test_reset_returns_detached_obs_and_state(dynamics, obs_with_grad, generator
     obs, info = env.reset()
     assert not obs.requires_grad and not info["state"].requires_grad
     assert torch.equal(obs, env.get_obs()) and torch.equal(info["state"], env.get_state())
+
+
+@pytest.mark.parametrize("dynamics", DYNAMICS)
+def test_dt_override_reaches_the_dynamics_and_the_time_limit(dynamics):
+    """dt = 0.02 s: max_steps = round(20 / 0.02) = 1000, and one free-fall step (no drag) drops
+    ½ g dt² with v_z = −g dt (SPEC.md 2.3, 12.1)."""
+    drag = {"drag": 0.0} if dynamics in POINT_MASS else {"drag_xy": 0.0, "drag_z": 0.0}
+    kw = {} if dynamics == "simple_quad" else {"dynamics_params": drag}
+    env = make_vec(dynamics, num_envs=3, seed=0, dt=0.02, dtype="float64", randomize=False, **kw)
+    assert env.core.max_steps == 1000 and env.core.dt == 0.02
+    env.reset(seed=0)
+    p0 = env.core.state.position.clone()
+    # the thrust state of a point mass lags: start it at zero so the action is the acceleration
+    if dynamics in POINT_MASS:
+        env.core.state = dataclasses.replace(env.core.state, thrust_acc=torch.zeros_like(p0))
+    env.step_physical(zero_physical(env))
+    dz = env.core.state.position[..., 2] - p0[..., 2]
+    torch.testing.assert_close(dz, torch.full_like(dz, -0.5 * 9.81 * 0.02**2), rtol=0, atol=1e-12)
+    vz = env.core.state.velocity[..., 2]
+    torch.testing.assert_close(vz, torch.full_like(vz, -9.81 * 0.02), rtol=0, atol=1e-12)
