@@ -398,3 +398,20 @@ def test_dt_override_reaches_the_dynamics_and_the_time_limit(dynamics):
     torch.testing.assert_close(dz, torch.full_like(dz, -0.5 * 9.81 * 0.02**2), rtol=0, atol=1e-12)
     vz = env.core.state.velocity[..., 2]
     torch.testing.assert_close(vz, torch.full_like(vz, -9.81 * 0.02), rtol=0, atol=1e-12)
+
+
+def test_integrator_and_substeps_reach_the_dynamics():
+    """integrator="euler", n_substeps=2: free fall after k steps is z = −g h² M(M−1)/2 with
+    M = 2k sub-steps of h = dt/2 (SPEC.md 2.3, 12.1), not the exact RK4 −½ g (k dt)²."""
+    env = make_vec("pmc", num_envs=2, seed=0, dtype="float64", randomize=False,
+                   integrator="euler", n_substeps=2, dynamics_params={"drag": 0.0})  # fmt: skip
+    env.reset(seed=0)
+    p0 = env.core.state.position.clone()
+    env.core.state = dataclasses.replace(env.core.state, thrust_acc=torch.zeros_like(p0))
+    h = DT / 2
+    for k in range(1, 4):
+        env.step_physical(zero_physical(env))
+        m = 2 * k
+        dz = env.core.state.position[..., 2] - p0[..., 2]
+        want = torch.full_like(dz, -9.81 * h**2 * m * (m - 1) / 2)
+        torch.testing.assert_close(dz, want, rtol=0, atol=1e-12)
