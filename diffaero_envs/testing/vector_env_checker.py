@@ -13,8 +13,9 @@ batched, torch-native vector envs of this package (and of user tasks built on it
   and ``reset(options={"reset_mask": m})`` resets only the masked rows);
 * seeding (equal seeds give equal trajectories under equal actions, a different seed differs);
 * no reused buffers (tensors returned by consecutive calls never share storage);
-* detach behaviour (``obs`` and ``info["state"]`` are detached, ``info["diff_reward"]`` carries a
-  graph to earlier actions, ``env.detach()`` cuts it).
+* detach behaviour (``obs`` and ``info["state"]`` are detached unless ``obs_with_grad``, a
+  ``"perception"`` entry always, ``info["diff_reward"]`` carries a graph to earlier actions,
+  ``env.detach()`` cuts it).
 
 Every violation raises ``AssertionError`` with a message that names the check and the value.
 """
@@ -33,6 +34,8 @@ from gymnasium.vector import AutoresetMode
 from torch import Tensor
 
 __all__ = ["check_vector_env"]
+
+PERCEPTION = "['perception']"  # leaf name of a Dict observation's sensor image (_leaves)
 
 
 def check_vector_env(
@@ -397,9 +400,12 @@ def _check_gradients(env: Any, seed: int, obs_with_grad: bool) -> None:
             "info['diff_reward'] does not require grad under an action that requires grad",
         )
         for name, x in _leaves(obs):
+            # Rendered perception is never differentiable (SPEC.md 5.2, 7.3): detached even
+            # with obs_with_grad; every other leaf carries the graph exactly when asked to.
+            expected = obs_with_grad and name != PERCEPTION
             _require(
-                x.requires_grad == obs_with_grad,
-                f"step obs{name}.requires_grad is {x.requires_grad}, expected {obs_with_grad} "
+                x.requires_grad == expected,
+                f"step obs{name}.requires_grad is {x.requires_grad}, expected {expected} "
                 f"(obs_with_grad={obs_with_grad})",
             )
         if "state" in info:

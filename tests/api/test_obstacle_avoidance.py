@@ -653,3 +653,46 @@ def test_reset_seed_replays_noisy_sensors_and_autoresets():
     assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
     c = rollout(1, 8)
     assert not torch.equal(a[0], c[0]) and not torch.equal(a[-3], c[-3])
+
+
+@pytest.mark.parametrize("sensor", ["camera", "relpos"])
+def test_check_vector_env_with_obs_with_grad(sensor):
+    """obs_with_grad=True: the state entry carries the graph, the perception never does."""
+    env = make(n=4, sensor=sensor, obs_with_grad=True, max_episode_steps=5)
+    check_vector_env(env, seed=0, steps=8)
+
+
+def test_checker_rejects_a_differentiable_perception():
+    class GradPerception(gym.vector.VectorEnv):
+        def __init__(self):
+            self.inner = make(n=4, obs_with_grad=True, max_episode_steps=5)
+            for name in (
+                "num_envs",
+                "device",
+                "single_observation_space",
+                "observation_space",
+                "single_action_space",
+                "action_space",
+                "single_state_space",
+                "state_space",
+                "max_episode_steps",
+                "metadata",
+                "autoreset_mode",
+            ):
+                setattr(self, name, getattr(self.inner, name))  # fmt: skip
+
+        def reset(self, *, seed=None, options=None):
+            return self.inner.reset(seed=seed, options=options)
+
+        def detach(self):
+            self.inner.detach()
+
+        def step(self, actions):
+            obs, *rest = self.inner.step(actions)
+            if actions.requires_grad:  # a graph-carrying perception
+                obs = dict(obs, perception=obs["perception"] + 0 * actions.sum())
+            return (obs, *rest)
+
+    message = r"obs\['perception'\]\.requires_grad is True, expected False \(obs_with_grad=True\)"
+    with pytest.raises(AssertionError, match=message):
+        check_vector_env(GradPerception(), seed=0, steps=8, obs_with_grad=True)

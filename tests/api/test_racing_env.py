@@ -226,3 +226,11 @@ def test_depth_variant_conforms(dynamics):
         **strategy,
     )
     check_vector_env(venv, seed=0, steps=8)
+
+
+def test_depth_variant_with_obs_with_grad_conforms():
+    venv = gym.make_vec(
+        "DiffAero/RacingDepth-v0", num_envs=4, vectorization_mode="vector_entry_point",
+        obs_with_grad=True, max_episode_steps=5,
+    )  # fmt: skip
+    check_vector_env(venv, seed=0, steps=8)
