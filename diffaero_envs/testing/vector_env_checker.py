@@ -402,7 +402,7 @@ def _check_gradients(env: Any, seed: int, obs_with_grad: bool) -> None:
         for name, x in _leaves(obs):
             # Rendered perception is never differentiable (SPEC.md 5.2, 7.3): detached even
             # with obs_with_grad; every other leaf carries the graph exactly when asked to.
-            expected = obs_with_grad and name != PERCEPTION
+            expected = obs_with_grad and not name.endswith(PERCEPTION)
             _require(
                 x.requires_grad == expected,
                 f"step obs{name}.requires_grad is {x.requires_grad}, expected {expected} "
