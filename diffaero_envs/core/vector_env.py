@@ -39,8 +39,18 @@ class DiffAeroVectorEnv(VectorEnv):
     render_envs = 8  # render() draws the first this-many worlds (one frame each)
 
     def __init__(
-        self, task_cls: type[Task], env_id: str = "", render_mode: str | None = None, **kwargs: Any
+        self,
+        task_cls: type[Task],
+        env_id: str = "",
+        render_mode: str | None = None,
+        to_numpy: bool = False,
+        **kwargs: Any,
     ) -> None:
+        if not isinstance(to_numpy, bool):
+            raise TypeError(f"to_numpy must be True or False, got {to_numpy!r}")
+        # to_numpy=True: numpy at the boundary for numpy-only libraries (SPEC.md section 8);
+        # actions may then be numpy arrays, and every returned value is detached numpy.
+        self.to_numpy = to_numpy
         modes = list(task_cls.render_modes)
         if render_mode is not None and render_mode not in modes:
             raise ValueError(
@@ -80,11 +90,18 @@ class DiffAeroVectorEnv(VectorEnv):
         out = self.core.reset(seed=seed, options=options)
         if self._renderer is not None:
             self._renderer.record()
-        return out
+        return to_numpy_tree(out) if self.to_numpy else out
 
     def step(self, actions: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
-        """Step all envs with normalized actions ``[N, act_dim]`` (``[N, A, act_dim]``)."""
-        out = self.core.step(actions)
+        """Step all envs with normalized actions ``[N, act_dim]`` (``[N, A, act_dim]``).
+
+        With ``to_numpy=True`` the values come back as numpy arrays (no graph).
+        """
+        if self.to_numpy:
+            with torch.no_grad():
+                out = to_numpy_tree(self.core.step(actions))
+        else:
+            out = self.core.step(actions)
         if self._renderer is not None:
             self._renderer.record()
         return out
@@ -126,3 +143,14 @@ class DiffAeroVectorEnv(VectorEnv):
 
     def close_extras(self, **kwargs: Any) -> None:
         """Nothing to release: all state is tensors."""
+
+
+def to_numpy_tree(tree: Any) -> Any:
+    """Tensors of a nested tuple/dict structure as detached numpy arrays (other leaves kept)."""
+    if isinstance(tree, Tensor):
+        return tree.detach().cpu().numpy()
+    if isinstance(tree, dict):
+        return {k: to_numpy_tree(v) for k, v in tree.items()}
+    if isinstance(tree, tuple):
+        return tuple(to_numpy_tree(v) for v in tree)
+    return tree

@@ -9,6 +9,7 @@ from __future__ import annotations
 import warnings
 
 import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 from conftest import DYNAMICS, ENV_ID, make_vec
@@ -227,3 +228,25 @@ def test_one_world_view_equals_the_batched_env(env_id, kw):
                 np.testing.assert_array_equal(x, y[0].detach().numpy())
             o1, _ = one.reset(seed=4)
             ov, _ = vec.reset(seed=4)
+
+
+def test_to_numpy_vector_env_returns_numpy_equal_to_the_torch_env():
+    """``make_vec(..., to_numpy=True)``: numpy in and out, the same values as the torch env."""
+    kw = dict(num_envs=3, seed=4, dynamics="pmc", randomize=False)
+    np_env = gym.make_vec("DiffAero/PositionControl-v0", to_numpy=True, **kw)
+    torch_env = gym.make_vec("DiffAero/PositionControl-v0", **kw)
+    obs_np, info_np = np_env.reset(seed=4)
+    obs_t, _ = torch_env.reset(seed=4)
+    assert isinstance(obs_np, np.ndarray) and isinstance(info_np["state"], np.ndarray)
+    np.testing.assert_array_equal(obs_np, obs_t.numpy())
+    assert np_env.observation_space.contains(obs_np)
+    action = np.random.default_rng(0).uniform(-1, 1, (3, 3)).astype(np.float32)
+    out_np = np_env.step(action)
+    out_t = torch_env.step(torch.as_tensor(action))
+    for got, want in zip(out_np[:4], out_t[:4], strict=True):
+        assert isinstance(got, np.ndarray)
+        np.testing.assert_array_equal(got, want.detach().numpy())
+    assert isinstance(out_np[4]["diff_reward"], np.ndarray)
+    assert isinstance(out_np[4]["episode"]["return"], np.ndarray)
+    with pytest.raises(TypeError, match="to_numpy"):
+        gym.make_vec("DiffAero/PositionControl-v0", num_envs=1, to_numpy="yes")
