@@ -71,6 +71,12 @@ def _example(library: str) -> ModuleType:
     return module
 
 
+TASKS = {
+    "sb3": "DiffAero/PositionControl-v0",
+    "rsl_rl": "DiffAero/PositionControl-v0",
+    "torchrl": "DiffAero/PositionControl-v0",
+    "torchrl_mappo": "DiffAero/MultiAgentPositionControl-v0 (4 agents)",
+}
 TARGETS = {"sb3": 0.95, "rsl_rl": 0.95, "torchrl": 0.95, "torchrl_mappo": 0.80}
 
 
@@ -194,6 +200,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for library in args.libraries:
         print(f"== {library}: {args.time_budget:.0f} s of training", flush=True)
         res = run_library(library, args, Path(args.logdir))
+        res["task"] = TASKS[library]
         res["git_sha"] = sha
         res["options"] = vars(args)
         results.append(res)
@@ -214,7 +221,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         results = sorted(kept + results, key=lambda r: LIBRARIES.index(r["library"]))
     payload = {
         "benchmark": "learning_rl",
-        "task": "DiffAero/PositionControl-v0",
+        "task": " / ".join(sorted({r.get("task", TASKS[r["library"]]) for r in results})),
         "dynamics": "pmc",
         "machine": machine_name(),
         "torch_threads": torch.get_num_threads(),

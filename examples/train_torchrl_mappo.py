@@ -58,6 +58,29 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+class WithOwnBlocks(nn.Module):
+    """Prepends agent i's own target velocity and target offset, appends its one-hot index.
+
+    The observation lists every agent's target velocity (first ``3n`` values) and every target
+    relative to the observer (last ``3n``) in agent order without marking the observer's entry;
+    a shared actor would otherwise have to work out which entry is its own. ``[..., A, D + 6 + A]``.
+    """
+
+    def __init__(self, n_agents: int) -> None:
+        super().__init__()
+        self.n = n_agents
+        self.register_buffer("eye", torch.eye(n_agents))
+        self.register_buffer("idx", torch.arange(n_agents))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """``[own target_vel, own p* − p, obs, e_i]`` per agent i."""
+        n, i = self.n, self.idx
+        own_tvel = obs[..., : 3 * n].unflatten(-1, (n, 3))[..., i, i, :]
+        own_target = obs[..., -3 * n :].unflatten(-1, (n, 3))[..., i, i, :]
+        onehot = self.eye.to(obs.dtype).expand(*obs.shape[:-1], -1)
+        return torch.cat([own_tvel, own_target, obs, onehot], dim=-1)
+
+
 class StateCritic(nn.Module):
     """Centralized critic: the global state ``[N, S]`` -> one value per agent ``[N, A, 1]``."""
 
@@ -99,8 +122,9 @@ def build(args: argparse.Namespace) -> tuple[Any, Any, Any]:
     act_dim = env.full_action_spec["agents", "action"].shape[-1]
     state_dim = env.observation_spec["state"].shape[-1]
     net = nn.Sequential(
+        WithOwnBlocks(args.n_agents).to(args.device),
         MultiAgentMLP(
-            obs_dim,
+            obs_dim + 6 + args.n_agents,
             2 * act_dim,
             args.n_agents,
             centralized=False,
