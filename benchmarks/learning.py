@@ -150,7 +150,7 @@ def plot(payload: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     for run in payload["runs"]:
         label = f"{run['algorithm']} / {run['dynamics']}"
-        if run.get("dynamics_preset") not in (None, "default"):
+        if run.get("dynamics_preset"):
             label += f" ({run['dynamics_preset']})"
         steps = [p["env_steps"] for p in run["curve"]]
         times = [p["time_s"] for p in run["curve"]]
