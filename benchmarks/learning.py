@@ -131,6 +131,7 @@ def run_one(args: argparse.Namespace, algo: str, dynamics: str) -> dict:
         "env": args.env,
         "dynamics": dynamics,
         "dynamics_preset": kwargs.get("dynamics_preset"),
+        "num_envs": args.num_envs,
         "learner_config": learner.config.to_dict(),
         "loadavg_1min": {"mean": round(sum(load) / len(load), 2), "max": round(max(load), 2)},
         "curve": curve,
@@ -148,10 +149,13 @@ def plot(payload: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    env_counts = {run.get("num_envs") for run in payload["runs"]}
     for run in payload["runs"]:
         label = f"{run['algorithm']} / {run['dynamics']}"
         if run.get("dynamics_preset"):
             label += f" ({run['dynamics_preset']})"
+        if len(env_counts) > 1:
+            label += f", {run.get('num_envs')} envs"
         steps = [p["env_steps"] for p in run["curve"]]
         times = [p["time_s"] for p in run["curve"]]
         success = [p["success_rate"] for p in run["curve"]]
