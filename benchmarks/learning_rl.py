@@ -142,8 +142,10 @@ def plot(payload: dict[str, Any], path: Path) -> None:
             xs = [0] + [p[x_key] for p in res["curve"]]
             ys = [res["before"][y_key]] + [p[y_key] for p in res["curve"]]
             ax.plot(xs, ys, marker="o", ms=3, label=res["library"])
-        if y_key == "success_rate":
-            ax.axhline(0.95, color="grey", ls="--", lw=0.8)  # single-agent target (MAPPO: 0.8)
+        if y_key == "success_rate":  # the targets (single-agent 0.95, MAPPO 0.8)
+            targets = {r.get("target", TARGETS.get(r["library"], 0.95)) for r in payload["results"]}
+            for target in targets:
+                ax.axhline(target, color="grey", ls="--", lw=0.8)
             ax.set_ylim(-0.05, 1.05)
         ax.set_xlabel(x_label)
         ax.set_ylabel(y_label)
