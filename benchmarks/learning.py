@@ -150,12 +150,15 @@ def plot(payload: dict, path: Path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     env_counts = {run.get("num_envs") for run in payload["runs"]}
+    rates = {run.get("learner_config", {}).get("actor_lr") for run in payload["runs"]}
     for run in payload["runs"]:
         label = f"{run['algorithm']} / {run['dynamics']}"
         if run.get("dynamics_preset"):
             label += f" ({run['dynamics_preset']})"
         if len(env_counts) > 1:
             label += f", {run.get('num_envs')} envs"
+        if len(rates) > 1:
+            label += f", lr {run.get('learner_config', {}).get('actor_lr'):g}"
         steps = [p["env_steps"] for p in run["curve"]]
         times = [p["time_s"] for p in run["curve"]]
         success = [p["success_rate"] for p in run["curve"]]
