@@ -78,6 +78,8 @@ ALLOWED: dict[tuple[str, str, str], tuple[int | None, str]] = {
     # The one-world numpy view (gym.make) converts to numpy and Python scalars by design: its
     # step/reset are the numpy boundary, one world on the CPU.
     ("core/single_env.py", "*", "*"): (None, "numpy boundary of the one-world view"),
+    # make_vec(..., to_numpy=True) converts at the boundary by request (SPEC.md 8).
+    ("core/vector_env.py", "to_numpy_tree", "*"): (None, "opt-in numpy boundary (to_numpy)"),
     # The one-world PettingZoo view (num_envs=None) converts each step to numpy and Python
     # scalars by design; its batched extension stays scanned.
     ("core/parallel_env.py", "DiffAeroParallelEnv._world_out", "*"): (None, "numpy boundary"),
