@@ -123,7 +123,7 @@ class BatchedEnv:
             a = a.unsqueeze(1)
         if self.config.clip_actions:
             a = a.clamp(-1.0, 1.0)
-        u = self.action_low + self.action_scale * (a + 1.0)
+        u = torch.addcmul(self.action_low, self.action_scale, a + 1.0)  # low + scale (a + 1)
         return self._advance(u, a)
 
     def step_physical(self, action: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
@@ -133,7 +133,8 @@ class BatchedEnv:
         )
         if not self.multi_agent:
             u = u.unsqueeze(1)
-        a = (u - self.action_low) / self.action_scale - 1.0
+        # The normalized action is only observed (last_action_in_obs); skip it otherwise.
+        a = (u - self.action_low) / self.action_scale - 1.0 if self.config.last_action_in_obs else u
         return self._advance(u, a)
 
     def rescale_action(self, action: Tensor) -> Tensor:
@@ -239,7 +240,7 @@ class BatchedEnv:
             state = tree_where(mask, new_state, state)
             task_state = tree_where(mask, new_task_state, task_state)
             task_state = task.after_reset(state, task_state, mask)  # e.g. first images
-            counters = tree_where(mask, _Counters.zeros_like(counters), counters)
+            counters = counters.zeroed_where(mask)
             obs = task.observe(state, task_state, counters.last_action)
             priv = task.privileged_state(state, task_state)
             return state, params, task_state, counters, obs, priv
@@ -430,11 +431,14 @@ class _Counters:
             last,
         )
 
-    @staticmethod
-    def zeros_like(c: _Counters) -> _Counters:
-        """Zeros shaped like ``c``."""
-        last = None if c.last_action is None else torch.zeros_like(c.last_action)
-        return _Counters(torch.zeros_like(c.step_count), torch.zeros_like(c.episode_return), last)
+    def zeroed_where(self, mask: Tensor) -> _Counters:
+        """These counters with the rows of ``mask`` ``[N]`` zeroed (fresh episodes)."""
+        last = self.last_action
+        if last is not None:
+            last = last.masked_fill(mask.view(-1, *([1] * (last.dim() - 1))), 0.0)
+        return _Counters(
+            self.step_count.masked_fill(mask, 0), self.episode_return.masked_fill(mask, 0.0), last
+        )
 
 
 class _StepResult(NamedTuple):

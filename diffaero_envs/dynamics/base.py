@@ -133,6 +133,7 @@ def tree_where(mask: Tensor, new: T, old: T) -> T:
     scene inside a task state) are merged field by field.
     """
     out = {}
+    views: dict[int, Tensor] = {}  # mask viewed per field rank: one view op per rank, not field
     for f in dataclasses.fields(old):
         a, b = getattr(new, f.name), getattr(old, f.name)
         if b is None:
@@ -141,7 +142,9 @@ def tree_where(mask: Tensor, new: T, old: T) -> T:
         if dataclasses.is_dataclass(b):
             out[f.name] = tree_where(mask, a, b)
             continue
-        m = mask.view(mask.shape[0], *([1] * (b.dim() - 1)))
+        m = views.get(b.dim())
+        if m is None:
+            m = views[b.dim()] = mask.view(mask.shape[0], *([1] * (b.dim() - 1)))
         out[f.name] = torch.where(m, a, b)
     return type(old)(**out)
 
