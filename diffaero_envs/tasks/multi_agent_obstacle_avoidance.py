@@ -46,7 +46,7 @@ from diffaero_envs.scene.obstacles import (
     start_from_noise,
 )
 from diffaero_envs.sensors.relpos import relative_positions
-from diffaero_envs.tasks.base import StepOutcome, safe_norm, weighted_sum
+from diffaero_envs.tasks.base import StepOutcome, safe_norm
 from diffaero_envs.tasks.obstacle_avoidance import (
     VEL_BOUND,
     ObstacleAvoidance,
@@ -569,38 +569,21 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
     ) -> StepOutcome:
         """Collisions (obstacles, planes, agents), truncations, both channels; renders."""
         ts = task_state
-        offset = state.position - ts.target
-        dist_g = safe_norm(offset)
-        dist_t = dist_g.detach()
-        tvel = -offset.detach() / (dist_t / ts.v_max).clamp_min(1.0).unsqueeze(-1)
+        dist_g, dist_t, tvel = self.target_geometry(state.position, ts)
         nearest, dist = self.geometry(ts.scene, state.position)
         d_near, d_dist = drone_offsets(self.pairs, state.position, self.r_drone)
         p = state.position.detach()
-        px, py, pz = p.unbind(-1)
         ground = ts.scene.ground_z.unsqueeze(1)
-        hit = (pz - self.r_drone < ground) | self.collisions(p)  # [N, n]
+        hit = (p[..., 2] - self.r_drone < ground) | self.collisions(p)  # [N, n]
         if self.n_obstacles:  # a scene may have no obstacles at all
             hit = hit | (dist.amin(-1) < self.r_drone)
-        terminated = hit.any(-1)
-        half = ts.half_size.unsqueeze(1)
-        height = self.spec.height_scale * half
-        out = (px.abs() > 1.5 * half) | (py.abs() > 1.5 * half) | (pz.abs() > height)
-        arrived = (dist_t < self.config.arrive_radius).all(-1)
-        now = step_count.to(self.dtype) * self.dt
-        arrive_time = torch.where(arrived & (ts.arrive_time <= 0), now, ts.arrive_time)
-        waited = arrived & (now > arrive_time + self.config.wait_before_truncate)
-        truncated = ((step_count >= self.max_steps) | waited | out.any(-1)) & ~terminated
-        success = arrived & truncated
-
+        terminated, truncated, success, arrived, arrive_time = self.episode_end(
+            ts, p, dist_t, hit, step_count
+        )
         all_near = torch.cat((nearest, d_near), dim=2)  # the other drones count in `oa`
         all_dist = torch.cat((dist, d_dist), dim=2)
         terms = self.terms(state, dist_g, tvel, all_near, all_dist, ts.target)
-        terms["coll"] = hit.to(self.dtype)
-        if self.point_mass:
-            terms["arrive"] = (~arrived).to(self.dtype).unsqueeze(-1).expand_as(hit)
-        loss = weighted_sum(terms, self.loss_weights)
-        detached = {k: v.detach() for k, v in terms.items()}
-        reward = self.reward_constant - weighted_sum(detached, self.reward_weights)
+        loss, reward, detached = self.channels(terms, hit, arrived)
         perception = ts.perception
         if self.sensor is not None:
             perception = self.render(ts.scene, state.position, state.quat, ts.mount, ts.noise)

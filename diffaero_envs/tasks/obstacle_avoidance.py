@@ -490,20 +490,25 @@ class ObstacleAvoidance(Task):
             terms["jerk"] = safe_norm(state.body_rate)
         return terms
 
-    def evaluate(
-        self, prev_state: Any, state: Any, task_state: ObstacleAvoidanceState, step_count: Tensor
-    ) -> StepOutcome:
-        """Collisions, truncations and both reward channels; renders the post-step image."""
-        ts = task_state
-        offset = state.position - ts.target
+    def target_geometry(
+        self, position: Tensor, ts: ObstacleAvoidanceState
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """``(‖p − p*‖ with graph, detached, target velocity (detached))``, ``[N, A(, 3)]``."""
+        offset = position - ts.target
         dist_g = safe_norm(offset)
         dist_t = dist_g.detach()
         tvel = -offset.detach() / (dist_t / ts.v_max).clamp_min(1.0).unsqueeze(-1)
-        nearest, dist = self.geometry(ts.scene, state.position)
-        p = state.position.detach()
+        return dist_g, dist_t, tvel
+
+    def episode_end(
+        self, ts: ObstacleAvoidanceState, p: Tensor, dist_t: Tensor, hit: Tensor, step_count: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """``(terminated, truncated, success, arrived [N], arrive_time)`` (SPEC.md 7.1, 7.3).
+
+        ``hit`` ``[N, A]`` terminates the world; leaving the scene bounds truncates it; arrival
+        needs every agent within ``arrive_radius`` of its target.
+        """
         px, py, pz = p.unbind(-1)
-        ground = ts.scene.ground_z.unsqueeze(1)
-        hit = (dist.amin(-1) < self.r_drone) | (pz - self.r_drone < ground)  # [N, A]
         terminated = hit.any(-1)
         half = ts.half_size.unsqueeze(1)
         height = self.spec.height_scale * half
@@ -513,15 +518,35 @@ class ObstacleAvoidance(Task):
         arrive_time = torch.where(arrived & (ts.arrive_time <= 0), now, ts.arrive_time)
         waited = arrived & (now > arrive_time + self.config.wait_before_truncate)
         truncated = ((step_count >= self.max_steps) | waited | out.any(-1)) & ~terminated
-        success = arrived & truncated
+        return terminated, truncated, arrived & truncated, arrived, arrive_time
 
-        terms = self.terms(state, dist_g, tvel, nearest, dist, ts.target)
+    def channels(
+        self, terms: dict[str, Tensor], hit: Tensor, arrived: Tensor
+    ) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        """Add ``coll`` (and point-mass ``arrive``); return ``(loss, reward, detached terms)``."""
         terms["coll"] = hit.to(self.dtype)
         if self.point_mass:
             terms["arrive"] = (~arrived).to(self.dtype).unsqueeze(-1).expand_as(hit)
         loss = weighted_sum(terms, self.loss_weights)
         detached = {k: v.detach() for k, v in terms.items()}
         reward = self.reward_constant - weighted_sum(detached, self.reward_weights)
+        return loss, reward, detached
+
+    def evaluate(
+        self, prev_state: Any, state: Any, task_state: ObstacleAvoidanceState, step_count: Tensor
+    ) -> StepOutcome:
+        """Collisions, truncations and both reward channels; renders the post-step image."""
+        ts = task_state
+        dist_g, dist_t, tvel = self.target_geometry(state.position, ts)
+        nearest, dist = self.geometry(ts.scene, state.position)
+        p = state.position.detach()
+        ground = ts.scene.ground_z.unsqueeze(1)
+        hit = (dist.amin(-1) < self.r_drone) | (p[..., 2] - self.r_drone < ground)  # [N, A]
+        terminated, truncated, success, arrived, arrive_time = self.episode_end(
+            ts, p, dist_t, hit, step_count
+        )
+        terms = self.terms(state, dist_g, tvel, nearest, dist, ts.target)
+        loss, reward, detached = self.channels(terms, hit, arrived)
         perception = ts.perception
         if self.sensor is not None:
             perception = _render_region(self, ts, state.position, state.quat)
