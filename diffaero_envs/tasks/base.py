@@ -16,6 +16,7 @@ from torch import Tensor
 
 from diffaero_envs.core.config import EnvConfig
 from diffaero_envs.dynamics.base import DynamicsModel
+from diffaero_envs.math.rotations import quat_body_z, rotate_z_cs
 
 NORM_EPS_SQ = 1e-12  # squared-norm floor: keeps d‖x‖/dx finite at x = 0
 
@@ -169,6 +170,29 @@ def target_velocity(position: Tensor, target: Tensor, v_max: Tensor) -> Tensor:
     delta = (target - position).detach()
     scale = (safe_norm(delta) / v_max).clamp_min(1.0)
     return delta / scale.unsqueeze(-1)
+
+
+def own_state_observation(
+    state: Any, tvel: Tensor, last_action: Tensor | None, local: bool, point_mass: bool
+) -> Tensor:
+    """``[target velocity, z_B | q, v (, last action)]`` ``[N, A, D]`` (SPEC.md 7.2, 7.3).
+
+    In the local layout the vectors are rotated into the yaw frame; point masses show z_B
+    (local) or q (world) without gradient, quadrotors q with its graph.
+    """
+    quat = state.quat
+    if local:
+        c, s = state.yaw_cos_sin()
+        tvel, vel = rotate_z_cs(c, -s, tvel), rotate_z_cs(c, -s, state.velocity)
+    else:
+        vel = state.velocity
+    middle = quat  # quadrotors: q with its graph
+    if point_mass:  # z_B (world) in the local layout, q (no gradient) in the world one
+        middle = quat_body_z(quat.detach()) if local else quat.detach()
+    parts = [tvel, middle, vel]
+    if last_action is not None:
+        parts.append(last_action)
+    return torch.cat(parts, dim=-1)
 
 
 def weighted_sum(terms: dict[str, Tensor], weights: dict[str, float]) -> Tensor:

@@ -584,24 +584,10 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
         all_dist = torch.cat((dist, d_dist), dim=2)
         terms = self.terms(state, dist_g, tvel, all_near, all_dist, ts.target)
         loss, reward, detached = self.channels(terms, hit, arrived)
-        perception = ts.perception
-        if self.sensor is not None:
-            perception = self.render(ts.scene, state.position, state.quat, ts.mount, ts.noise)
-        new_state = dataclasses.replace(
-            ts, arrive_time=arrive_time, nearest=nearest.contiguous(), dist=dist,
-            perception=perception,
+        return self.outcome(
+            state, ts, (loss, reward, terms, detached), (terminated, truncated, success),
+            arrive_time, nearest, dist, tvel,
         )  # fmt: skip
-        return StepOutcome(
-            loss,
-            reward,
-            terms,
-            detached,
-            terminated,
-            truncated,
-            success,
-            new_state,
-            cache={"target_vel": tvel},
-        )
 
 
 def _refresh_formation_rows(

@@ -38,7 +38,7 @@ from torch import Tensor
 
 from diffaero_envs.core.config import EnvConfig, check_positive, check_range
 from diffaero_envs.dynamics.base import DynamicsModel, tree_map
-from diffaero_envs.math.rotations import quat_body_z, quat_to_rotmat, rotate_z_cs, stack_last
+from diffaero_envs.math.rotations import quat_to_rotmat, stack_last
 from diffaero_envs.scene.obstacles import (
     PRESETS,
     Scene,
@@ -56,6 +56,7 @@ from diffaero_envs.sensors.relpos import RELPOS_BOUND, relative_positions
 from diffaero_envs.tasks.base import (
     StepOutcome,
     Task,
+    own_state_observation,
     safe_norm,
     smooth_l1_of_norm,
     squared_norm,
@@ -439,20 +440,9 @@ class ObstacleAvoidance(Task):
     ) -> dict[str, Tensor]:
         """``{"state": [N, A, D], "perception": ...}`` (SPEC.md 7.3)."""
         tvel = self.target_velocity(state, task_state) if cache is None else cache["target_vel"]
-        quat = state.quat
-        if self.local:
-            c, s = state.yaw_cos_sin()
-            tvel, vel = rotate_z_cs(c, -s, tvel), rotate_z_cs(c, -s, state.velocity)
-        else:
-            vel = state.velocity
-        if self.point_mass:  # z_B (world) in the local layout, q (no gradient) in the world one
-            middle = quat_body_z(quat.detach()) if self.local else quat.detach()
-        else:
-            middle = quat
-        parts = [tvel, middle, vel]
-        if self.config.last_action_in_obs:
-            parts.append(last_action)
-        return {"state": torch.cat(parts, dim=-1), "perception": self.perception(state, task_state)}
+        last = last_action if self.config.last_action_in_obs else None
+        own = own_state_observation(state, tvel, last, self.local, self.point_mass)
+        return {"state": own, "perception": self.perception(state, task_state)}
 
     def privileged_state(self, state: Any, task_state: ObstacleAvoidanceState) -> Tensor:
         """``[perception, nearest − p (3M), p* − p, q, v, a_total | ω]`` (SPEC.md 7.3)."""
@@ -547,6 +537,27 @@ class ObstacleAvoidance(Task):
         )
         terms = self.terms(state, dist_g, tvel, nearest, dist, ts.target)
         loss, reward, detached = self.channels(terms, hit, arrived)
+        return self.outcome(
+            state, ts, (loss, reward, terms, detached), (terminated, truncated, success),
+            arrive_time, nearest, dist, tvel,
+        )  # fmt: skip
+
+    def outcome(
+        self,
+        state: Any,
+        ts: ObstacleAvoidanceState,
+        channels: tuple,
+        flags: tuple[Tensor, Tensor, Tensor],
+        arrive_time: Tensor,
+        nearest: Tensor,
+        dist: Tensor,
+        tvel: Tensor,
+    ) -> StepOutcome:
+        """Render the post-step image and pack the step's :class:`StepOutcome`.
+
+        ``channels = (loss, reward, terms, detached terms)``, ``flags = (terminated, truncated,
+        success)``.
+        """
         perception = ts.perception
         if self.sensor is not None:
             perception = _render_region(self, ts, state.position, state.quat)
@@ -557,17 +568,7 @@ class ObstacleAvoidance(Task):
             dist=dist,
             perception=perception,
         )
-        return StepOutcome(
-            loss,
-            reward,
-            terms,
-            detached,
-            terminated,
-            truncated,
-            success,
-            new_state,
-            cache={"target_vel": tvel},
-        )
+        return StepOutcome(*channels, *flags, new_state, cache={"target_vel": tvel})
 
     def make_renderer(self, core: Any, render_mode: str) -> Any:
         """A chase-camera renderer of env 0 (``render_mode="rgb_array"``)."""

@@ -11,15 +11,14 @@ from torch import Tensor
 
 from diffaero_envs.core.config import EnvConfig, check_positive, check_range
 from diffaero_envs.math.rotations import (
-    quat_body_z,
     quat_to_euler_zyx,
-    rotate_z_cs,
     soa_zeros,
     stack_last,
 )
 from diffaero_envs.tasks.base import (
     StepOutcome,
     Task,
+    own_state_observation,
     safe_norm,
     smooth_l1_of_norm,
     squared_norm,
@@ -157,20 +156,8 @@ class PositionControl(Task):
             tvel = target_velocity(state.position, task_state.target, task_state.v_max)
         else:
             tvel = cache["target_vel"]
-        quat = state.quat
-        if self.local:
-            c, s = state.yaw_cos_sin()
-            tvel, vel = rotate_z_cs(c, -s, tvel), rotate_z_cs(c, -s, state.velocity)
-        else:
-            vel = state.velocity
-        if self.point_mass:  # z_B (world) in the local layout, q (no gradient) in the world one
-            middle = quat_body_z(quat.detach()) if self.local else quat.detach()
-        else:
-            middle = quat
-        parts = [tvel, middle, vel]
-        if self.config.last_action_in_obs:
-            parts.append(last_action)
-        return torch.cat(parts, dim=-1)
+        last = last_action if self.config.last_action_in_obs else None
+        return own_state_observation(state, tvel, last, self.local, self.point_mass)
 
     def privileged_state(self, state, task_state: PositionControlState) -> Tensor:
         """``[p* − p, q, v, a_total | ω]`` (13); p and q detached (SPEC.md 7.2)."""
