@@ -71,6 +71,21 @@ def git_sha() -> str:
         return "unknown"
 
 
+def parse_overrides(items: list[str]) -> dict:
+    """``key=value`` learner-config overrides; values are read as JSON (else kept as text)."""
+    out = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set expects key=value, got {item!r}")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        out[key.replace("-", "_")] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
 def run_one(args: argparse.Namespace, algo: str, dynamics: str) -> dict:
     """Train one learner and return its curve."""
     import gymnasium as gym
@@ -94,6 +109,7 @@ def run_one(args: argparse.Namespace, algo: str, dynamics: str) -> dict:
         overrides["rollout_steps"] = args.rollout_steps
     if args.actor_lr:
         overrides["actor_lr"] = args.actor_lr
+    overrides.update(parse_overrides(args.set or []))
     learner = ALGORITHMS[algo](env, seed=args.seed, progress=False, log_interval=10, **overrides)
     per_chunk = learner.steps_per_iteration * args.eval_every
     untrained = learner.evaluate(eval_env, args.eval_episodes, seed=7)
@@ -200,6 +216,13 @@ def main() -> None:
     p.add_argument("--encoder", default=None, help="actor encoder (default: cnn with images)")
     p.add_argument("--rollout-steps", type=int, default=None, help="override T")
     p.add_argument("--actor-lr", type=float, default=None, help="override the actor lr")
+    p.add_argument(
+        "--set",
+        nargs="+",
+        metavar="KEY=VALUE",
+        help="learner-config overrides, values as JSON, e.g. --set encoder=rcnn "
+        "actor_lr_schedule=linear hidden_sizes=[512,256]",
+    )
     p.add_argument("--eval-every", type=int, default=10, help="iterations between evals")
     p.add_argument("--eval-episodes", type=int, default=128)
     p.add_argument("--target", type=float, default=0.99)

@@ -57,6 +57,8 @@ from diffaero_envs.learners.rollout import (
 
 __all__ = ["Learner", "LearnerConfig", "Rollout", "evaluate_policy", "map_obs", "stack_obs"]
 
+LR_SCHEDULES = ("constant", "linear", "cosine")
+
 Callback = Callable[["Learner", "dict[str, float] | None"], "bool | None"]
 
 
@@ -68,6 +70,11 @@ class LearnerConfig:
         rollout_steps: T, env steps per rollout; gradients are truncated at each rollout.
         actor_lr: Adam learning rate of the actor.
         actor_grad_clip: global gradient-norm clip of the actor (``None``: off).
+        lr_schedule: ``"constant"``, or ``"linear"`` / ``"cosine"`` annealing of every
+            learning rate (actor and critic) from its configured value to
+            ``lr_final_ratio`` times it over ``lr_schedule_steps`` env steps, then held.
+        lr_schedule_steps: env steps of the annealing (needed unless ``"constant"``).
+        lr_final_ratio: learning-rate factor at the end of the annealing.
         stochastic: tanh-Gaussian actor (``True``) or deterministic ``tanh`` actor.
         entropy_weight: ``w_H`` of the entropy term (stochastic actors only).
         encoder: actor encoder, one of ``"mlp"``, ``"cnn"``, ``"rnn"``, ``"rcnn"``.
@@ -86,6 +93,9 @@ class LearnerConfig:
     rollout_steps: int = 32
     actor_lr: float = 1e-3
     actor_grad_clip: float | None = 1.0
+    lr_schedule: str = "constant"
+    lr_schedule_steps: int | None = None
+    lr_final_ratio: float = 0.0
     stochastic: bool = False
     entropy_weight: float = 0.0
     encoder: str = "mlp"
@@ -112,6 +122,17 @@ class LearnerConfig:
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
         if self.entropy_weight < 0:
             raise ValueError(f"entropy_weight must be >= 0, got {self.entropy_weight}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        steps = self.lr_schedule_steps
+        if self.lr_schedule != "constant" and (
+            isinstance(steps, bool) or not isinstance(steps, int) or steps < 1
+        ):
+            raise ValueError(
+                f"lr_schedule {self.lr_schedule!r} needs lr_schedule_steps >= 1, got {steps!r}"
+            )
+        if not 0.0 <= self.lr_final_ratio <= 1.0:
+            raise ValueError(f"lr_final_ratio must be in [0, 1], got {self.lr_final_ratio}")
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
         object.__setattr__(self, "adam_betas", tuple(float(b) for b in self.adam_betas))
 
@@ -206,7 +227,28 @@ class Learner:
 
     def _adam(self, params: Any, lr: float) -> torch.optim.Adam:
         c = self.config
-        return torch.optim.Adam(params, lr=lr, betas=c.adam_betas, eps=c.adam_eps)
+        optim = torch.optim.Adam(params, lr=lr, betas=c.adam_betas, eps=c.adam_eps)
+        for group in optim.param_groups:
+            group["base_lr"] = lr  # the scheduled rate is base_lr · lr_factor()
+        return optim
+
+    def lr_factor(self, env_steps: int | None = None) -> float:
+        """The learning-rate factor of ``lr_schedule`` at ``env_steps`` (default: now)."""
+        c = self.config
+        if c.lr_schedule == "constant":
+            return 1.0
+        done = min(1.0, (self.env_steps if env_steps is None else env_steps) / c.lr_schedule_steps)
+        shape = 1.0 - done if c.lr_schedule == "linear" else 0.5 * (1.0 + math.cos(math.pi * done))
+        return c.lr_final_ratio + (1.0 - c.lr_final_ratio) * shape
+
+    def _apply_lr_schedule(self) -> None:
+        """Set every optimizer's rate to its configured value times :meth:`lr_factor`."""
+        if self.config.lr_schedule == "constant":
+            return
+        factor = self.lr_factor()
+        for optim in self.optimizers().values():
+            for group in optim.param_groups:
+                group["lr"] = group["base_lr"] * factor
 
     def _build(self, generator: torch.Generator) -> None:
         """Build the learner's other networks and optimizers (critics)."""
@@ -258,6 +300,7 @@ class Learner:
         start, steps0 = time.perf_counter(), self.env_steps
         try:
             for i in range(iterations):
+                self._apply_lr_schedule()
                 self._acc.add(self.update())
                 self.iteration += 1
                 self.env_steps += self.steps_per_iteration
@@ -438,7 +481,10 @@ class Learner:
         for k, m in self.modules().items():
             m.load_state_dict(payload["modules"][k])
         for k, o in self.optimizers().items():
+            bases = [g.get("base_lr") for g in o.param_groups]
             o.load_state_dict(payload["optimizers"][k])
+            for group, base in zip(o.param_groups, bases, strict=True):
+                group["base_lr"] = base  # this config's rates (a checkpoint may predate them)
         self.generator.set_state(payload["generator"])
         self.iteration = int(payload["counters"]["iteration"])
         self.env_steps = int(payload["counters"]["env_steps"])

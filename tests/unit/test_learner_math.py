@@ -299,3 +299,45 @@ def test_centralized_critic_uses_team_units() -> None:
     assert ro.losses.shape == (2, 3, 2) and ro.entropy.shape == (2, 3, 2)
     team = SHA2C(env, rollout_steps=2, progress=False)._rollout()
     assert team.rewards.shape == (2, 3) and team.entropy.shape == (2, 3)
+
+
+# ----------------------------------------------------------------------------------------------
+# learning-rate schedule
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("schedule", ["linear", "cosine"])
+def test_lr_schedule_anneals_every_optimizer_then_holds(schedule: str) -> None:
+    from diffaero_envs.testing.point_reach import PointReachEnv
+
+    env = PointReachEnv(num_envs=4, max_steps=4, seed=0)
+    per_iter = 4 * 2  # N · T
+    learner = SHA2C(
+        env, rollout_steps=2, hidden_sizes=(8,), critic_hidden_sizes=(8,), progress=False,
+        actor_lr=1e-3, critic_lr=3e-3, lr_schedule=schedule, lr_schedule_steps=4 * per_iter,
+        lr_final_ratio=0.1,
+    )  # fmt: skip
+    assert learner.lr_factor(0) == pytest.approx(1.0)
+    assert learner.lr_factor(2 * per_iter) == pytest.approx(0.55)  # halfway: both shapes
+    quarter = 0.75 if schedule == "linear" else 0.5 * (1 + math.cos(math.pi / 4))
+    assert learner.lr_factor(per_iter) == pytest.approx(0.1 + 0.9 * quarter)
+    assert learner.lr_factor(99 * per_iter) == pytest.approx(0.1)
+    rates = []
+    for _ in range(6):
+        learner.learn(per_iter)  # the rate of an update is the factor at its start
+        rates.append((learner.actor_optim.param_groups[0]["lr"],
+                      learner.critic_optim.param_groups[0]["lr"]))  # fmt: skip
+    for i, (actor, critic) in enumerate(rates):
+        factor = learner.lr_factor(i * per_iter)
+        assert actor == pytest.approx(1e-3 * factor) and critic == pytest.approx(3e-3 * factor)
+    assert rates[-1][0] == pytest.approx(1e-4)
+
+
+def test_lr_schedule_config_is_checked() -> None:
+    from diffaero_envs.learners.bptt import BPTTConfig
+
+    with pytest.raises(ValueError, match="lr_schedule_steps"):
+        BPTTConfig(lr_schedule="linear")
+    with pytest.raises(ValueError, match="lr_schedule must be"):
+        BPTTConfig(lr_schedule="step", lr_schedule_steps=10)
+    with pytest.raises(ValueError, match="lr_final_ratio"):
+        BPTTConfig(lr_schedule="linear", lr_schedule_steps=10, lr_final_ratio=2.0)
+    assert BPTTConfig().lr_schedule == "constant"
