@@ -55,7 +55,44 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--lmbda", type=float, default=0.95)
     p.add_argument("--entropy-coef", type=float, default=0.0)
     p.add_argument("--reward-scale", type=float, default=0.1, help="training reward factor")
+    p.add_argument(
+        "--actor-frame",
+        default="yaw",
+        choices=["yaw", "world"],
+        help="frame of the observation vectors the actor sees (yaw: the action frame)",
+    )
+    p.add_argument(
+        "--critic-input",
+        default="obs+state",
+        choices=["obs+state", "state"],
+        help="per agent: its actor input and the global state, or the global state only",
+    )
     return p.parse_args(argv)
+
+
+def yaw_frame(obs: torch.Tensor, n_agents: int) -> torch.Tensor:
+    """The observation ``[..., 12 n + 1 (+ A)]`` with every 3-vector in the agent's yaw frame.
+
+    The multi-agent observation is in the world frame (SPEC.md 7.5), but the point-mass action
+    is a thrust acceleration in the drone's yaw frame (``action_frame="local"``, yaw following
+    ``vel_ema``): with world-frame inputs the actor would have to learn that rotation from q.
+    ``Rz(ψ)ᵀ`` (ψ the yaw of the observed q) is applied to the target velocities, own velocity,
+    relative positions and velocities and target offsets, so the inputs are in the frame the
+    action is read in, as in single-agent Position Control (``obs_frame="local"``).
+    """
+    n = n_agents
+    w, x, y, z = obs[..., 3 * n : 3 * n + 4].unbind(-1)
+    yaw = torch.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    c, s = torch.cos(yaw).unsqueeze(-1), torch.sin(yaw).unsqueeze(-1)
+
+    def rotate(block: torch.Tensor) -> torch.Tensor:
+        v = block.unflatten(-1, (-1, 3))
+        vx, vy, vz = v.unbind(-1)
+        return torch.stack([c * vx + s * vy, c * vy - s * vx, vz], dim=-1).flatten(-2)
+
+    head, quat = obs[..., : 3 * n], obs[..., 3 * n : 3 * n + 4]
+    body, rest = obs[..., 3 * n + 4 : 12 * n + 1], obs[..., 12 * n + 1 :]
+    return torch.cat([rotate(head), quat, rotate(body), rest], dim=-1)
 
 
 class WithOwnBlocks(nn.Module):
@@ -99,6 +136,49 @@ class StateCritic(nn.Module):
         return self.net(state).unsqueeze(-1)
 
 
+def yaw_frame_transform(n_agents: int) -> Any:
+    """A TorchRL transform applying :func:`yaw_frame` to ``("agents", "observation")``."""
+    from torchrl.envs import Transform
+
+    class YawFrame(Transform):
+        def __init__(self) -> None:
+            key = ("agents", "observation")
+            super().__init__(in_keys=[key], out_keys=[key])
+
+        def _apply_transform(self, obs: torch.Tensor) -> torch.Tensor:
+            return yaw_frame(obs, n_agents)
+
+        def _reset(self, tensordict: Any, tensordict_reset: Any) -> Any:
+            return self._call(tensordict_reset)
+
+    return YawFrame()
+
+
+class AgentStateCritic(nn.Module):
+    """Centralized critic with an agent-specific input: ``[own blocks ⊕ obs_i ⊕ e_i, state]``.
+
+    One MLP shared by the agents maps agent i's actor input (:class:`WithOwnBlocks`) and the
+    global state to agent i's value ``[N, A, 1]`` (the agent-specific global state of MAPPO).
+    """
+
+    def __init__(self, obs_dim: int, state_dim: int, n_agents: int, hidden: int) -> None:
+        super().__init__()
+        self.own = WithOwnBlocks(n_agents)
+        self.net = nn.Sequential(
+            nn.Linear(obs_dim + 6 + n_agents + state_dim, hidden),
+            nn.Tanh(),
+            nn.Linear(hidden, hidden),
+            nn.Tanh(),
+            nn.Linear(hidden, 1),
+        )
+
+    def forward(self, obs: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """Per-agent values."""
+        x = self.own(obs)
+        state = state.unsqueeze(-2).expand(*x.shape[:-1], state.shape[-1])
+        return self.net(torch.cat([x, state], dim=-1))
+
+
 def build(args: argparse.Namespace) -> tuple[Any, Any, Any]:
     """The multi-agent TorchRL env, the shared stochastic actor and the centralized critic."""
     from tensordict.nn import NormalParamExtractor, TensorDictModule
@@ -113,7 +193,8 @@ def build(args: argparse.Namespace) -> tuple[Any, Any, Any]:
     # observations and state standardized with the statistics of a short random rollout
     obs_norm = ObservationNorm(in_keys=[("agents", "observation")], standard_normal=True)
     state_norm = ObservationNorm(in_keys=["state"], standard_normal=True)
-    env = TransformedEnv(base, Compose(obs_norm, state_norm))
+    frame = [yaw_frame_transform(args.n_agents)] if args.actor_frame == "yaw" else []
+    env = TransformedEnv(base, Compose(*frame, obs_norm, state_norm))
     obs_norm.init_stats(num_iter=64, reduce_dim=(0, 1, 2), cat_dim=1)
     state_norm.init_stats(num_iter=64, reduce_dim=(0, 1), cat_dim=1)
     for norm in (obs_norm, state_norm):  # constant entries (the box bounds) are not blown up
@@ -149,12 +230,45 @@ def build(args: argparse.Namespace) -> tuple[Any, Any, Any]:
         return_log_prob=True,
         log_prob_key=("agents", "action_log_prob"),
     )
+    if args.critic_input == "state":
+        critic_net = StateCritic(state_dim, args.n_agents, args.hidden)
+        critic_keys = ["state"]
+    else:
+        critic_net = AgentStateCritic(obs_dim, state_dim, args.n_agents, args.hidden)
+        critic_keys = [("agents", "observation"), "state"]
     critic = TensorDictModule(
-        StateCritic(state_dim, args.n_agents, args.hidden).to(args.device),
-        in_keys=["state"],
-        out_keys=[("agents", "state_value")],
+        critic_net.to(args.device), in_keys=critic_keys, out_keys=[("agents", "state_value")]
     )
     return env, actor, critic
+
+
+def direct_gae(estimator: Any, critic: Any) -> Any:
+    """GAE as ``estimator`` computes it, with the critic called directly instead of under vmap.
+
+    TorchRL's GAE evaluates the value network on the batch and on its ``"next"`` entries under
+    ``torch.vmap``, which on the CPU costs several times two plain calls of the agent-wise
+    critic (half the update time); the values are computed here and the estimator (same
+    keys, γ and λ, no value network) only does the recursion.
+    """
+    from torchrl.objectives.value import GAE
+
+    keys = estimator.tensor_keys
+    gae = GAE(gamma=estimator.gamma, lmbda=estimator.lmbda, value_network=None)
+    gae.set_keys(
+        advantage=keys.advantage,
+        value_target=keys.value_target,
+        value=keys.value,
+        reward=keys.reward,
+        done=keys.done,
+        terminated=keys.terminated,
+    )
+
+    def advantage(data: Any) -> Any:
+        critic(data)
+        critic(data.get("next"))
+        return gae(data)
+
+    return advantage
 
 
 def train(args: argparse.Namespace) -> dict[str, Any]:
@@ -189,6 +303,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         terminated=("agents", "terminated"),
     )
     loss_fn.make_value_estimator(ValueEstimators.GAE, gamma=args.gamma, lmbda=args.lmbda)
+    advantage = direct_gae(loss_fn.value_estimator, critic)
     optim, buffer = torchrl_ppo_parts(loss_fn, frames, args)
     writer = SummaryWriter(args.logdir)
     env_kw = env_kwargs(args)
@@ -198,7 +313,9 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             td = TensorDict(
                 {"agents": TensorDict({"observation": obs}, obs.shape[:2])}, obs.shape[:1]
             )
-            return actor(env.transform[0](td))["agents", "action"]
+            for transform in list(env.transform)[:-1]:  # all but the state normalization
+                td = transform(td)
+            return actor(td)["agents", "action"]
 
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             return evaluate(act, args.eval_envs, 10_000 + args.seed, **env_kw)
@@ -216,7 +333,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         data.set(
             ("next", "agents", "reward"), data.get(("next", "agents", "reward")) * args.reward_scale
         )
-        torchrl_ppo_update(data, loss_fn.value_estimator, loss_fn, optim, buffer, args)
+        torchrl_ppo_update(data, advantage, loss_fn, optim, buffer, args)
         bar.update(data.numel())
         writer.add_scalar("train/reward", data["next", "agents", "reward"].mean().item(), steps)
         if args.eval_every and (batch_idx + 1) % args.eval_every == 0:

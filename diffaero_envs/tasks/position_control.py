@@ -324,6 +324,12 @@ MA_WEIGHTS = {
 }
 
 
+# reward_preset="rl" of the multi-agent task: the per-agent positive reward is scaled by
+# 1 − near, near ramping from 0 at MA_RL_NEAR_MARGIN·collision_radius (0.9 m, less than the
+# formation edge 1.2 m) to 1 at collision_radius.
+MA_RL_NEAR_MARGIN = 3.0
+
+
 def observation_gather_index(n: int) -> tuple[list[int], list[int]]:
     """Column indices ``(a, b)`` of the observation gathers (construction time).
 
@@ -404,7 +410,12 @@ class MultiAgentPositionControl(PositionControl):
     ``info["team_reward"]`` and ``info["team_diff_reward"]`` sum over agents.
     ``reward_preset="rl"``: each agent gets the single-agent positive reward (see
     :class:`PositionControl`; no ``coll`` weight: a collision ends the episode and forfeits the
-    rest of it).
+    rest of it) times ``1 − near_i``, a dense, bounded proximity factor: ``near_i`` is 0 while
+    agent i's nearest neighbour is farther than ``3·collision_radius`` (0.9 m, below the 1.2 m
+    formation edge, so the formation itself is not penalized), 1 at ``collision_radius`` and
+    linear between (:data:`MA_RL_NEAR_MARGIN`, :meth:`proximity`). Every step is worth
+    ``[0, C + b]``; closing in on another agent fades the reward to the value of a terminated
+    episode before the collision ends it. ``info["reward_terms"]`` gains ``arrive`` and ``near``.
 
     Starting state: hover at n distinct cells of the lattice, uniformly random and in random
     agent order, with the law of the n smallest of 125 uniform keys (:func:`distinct_cells`).
@@ -533,19 +544,37 @@ class MultiAgentPositionControl(PositionControl):
         )
 
     # -- rewards and events -----------------------------------------------------------------
-    def collisions(self, position: Tensor) -> Tensor:
-        """Agent i collided: ``min_{j≠i} ‖p_j − p_i‖ < collision_radius``, ``[N, n]`` bool."""
+    def pair_distance_sq(self, position: Tensor) -> Tensor:
+        """``‖p_i − p_j‖²`` of every pair i < j, ``[N, pairs]`` (detached)."""
         p = position.detach().movedim(-1, 0)  # [3, N, n] (contiguous: component-major state)
         d = p.index_select(2, self._pair_i) - p.index_select(2, self._pair_j)  # [3, N, pairs]
-        close = (d * d).sum(0) < self._coll_sq  # [N, pairs]
+        return (d * d).sum(0)
+
+    def collisions(self, position: Tensor, dist_sq: Tensor | None = None) -> Tensor:
+        """Agent i collided: ``min_{j≠i} ‖p_j − p_i‖ < collision_radius``, ``[N, n]`` bool."""
+        if dist_sq is None:
+            dist_sq = self.pair_distance_sq(position)
+        close = dist_sq < self._coll_sq  # [N, pairs]
         return (close.to(self._incidence.dtype) @ self._incidence) > 0
+
+    def proximity(self, dist_sq: Tensor) -> Tensor:
+        """The ``near`` term ``[N, n]`` of ``reward_preset="rl"`` from the pair distances².
+
+        0 beyond ``MA_RL_NEAR_MARGIN·r_c``, 1 at ``r_c`` (``collision_radius``), linear in
+        between, read at agent i's nearest neighbour (the largest ramp value over i's pairs).
+        """
+        r_c = self.config.collision_radius
+        margin = MA_RL_NEAR_MARGIN * r_c
+        ramp = ((margin - dist_sq.sqrt()) / (margin - r_c)).clamp(0.0, 1.0)  # [N, pairs]
+        return (ramp.unsqueeze(-1) * self._incidence).amax(-2)
 
     def evaluate(
         self, prev_state, state, task_state: PositionControlState, step_count: Tensor
     ) -> StepOutcome:
         """Termination (collision, out of the box), truncation, per-agent rewards."""
         dist_g, dist, tvel, out_of_box = self.geometry(state, task_state)
-        collided = self.collisions(state.position)
+        dist_sq = self.pair_distance_sq(state.position)
+        collided = self.collisions(state.position, dist_sq)
         terminated, truncated, success, arrive_time = self.episode_end(
             out_of_box | collided, dist, task_state, step_count
         )
@@ -555,8 +584,9 @@ class MultiAgentPositionControl(PositionControl):
         detached = {k: v.detach() for k, v in terms.items()}
         if self.rl_reward is None:
             reward = self.reward_constant - weighted_sum(detached, self.reward_weights)
-        else:  # reward_preset="rl": the single-agent positive reward, per agent
-            reward = self.positive_reward(detached, dist)
+        else:  # reward_preset="rl": the single-agent positive reward, scaled by 1 − near
+            detached["near"] = self.proximity(dist_sq).to(dist.dtype)
+            reward = self.positive_reward(detached, dist) * (1.0 - detached["near"])
         new_task_state = PositionControlState(task_state.target, task_state.v_max, arrive_time)
         return StepOutcome(
             loss,

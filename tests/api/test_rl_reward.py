@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import diffaero_envs  # noqa: F401  (registers the ids)
-from diffaero_envs.tasks.position_control import RL_REWARD
+from diffaero_envs.tasks.position_control import MA_RL_NEAR_MARGIN, RL_REWARD
 
 ENV_ID = "DiffAero/PositionControl-v0"
 MA_ID = "DiffAero/MultiAgentPositionControl-v0"
@@ -59,4 +59,28 @@ def test_multi_agent_rl_reward_is_the_per_agent_positive_reward() -> None:
                 torch.testing.assert_close(
                     info["diff_reward"], out["default"][4][agent]["diff_reward"]
                 )
-                assert bool((r_rl > 0).all()) and bool((r_rl <= constant + bonus).all())
+                assert bool((r_rl >= 0).all()) and bool((r_rl <= constant + bonus).all())
+                terms = info["reward_terms"]
+                shaped = constant * torch.exp(-sum(w * terms[k] for k, w in weights.items()))
+                expected = (shaped + bonus * (1.0 - terms["arrive"])) * (1.0 - terms["near"])
+                torch.testing.assert_close(r_rl, expected)
+                assert "near" not in out["default"][4][agent]["reward_terms"]
+
+
+def test_multi_agent_rl_proximity_ramp() -> None:
+    """``near``: 0 beyond 3·collision_radius (0.9 m), 1 at collision_radius, linear between."""
+    env = gym.make_vec(MA_ID, num_envs=5, n_agents=3, reward_preset="rl", seed=0)
+    task = env.core.task
+    r_c = task.config.collision_radius
+    margin = MA_RL_NEAR_MARGIN * r_c
+    assert margin < task.config.formation_edge  # agents hovering at their targets: no penalty
+    gaps = torch.tensor([2.0, margin, 0.5 * (margin + r_c), r_c, 0.1])  # agent 0 <-> agent 1
+    position = torch.zeros(5, 3, 3)
+    position[:, 1, 0] = gaps
+    position[:, 2, 1] = 5.0  # agent 2 far from both
+    near = task.proximity(task.pair_distance_sq(position))
+    expected = torch.tensor([0.0, 0.0, 0.5, 1.0, 1.0])
+    torch.testing.assert_close(near[:, 0], expected)
+    torch.testing.assert_close(near[:, 1], expected)
+    torch.testing.assert_close(near[:, 2], torch.zeros(5))
+    env.close()
