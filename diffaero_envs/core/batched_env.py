@@ -5,8 +5,9 @@ SPEC.md section 6). It is assembled at construction from a dynamics model and a 
 config; ``step`` contains no branching on the model type.
 
 Host synchronisations (DESIGN.md section 5), each marked ``# host sync`` where it happens: the
-action finiteness check (off with ``check_actions=False``) and one ``done.any()`` per step that
-skips the reset work when no env finished.
+action finiteness check (off with ``check_actions=False``) and, in eager mode, one ``nonzero`` per
+step that gathers the finished rows (the reset then costs those rows only; none when no env
+finished).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from torch import Tensor
 from diffaero_envs.core.config import EnvConfig
 from diffaero_envs.core.validation import validate_action, validate_reset_mask
 from diffaero_envs.dynamics import make_dynamics
-from diffaero_envs.dynamics.base import tree_detach, tree_map, tree_where
+from diffaero_envs.dynamics.base import tree_detach, tree_map, tree_put, tree_take, tree_where
 from diffaero_envs.tasks.base import StepOutcome, Task
 from diffaero_envs.tasks.with_imu import WithImu
 
@@ -66,6 +67,8 @@ class BatchedEnv:
         self.task = task_cls(config, self.model, self.device, self.dtype)
         if config.imu_in_obs:  # the IMU is simulated only when observed (tasks/with_imu.py)
             self.task = WithImu(self.task)
+        # tasks that override after_reset build part of a new episode there (OA: the scene)
+        self._task_builds_rows = type(self.task).after_reset is not Task.after_reset
         self.n_agents = self.task.n_agents
         self.multi_agent = getattr(self.task, "multi_agent", False)
         self.action_dim = self.model.action_dim
@@ -212,12 +215,12 @@ class BatchedEnv:
     def _make_cores(self) -> None:
         """Build the pure cores: the step transition and the masked reset.
 
-        Random draws happen eagerly outside them. Eager mode runs the reset only when some env
-        finished (one ``done.any()`` host sync) and draws reset noise only then; ``compile=True``
-        fuses transition and masked reset into one compiled graph that always runs the reset
-        (no host sync, CUDA-graph friendly) and therefore draws reset noise every step, so
-        eager and compiled runs of the same seed follow different random streams after the
-        first step.
+        Random draws happen eagerly outside them. Eager mode resets only the finished rows
+        (:meth:`_reset_some`, one ``nonzero`` host sync) and draws their noise only;
+        ``compile=True`` fuses transition and masked reset into one compiled graph that always
+        runs the reset (no host sync, CUDA-graph friendly) and therefore draws reset noise for
+        every row at every step, so eager and compiled runs of the same seed follow different
+        random streams after the first step.
         """
         model, task = self.model, self.task
         randomizes = model.randomizes
@@ -324,10 +327,11 @@ class BatchedEnv:
         episode_return = self.counters.episode_return + team_reward
         self.state, self.task_state = state, outcome.task_state
         self.counters = _Counters(t, episode_return, a_obs)
-        if self.config.autoreset and bool(done.any()):  # host sync: skip reset work
-            obs, priv = self._reset_rows(done)
-        else:
-            obs, priv = final_obs, final_state
+        obs, priv = final_obs, final_state
+        if self.config.autoreset:
+            rows = done.nonzero().squeeze(1)  # host sync: reset work for these rows only
+            if rows.shape[0] > 0:
+                obs, priv = self._reset_some(done, rows, final_obs, final_state)
         return _StepResult(
             outcome, final_obs, final_state, obs, priv, done, team_reward, episode_return, t
         )
@@ -370,6 +374,8 @@ class BatchedEnv:
         Returns the new observation ``[N, A, D]`` and privileged state ``[N, S]``.
         """
         n, a = self.num_envs, self.n_agents
+        if mask is not None and not self.config.compile:
+            return self._reset_some(mask, mask.nonzero().squeeze(1))  # host sync
         task_noise, param_noise = self._draw_reset_noise(force_params=mask is None)
         if mask is None:  # first reset, or reset() of every env: no old state to merge with
             start, self.task_state = self.task.episodes_from_noise(task_noise)
@@ -395,6 +401,55 @@ class BatchedEnv:
             lo, hi = self.model.action_bounds(self.params)
             self.action_low, self.action_scale = lo, 0.5 * (hi - lo)
         return obs, priv
+
+    def _reset_some(
+        self,
+        mask: Tensor,
+        rows: Tensor,
+        final_obs: Obs | None = None,
+        final_state: Tensor | None = None,
+    ) -> tuple[Obs, Tensor]:
+        """Eager reset of the rows ``rows`` ``[k]`` (``mask`` ``[N]`` as bool) only.
+
+        Draws, episode sampling, initial states and the first observation cost k rows, not N;
+        the k new rows are copied into the batch out of place (differentiable). With the
+        pre-reset ``final_obs`` / ``final_state`` of a step the other rows' observation is
+        reused; without them (``reset(options=...)``) every row is observed.
+        """
+        k, a = rows.shape[0], self.n_agents
+        task_noise = self.task.episode_noise(self.generator, k)
+        param_noise = None
+        if self.model.randomizes:
+            param_noise = self.model.param_noise(self.generator, k, a, self.device, self.dtype)
+        start, new_task_state = self.task.episodes_from_noise(task_noise)
+        if self.model.randomizes:
+            new_params = self.model.params_from_noise(param_noise)
+            self.params = tree_put(self.params, rows, new_params)
+        else:  # constant parameters: every row holds the defaults, so row 0 serves all
+            new_params = tree_map(lambda x: x[:1].expand(k, *x.shape[1:]), self.params)
+        new_state = self.model.initial_state(start, new_params)
+        self.state = tree_put(self.state, rows, new_state)
+        task_state = tree_put(self.task_state, rows, new_task_state)
+        if self._task_builds_rows:  # e.g. obstacles and the first image of the new rows
+            task_state = self.task.after_reset(self.state, task_state, mask)
+            new_task_state = tree_take(task_state, rows)
+        self.task_state = task_state
+        self.counters = self.counters.zeroed_where(mask)
+        if self.model.randomizes:
+            lo, hi = self.model.action_bounds(self.params)
+            self.action_low, self.action_scale = lo, 0.5 * (hi - lo)
+        if final_obs is None or final_state is None:
+            obs = self.task.observe(self.state, self.task_state, self.counters.last_action)
+            return obs, self.task.privileged_state(self.state, self.task_state)
+        last = self.counters.last_action
+        last = None if last is None else last.new_zeros(k, *last.shape[1:])
+        obs_k = self.task.observe(new_state, new_task_state, last)
+        if isinstance(final_obs, dict):
+            obs = {key: v.index_copy(0, rows, obs_k[key]) for key, v in final_obs.items()}
+        else:
+            obs = final_obs.index_copy(0, rows, obs_k)
+        priv_k = self.task.privileged_state(new_state, new_task_state)
+        return obs, final_state.index_copy(0, rows, priv_k)
 
     def snapshot(self) -> dict[str, Any]:
         """Detached copies of everything a step may change (for tests and debugging)."""

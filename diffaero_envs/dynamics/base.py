@@ -149,6 +149,29 @@ def tree_where(mask: Tensor, new: T, old: T) -> T:
     return type(old)(**out)
 
 
+def tree_take(tree: T, rows: Tensor) -> T:
+    """The env rows ``rows`` ``[k]`` (long) of every ``[N, ...]`` field, as ``[k, ...]`` fields."""
+    return tree_map(lambda x: x.index_select(0, rows), tree)
+
+
+def tree_put(tree: T, rows: Tensor, new: T) -> T:
+    """``tree`` with its env rows ``rows`` ``[k]`` replaced by the ``[k, ...]`` fields of ``new``.
+
+    Out of place (``index_copy``): differentiable, and the result owns fresh tensors. Fields that
+    are ``None`` stay ``None``; nested dataclasses are merged field by field.
+    """
+    out = {}
+    for f in dataclasses.fields(tree):
+        old, sub = getattr(tree, f.name), getattr(new, f.name)
+        if old is None:
+            out[f.name] = None
+        elif dataclasses.is_dataclass(old):
+            out[f.name] = tree_put(old, rows, sub)
+        else:
+            out[f.name] = old.index_copy(0, rows, sub)
+    return type(tree)(**out)
+
+
 def tree_map(fn: Callable[[Tensor], Tensor], tree: T) -> T:
     """Apply ``fn`` to every tensor field of a dataclass (``None`` fields stay ``None``).
 

@@ -237,23 +237,26 @@ class DroneAwareCaster:
         )
 
     def _constants(self, views: int, others: int, like: Tensor) -> dict[str, Tensor]:
-        """The constant fields of :meth:`drone_scene`, cached per number of views."""
-        key = (views, like.device, like.dtype)
+        """The constant fields of :meth:`drone_scene`: one cached row expanded to ``views``.
+
+        (``views`` varies with the number of reset rows; one entry per size would grow.)
+        """
+        key = (others, like.device, like.dtype)
         if key not in self._constant:
             kw = {"device": like.device, "dtype": like.dtype}
             flag = {"device": like.device, "dtype": torch.bool}
             self._constant[key] = {
-                "radius": torch.full((views, others), self.radius, **kw),
-                "on": torch.ones(views, others, **flag),
-                "off": torch.zeros(views, 0, **flag),
-                "empty": torch.zeros(views, 0, **kw),
-                "empty3": torch.zeros(views, 0, 3, **kw),
-                "empty33": torch.zeros(views, 0, 3, 3, **kw),
-                "ground": torch.full((views,), -math.inf, **kw),
-                "ceiling": torch.full((views,), math.inf, **kw),
-                "axis": torch.zeros(views, others, 3, **kw),
+                "radius": torch.full((1, others), self.radius, **kw),
+                "on": torch.ones(1, others, **flag),
+                "off": torch.zeros(1, 0, **flag),
+                "empty": torch.zeros(1, 0, **kw),
+                "empty3": torch.zeros(1, 0, 3, **kw),
+                "empty33": torch.zeros(1, 0, 3, 3, **kw),
+                "ground": torch.full((1,), -math.inf, **kw),
+                "ceiling": torch.full((1,), math.inf, **kw),
+                "axis": torch.zeros(1, others, 3, **kw),
             }
-        return self._constant[key]
+        return {k: v.expand(views, *v.shape[1:]) for k, v in self._constant[key].items()}
 
 
 # ----------------------------------------------------------------------------------------------

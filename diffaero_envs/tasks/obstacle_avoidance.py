@@ -341,8 +341,11 @@ class ObstacleAvoidance(Task):
         return start.unsqueeze(1).expand(n, a, 3), state
 
     def _blank(self, n: int, like: Tensor) -> ObstacleAvoidanceState:
-        """Placeholder rows (shapes only), cached per batch size; never written in place."""
-        key = (n, like.device, like.dtype)
+        """Placeholder rows (shapes only): one cached row expanded to ``n`` (any reset size).
+
+        Never written in place (the merge into the batch copies it).
+        """
+        key = (like.device, like.dtype)
         cached = getattr(self, "_blank_cache", {})
         if key not in cached:
             a, m = self.n_agents, self.n_obstacles
@@ -356,26 +359,26 @@ class ObstacleAvoidance(Task):
             def z(*shape: int) -> Tensor:
                 return torch.zeros(*shape, **kw)
 
-            eye = torch.eye(3, **kw).expand(n, B, 3, 3)
-            scene = build_scene(z(n, S, 3), z(n, S), z(n, B, 3), z(n, B, 3), eye, z(n, C, 3),
-                                z(n, C), z(n, C), z(n), z(n))  # fmt: skip
-            image = z(n, a, *self.sensor.shape) if self.sensor is not None else None
-            noise = z(n, a, 2, *self.sensor.shape) if self.camera_noise else None
+            eye = torch.eye(3, **kw).expand(1, B, 3, 3)
+            scene = build_scene(z(1, S, 3), z(1, S), z(1, B, 3), z(1, B, 3), eye, z(1, C, 3),
+                                z(1, C), z(1, C), z(1), z(1))  # fmt: skip
+            image = z(1, a, *self.sensor.shape) if self.sensor is not None else None
+            noise = z(1, a, 2, *self.sensor.shape) if self.camera_noise else None
             cached[key] = ObstacleAvoidanceState(
-                target=z(n, a, 3),
-                v_max=z(n, a),
-                arrive_time=z(n),
-                half_size=z(n),
+                target=z(1, a, 3),
+                v_max=z(1, a),
+                arrive_time=z(1),
+                half_size=z(1),
                 scene=scene,
-                mount=torch.eye(3, **kw).expand(n, a, 3, 3),
-                nearest=z(n, a, m, 3),
-                dist=z(n, a, m),
+                mount=torch.eye(3, **kw).expand(1, a, 3, 3),
+                nearest=z(1, a, m, 3),
+                dist=z(1, a, m),
                 perception=image,
                 noise=noise,
-                pending=torch.zeros(n, dtype=torch.int64, device=like.device),
+                pending=torch.zeros(1, dtype=torch.int64, device=like.device),
             )
             self._blank_cache = cached
-        return cached[key]
+        return tree_map(lambda x: x.expand(n, *x.shape[1:]), cached[key])
 
     def prepare_step(
         self, task_state: ObstacleAvoidanceState, generator: torch.Generator

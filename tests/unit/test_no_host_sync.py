@@ -66,9 +66,11 @@ ALLOWED: dict[tuple[str, str, str], tuple[int | None, str]] = {
     ("core/validation.py", "validate_action", "if-tensor"): (1, "finiteness check"),
     ("core/validation.py", "validate_action", "nonzero"): (1, "error path: names env rows"),
     ("core/validation.py", "validate_action", ".tolist()"): (1, "error path: names env rows"),
-    # The one `done.any()` per step that skips the reset work (SPEC.md 2.2, eager mode).
-    ("core/batched_env.py", "BatchedEnv._advance_eager", "bool()"): (1, "done.any() per step"),
-    ("core/batched_env.py", "BatchedEnv._advance_eager", "if-tensor"): (1, "the same done.any()"),
+    # Eager mode gathers the finished rows with one nonzero per step (SPEC.md 2.2): the reset
+    # work then covers those k rows only, and none runs when k = 0. reset(options=reset_mask)
+    # gathers its rows the same way.
+    ("core/batched_env.py", "BatchedEnv._advance_eager", "nonzero"): (1, "finished rows"),
+    ("core/batched_env.py", "BatchedEnv._reset_rows", "nonzero"): (1, "reset_mask rows"),
     # reset(seed=...): the seed is a Python int handed to torch.Generator.manual_seed.
     ("core/batched_env.py", "BatchedEnv.reset", "int()"): (2, "Python seed, not a tensor"),
     ("core/vector_env.py", "DiffAeroVectorEnv.reset", "int()"): (1, "numpy seed -> Python int"),

@@ -1,0 +1,117 @@
+"""Eager autoreset builds only the finished rows (SPEC.md 2.2): the result must be what a full
+rebuild gives.
+
+After every step the returned observation and privileged state must equal a fresh observation
+of the env's merged state (``get_obs`` / ``get_state``), the rows that did not finish must keep
+the pre-reset observation (``final_obs``) and every state, parameter and task-state row outside
+the reset must be untouched. Runs every task family, with randomized parameters, dict
+observations and the agent axis.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+import pytest
+import torch
+
+import diffaero_envs  # noqa: F401
+from diffaero_envs.dynamics.base import tree_map
+
+CASES = {
+    "pc_pmc": ("DiffAero/PositionControl-v0", {"dynamics": "pmc"}),
+    "pc_quad_last_action": (
+        "DiffAero/PositionControl-v0",
+        {"dynamics": "quad", "last_action_in_obs": True},
+    ),
+    "ma_pc_pmd": ("DiffAero/MultiAgentPositionControl-v0", {"dynamics": "pmd", "n_agents": 3}),
+    "oa_camera": (
+        "DiffAero/ObstacleAvoidance-v0",
+        {"dynamics": "simple_quad", "camera_height": 6, "camera_width": 8},
+    ),
+    "ma_oa_lidar": (
+        "DiffAero/MultiAgentObstacleAvoidance-v0",
+        {"dynamics": "pmc", "sensor": "lidar", "n_agents": 2},
+    ),
+    "racing": ("DiffAero/Racing-v0", {"dynamics": "pmc"}),
+}
+
+
+def _leaves(tree) -> list[torch.Tensor]:
+    out: list[torch.Tensor] = []
+    tree_map(lambda x: out.append(x) or x, tree)
+    return out
+
+
+def _map_obs(fn, *obs):
+    if isinstance(obs[0], dict):
+        return {k: fn(*(o[k] for o in obs)) for k in obs[0]}
+    return fn(*obs)
+
+
+def _assert_rows_equal(a: torch.Tensor, b: torch.Tensor, rows: torch.Tensor) -> None:
+    assert torch.equal(a[rows], b[rows])
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_autoreset_of_some_rows_equals_a_fresh_observation(case):
+    env_id, kwargs = CASES[case]
+    n = 6
+    env = gym.make_vec(
+        env_id, num_envs=n, seed=3, randomize=True, max_episode_steps=4, **kwargs
+    ).unwrapped
+    core = env.core
+    env.reset(seed=3)
+    gen = torch.Generator().manual_seed(0)
+    shape = core._action_shape()
+    core.step_count = torch.tensor([0, 1, 2, 3, 1, 2])  # staggered: some rows reset per step
+    resets = 0
+    with torch.no_grad():
+        for _ in range(6):
+            params_before = _leaves(core.params)
+            obs, _, term, trunc, info = core.step(torch.rand(shape, generator=gen) * 2 - 1)
+            done = term | trunc
+            keep = ~done
+            resets += int(done.sum())
+            # the returned observation is a fresh observation of the merged state
+            _map_obs(lambda a, b: torch.testing.assert_close(a, b, rtol=0, atol=0), obs,
+                     core.get_obs())  # fmt: skip
+            torch.testing.assert_close(info["state"], core.get_state(), rtol=0, atol=0)
+            # rows that did not finish keep their pre-reset observation and parameters
+            _map_obs(lambda a, b, rows=keep: _assert_rows_equal(a, b, rows), obs, info["final_obs"])
+            for old, new in zip(params_before, _leaves(core.params), strict=True):
+                _assert_rows_equal(old, new, keep)
+            # reset rows start at rest and count from step 0
+            assert not core.step_count[done].any()
+            v = core.state.velocity[done]
+            assert torch.equal(v, torch.zeros_like(v))
+    assert resets >= n  # the staggered counters made every row reset at least once
+
+
+def test_autoreset_with_randomized_params_merges_the_new_rows_only():
+    env = gym.make_vec(
+        "DiffAero/PositionControl-v0", num_envs=5, seed=1, randomize=True, max_episode_steps=3
+    ).unwrapped
+    core = env.core
+    env.reset(seed=1)
+    core.step_count = torch.tensor([2, 0, 2, 0, 0])  # rows 0 and 2 hit the limit next step
+    params_before = dataclasses.asdict(core.params)
+    low_before = core.action_low.clone()
+    hover = core.model.hover_action(core.params)[:, 0]
+    with torch.no_grad():
+        _, _, _, trunc, _ = core.step_physical(hover)
+    assert trunc.tolist() == [True, False, True, False, False]
+    reset, keep = trunc, ~trunc
+    for name, old in params_before.items():
+        new = getattr(core.params, name)
+        assert torch.equal(new[keep], old[keep]), name
+    changed = [
+        k
+        for k, old in params_before.items()
+        if not torch.equal(getattr(core.params, k)[reset], old[reset])
+    ]
+    assert changed  # randomized parameters were redrawn for the reset rows
+    lo, _ = core.model.action_bounds(core.params)
+    torch.testing.assert_close(core.action_low, lo)  # action bounds follow the new parameters
+    assert torch.equal(core.action_low[keep], low_before[keep])
