@@ -177,6 +177,8 @@ class ContinuousPointMass(PointMassBase):
 
     def __init__(self, config: DynamicsConfig) -> None:
         super().__init__(config, randomize_lag=True)
+        self.order = INTEGRATOR_ORDER[config.integrator]
+        self._coefficient_cache: tuple | None = None
 
     def step(
         self,
@@ -185,22 +187,39 @@ class ContinuousPointMass(PointMassBase):
         params: PointMassParams,
         heading: Tensor | None = None,
     ) -> PointMassState:
-        """Advance one control period with the physical action ``[N, A, 3]`` held constant."""
+        """Advance one control period with the physical action ``[N, A, 3]`` held constant.
+
+        The ODE is linear with constant input over the step, so the integrator's stages are
+        evaluated in closed form (:func:`linear_step_coefficients`): ``x⁺ = T x + b(u)`` per
+        sub-step, 9 fused multiply-adds instead of 4 stage evaluations.
+        """
         u_w = self.command_world(state, action)
-        drag = params.drag.unsqueeze(-1)
-        # k uses the control period dt, not the sub-step (SPEC.md 3.2, "per-step exact" lag).
-        k = ((1.0 - torch.exp(-params.lag_rate * self.dt)) / self.dt).unsqueeze(-1)
-        g = self.gravity(u_w)
-
-        def f(x: tuple[Tensor, ...]) -> tuple[Tensor, ...]:
-            _, v, a = x
-            return v, a + g - drag * v, k * (u_w - a)
-
-        x = (state.position, state.velocity, state.thrust_acc)
+        c = self.coefficients(params)
+        p, v, a = state.position, state.velocity, state.thrust_acc
         for _ in range(self.n_substeps):
-            x = self.integrate_fn(f, x, self.h)
-        p, v, a = x
+            p_next = torch.addcmul(p + c.p_g, c.p_v, v).addcmul_(c.p_a, a).addcmul_(c.p_u, u_w)
+            v_next = torch.addcmul(c.v_g, c.v_v, v).addcmul_(c.v_a, a).addcmul_(c.v_u, u_w)
+            a = torch.addcmul(c.a_a * a, c.a_u, u_w)
+            p, v = p_next, v_next
         return self.finish(state, p, v, a, u_w, params, heading)
+
+    def coefficients(self, params: PointMassParams) -> LinearStep:
+        """The sub-step map of these parameters, cached while the parameter tensors are unchanged.
+
+        Parameters change only at resets (new tensors), so a step without a reset reuses the
+        last map; inside ``torch.compile`` it is recomputed (and fused) every step.
+        """
+        drag, lag = params.drag, params.lag_rate
+        g = self.gravity(drag)
+        if torch.compiler.is_compiling() or drag.requires_grad or lag.requires_grad:
+            return linear_step_coefficients(drag, lag, self.dt, self.h, self.order, g)
+        versions = (drag._version, lag._version)
+        cached = self._coefficient_cache
+        if cached is None or cached[0] is not drag or cached[1] is not lag or cached[2] != versions:
+            coef = linear_step_coefficients(drag, lag, self.dt, self.h, self.order, g)
+            # holding the keyed tensors keeps their identity from being reused
+            self._coefficient_cache = cached = (drag, lag, versions, coef)
+        return cached[3]
 
 
 class DiscretePointMass(PointMassBase):
@@ -269,3 +288,73 @@ def point_mass_attitude(thrust_acc: Tensor, heading: Tensor) -> Tensor:
     qw, qx, qy, qz = yw * tw, yw * tx - yz * ty, yw * ty + yz * tx, yz * tw
     inv = torch.rsqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     return stack_last((qw * inv, qx * inv, qy * inv, qz * inv))
+
+
+# Order of each integrator: for a linear ODE with constant input every explicit Runge-Kutta
+# method of s = p <= 4 stages and order p has the truncated exponential as its step map.
+INTEGRATOR_ORDER = {"rk4": 4, "euler": 1}
+
+
+@dataclass(frozen=True)
+class LinearStep:
+    """One ``pmc`` sub-step ``x⁺ = T x + b`` of ``x = (p, v, a)``, per env and agent.
+
+    Coefficients are ``[N, A, 1]`` (multiplying a 3-vector), the gravity terms ``[N, A, 3]``:
+    ``p⁺ = p + p_v v + p_a a + p_g + p_u u``, ``v⁺ = v_v v + v_a a + v_g + v_u u``,
+    ``a⁺ = a_a a + a_u u``.
+    """
+
+    p_v: Tensor
+    p_a: Tensor
+    p_g: Tensor
+    p_u: Tensor
+    v_v: Tensor
+    v_a: Tensor
+    v_g: Tensor
+    v_u: Tensor
+    a_a: Tensor
+    a_u: Tensor
+
+
+def linear_step_coefficients(
+    drag: Tensor, lag_rate: Tensor, dt: float, h: float, order: int, gravity: Tensor
+) -> LinearStep:
+    """The step map of an order-``order`` Runge-Kutta sub-step ``h`` of the ``pmc`` ODE.
+
+    Per axis ``x' = M x + c`` with ``x = (p, v, a)``, ``M = [[0, 1, 0], [0, −D, 1], [0, 0, −k]]``,
+    ``c = (0, g, k u)`` and ``k = (1 − e^{−λ dt}) / dt`` (SPEC.md 3.2). With ``A = h M`` the stages
+    collapse to ``x⁺ = T x + h S c``, ``S = Σ_{j<p} A^j / (j + 1)!`` (Horner) and ``T = I + A S``;
+    both are upper triangular. ``drag`` and ``lag_rate`` are ``[N, A]``, ``gravity`` ``[3]``.
+    """
+    alpha = (h * drag).unsqueeze(-1)  # h D
+    k = ((1.0 - torch.exp(-lag_rate * dt)) / dt).unsqueeze(-1)
+    beta = h * k  # h k
+    one = torch.ones_like(alpha)
+    zero = torch.zeros_like(alpha)
+    s12, s13, s22, s23, s33 = zero, zero, one, zero, one  # S = I
+    for j in range(order - 1, 0, -1):  # S ← I + A S / (j + 1)
+        c = 1.0 / (j + 1)
+        s12, s13, s22, s23, s33 = (
+            (c * h) * s22,
+            (c * h) * s23,
+            1.0 - c * alpha * s22,
+            c * (h * s33 - alpha * s23),
+            1.0 - c * beta * s33,
+        )
+    hk = h * k
+
+    def soa(x: Tensor) -> Tensor:  # component-major, like the state it is added to
+        return x.movedim(-1, 0).contiguous().movedim(0, -1)
+
+    return LinearStep(
+        p_v=h * s22,
+        p_a=h * s23,
+        p_g=soa((h * s12) * gravity),
+        p_u=hk * s13,
+        v_v=1.0 - alpha * s22,
+        v_a=h * s33 - alpha * s23,
+        v_g=soa((h * s22) * gravity),
+        v_u=hk * s23,
+        a_a=1.0 - beta * s33,
+        a_u=hk * s33,
+    )

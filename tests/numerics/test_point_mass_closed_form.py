@@ -272,3 +272,48 @@ def test_pmd_terminal_velocity_with_substeps(substeps):
     state = run(model, start(model, params), u, params, 1800)
     target = const([w * 10.0 / 0.375, 0.0, 0.0], u)
     assert (state.velocity - target).abs().max() < 1e-6
+
+
+@pytest.mark.parametrize("substeps", [1, 3])
+@pytest.mark.parametrize("integrator", ["rk4", "euler"])
+def test_pmc_closed_form_step_equals_the_integrator_stages(integrator, substeps):
+    """pmc's step map (linear ODE, constant input) equals the generic integrator on ``f``."""
+    from diffaero_envs.dynamics.base import INTEGRATORS
+
+    model, params = build("pmc", n=5, randomize=True, integrator=integrator, n_substeps=substeps)
+    gen = torch.Generator().manual_seed(3)
+    rand = lambda *s: torch.randn(*s, generator=gen, dtype=F64)  # noqa: E731
+    state = start(model, params, velocity=rand(5, 1, 3), thrust_acc=rand(5, 1, 3) + 9.81)
+    state = dataclasses.replace(state, position=rand(5, 1, 3))
+    u = rand(5, 1, 3) * 5.0
+    got = model.step(state, u, params)
+    # reference: the integrator's stages on the right-hand side, from the SPEC.md 3.2 equations
+    u_w = model.command_world(state, u)
+    drag = params.drag.unsqueeze(-1)
+    k = ((1.0 - torch.exp(-params.lag_rate * DT)) / DT).unsqueeze(-1)
+    g = torch.tensor([0.0, 0.0, -GRAVITY], dtype=F64)
+
+    def f(x):
+        _, v, a = x
+        return v, a + g - drag * v, k * (u_w - a)
+
+    x = (state.position, state.velocity, state.thrust_acc)
+    for _ in range(substeps):
+        x = INTEGRATORS[integrator](f, x, DT / substeps)
+    for name, want in zip(("position", "velocity", "thrust_acc"), x, strict=True):
+        torch.testing.assert_close(getattr(got, name), want, rtol=1e-12, atol=1e-12)
+
+
+def test_pmc_step_map_cache_follows_the_parameters():
+    """The cached step map is rebuilt when the parameter tensors are replaced or edited."""
+    model, params = build("pmc", n=3, randomize=True)
+    state = start(model, params)
+    hover = model.hover_action(params)
+    first = model.step(state, hover, params)
+    assert torch.equal(model.step(state, hover, params).velocity, first.velocity)  # reused
+    heavier = dataclasses.replace(params, drag=params.drag * 3.0)  # new tensors
+    state_moving = dataclasses.replace(state, velocity=torch.ones_like(state.velocity))
+    slow = model.step(state_moving, hover, heavier).velocity
+    assert not torch.equal(slow, model.step(state_moving, hover, params).velocity)
+    params.drag.mul_(3.0)  # in place: the version counter changes
+    torch.testing.assert_close(model.step(state_moving, hover, params).velocity, slow)
