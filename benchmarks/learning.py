@@ -14,11 +14,14 @@ equal env steps; the best learner compared over the four dynamics models.
     python benchmarks/learning.py                                     # PC pmc, 3 learners
     python benchmarks/learning.py --algos shac --dynamics pmc pmd quad simple_quad
     python benchmarks/learning.py --env DiffAero/ObstacleAvoidance-v0 --sensor camera \
-        --algos sha2c --budget-s 900 --eval-every 20 --target 0.9      # CNN actor (SPEC 9.1)
+        --algos sha2c --budget-steps 2621440 --no-early-stop --eval-every 20 --target 0.9 \
+        --set normalize_obs=true lr_schedule=linear lr_schedule_steps=2621440 \
+        lr_final_ratio=0.1                                             # CNN actor (SPEC 9.1)
     python benchmarks/learning.py --algos bptt --dynamics pmc pmd quad simple_quad \
         --quad-preset crazyflie2 --budget-s 150
 
-``--budget-steps`` with ``--no-early-stop`` gives several learners the same env-step budget.
+``--budget-steps`` with ``--no-early-stop`` gives several learners the same env-step budget;
+``--set KEY=VALUE`` overrides any learner-config field (values read as JSON).
 Each run records the 1-minute load average (the CPU is shared), and with ``--save-dir`` its
 final checkpoint. The ``default`` quad preset keeps the original's K = 1/s rate loop, which a
 memoryless policy does not learn to fly within these budgets (see ``--quad-preset``).

@@ -289,9 +289,14 @@ def test_learning_benchmark_step_budget_and_run_metadata(tmp_path: Path) -> None
     cmd = [sys.executable, str(script), "--algos", "bptt", "--num-envs", "8", "--budget-s", "600"]
     cmd += ["--budget-steps", "512", "--no-early-stop", "--eval-every", "1", "--eval-episodes", "8"]
     cmd += ["--rollout-steps", "32", "--save-dir", str(tmp_path), "--out", str(stem)]
+    cmd += ["--set", "normalize_obs=true", "hidden_sizes=[16,8]", "lr_schedule=linear"]
+    cmd += ["lr_schedule_steps=512", "lr_final_ratio=0.1"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     (run,) = json.loads(stem.with_suffix(".json").read_text())["runs"]
     assert [p["env_steps"] for p in run["curve"]] == [0, 256, 512]
     assert run["learner_config"]["rollout_steps"] == 32 and run["loadavg_1min"]["max"] >= 0
+    config = run["learner_config"]  # --set overrides, values read as JSON
+    assert config["normalize_obs"] is True and config["hidden_sizes"] == [16, 8]
+    assert config["lr_schedule"] == "linear" and config["lr_schedule_steps"] == 512
     assert (tmp_path / "bptt_pmc.pt").stat().st_size > 1000
