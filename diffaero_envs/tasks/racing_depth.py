@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from diffaero_envs.dynamics.base import tree_map
 from diffaero_envs.math.rotations import quat_body_z, quat_to_rotmat, rotate_z_cs
 from diffaero_envs.scene.gates import gate_scene
 from diffaero_envs.tasks.racing import Racing, RacingConfig
@@ -94,6 +95,9 @@ class GatePerception:
         ``course`` is the per-env gate table ``[N, G, 9]`` of random courses, else ``None``.
         """
         scene = self.scene
+        if scene is not None and scene.num_envs != position.shape[0]:  # a reset of k rows
+            k = position.shape[0]
+            scene = tree_map(lambda x: x[:1].expand(k, *x.shape[1:]).contiguous(), scene)
         if course is not None:
             yaw = torch.atan2(course[..., 4], course[..., 3])
             scene = gate_scene(course[..., :3], yaw, self.opening)

@@ -35,6 +35,13 @@ CASES = {
         {"dynamics": "pmc", "sensor": "lidar", "n_agents": 2},
     ),
     "racing": ("DiffAero/Racing-v0", {"dynamics": "pmc"}),
+    "racing_random_course": ("DiffAero/Racing-v0", {"dynamics": "pmd", "random_course": True}),
+    "racing_depth": ("DiffAero/RacingDepth-v0", {"dynamics": "pmc"}),
+    "oa_room_imu": ("DiffAero/ObstacleAvoidanceRoom-v0", {"sensor": "relpos", "imu_in_obs": True}),
+    "ma_oa_camera": (
+        "DiffAero/MultiAgentObstacleAvoidance-v0",
+        {"n_agents": 2, "camera_height": 4, "camera_width": 6},
+    ),
 }
 
 
@@ -115,3 +122,18 @@ def test_autoreset_with_randomized_params_merges_the_new_rows_only():
     lo, _ = core.model.action_bounds(core.params)
     torch.testing.assert_close(core.action_low, lo)  # action bounds follow the new parameters
     assert torch.equal(core.action_low[keep], low_before[keep])
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_reset_with_an_empty_or_partial_mask(case):
+    """``reset(options={"reset_mask": ...})``: no row for an empty mask, the masked rows only."""
+    env_id, kwargs = CASES[case]
+    env = gym.make_vec(env_id, num_envs=4, seed=2, autoreset=False, **kwargs)
+    obs, _ = env.reset(seed=2)
+    same, _ = env.reset(options={"reset_mask": torch.zeros(4, dtype=torch.bool)})
+    _map_obs(lambda a, b: torch.testing.assert_close(a, b, rtol=0, atol=0), obs, same)
+    mask = torch.tensor([True, False, False, True])
+    partial, _ = env.reset(options={"reset_mask": mask})
+    _map_obs(lambda a, b: _assert_rows_equal(a, b, ~mask), obs, partial)
+    _map_obs(lambda a, b: torch.testing.assert_close(a, b, rtol=0, atol=0), partial,
+             env.unwrapped.core.get_obs())  # fmt: skip
