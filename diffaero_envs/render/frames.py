@@ -215,3 +215,52 @@ class ChaseCamera:
             task.r_drone,
             self.size,
         )
+
+
+def open_sky(ground_z: float) -> Scene:
+    """A one-world scene without obstacles: a ground plane at ``ground_z``, no ceiling."""
+    kw = {"dtype": torch.float64}
+    none3, none = torch.zeros(1, 0, 3, **kw), torch.zeros(1, 0, **kw)
+    return build_scene(
+        sphere_center=none3,
+        sphere_radius=none,
+        box_center=none3,
+        box_half=none3,
+        box_rot=torch.zeros(1, 0, 3, 3, **kw),
+        cyl_center=none3,
+        cyl_radius=none,
+        cyl_half_height=none,
+        ground_z=torch.full((1,), ground_z, **kw),
+        ceiling_z=torch.full((1,), math.inf, **kw),
+    )
+
+
+class PositionControlCamera:
+    """``rgb_array`` renderer of a PositionControl core: the chase frame of one world.
+
+    The drone (red sphere of radius ``r_drone``, nose marker) and its target (green) fly above a
+    checkered floor at the bottom of the box (``z = −half_size``); nothing else is in the world.
+    """
+
+    def __init__(self, core: Any, size: tuple[int, int] = (144, 192), r_drone: float = 0.15):
+        self.core = core
+        self.size = size
+        self.r_drone = r_drone
+        task = getattr(core.task, "inner", core.task)
+        self.scene = open_sky(-float(task.config.half_size))
+
+    def record(self) -> None:
+        """Nothing to record: frames are drawn from the current state on demand."""
+
+    def render(self, env: int = 0) -> np.ndarray:
+        """The chase frame of world ``env`` (``[H, W, 3]`` uint8)."""
+        core = self.core
+        return render_world(
+            self.scene,
+            0,
+            core.state.position[env, 0],
+            core.state.quat[env, 0],
+            core.task_state.target[env, 0],
+            self.r_drone,
+            self.size,
+        )

@@ -101,6 +101,7 @@ class PositionControl(Task):
     """
 
     config_cls = PositionControlConfig
+    render_modes = ("rgb_array",)
 
     def __init__(self, config: PositionControlConfig, model, device, dtype) -> None:
         super().__init__(config, model, device, dtype)
@@ -113,6 +114,12 @@ class PositionControl(Task):
         self.act_dim = model.action_dim
         self.obs_dim = base + (self.act_dim if config.last_action_in_obs else 0)
         self.state_dim = 13
+
+    def make_renderer(self, core, render_mode: str):
+        """A chase-camera renderer (``render_mode="rgb_array"``): drone, target, box floor."""
+        from diffaero_envs.render.frames import PositionControlCamera
+
+        return PositionControlCamera(core)
 
     # -- spaces -----------------------------------------------------------------------------
     def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -443,6 +450,7 @@ class MultiAgentPositionControl(PositionControl):
     """
 
     config_cls = MultiAgentPositionControlConfig
+    render_modes = ()  # the single-agent chase camera shows one drone: not offered here
     multi_agent = True
     pettingzoo_name = "position_control_v0"
 

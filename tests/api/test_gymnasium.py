@@ -250,3 +250,29 @@ def test_to_numpy_vector_env_returns_numpy_equal_to_the_torch_env():
     assert isinstance(out_np[4]["episode"]["return"], np.ndarray)
     with pytest.raises(TypeError, match="to_numpy"):
         gym.make_vec("DiffAero/PositionControl-v0", num_envs=1, to_numpy="yes")
+
+
+def _red_pixels(frame: np.ndarray) -> int:
+    r, g, b = (frame[..., k].astype(int) for k in range(3))
+    return int(((r > 150) & (g < 80) & (b < 80)).sum())
+
+
+def test_position_control_rgb_array_frames():
+    """The chase camera shows the drone (red) over the box floor, per world, and follows it."""
+    env = gym.make(ENV_ID, render_mode="rgb_array", dynamics="pmc")
+    assert env.metadata["render_modes"] == ["rgb_array"]
+    env.reset(seed=0)
+    first = env.render()
+    assert first.shape == (144, 192, 3) and first.dtype == np.uint8
+    assert _red_pixels(first) > 0 and first.std() > 10  # the drone above a checkered floor
+    for _ in range(20):
+        env.step(np.zeros(3, dtype=np.float32))
+    assert not np.array_equal(env.render(), first)  # the drone moved, the camera follows
+    venv = gym.make_vec(ENV_ID, num_envs=3, render_mode="rgb_array")
+    venv.reset(seed=1)
+    frames = venv.render()
+    assert len(frames) == 3 and not np.array_equal(frames[0], frames[1])
+    multi = gym.make_vec("DiffAero/MultiAgentPositionControl-v0", num_envs=2)
+    assert multi.metadata["render_modes"] == []
+    with pytest.raises(ValueError, match="render_mode"):
+        gym.make_vec("DiffAero/MultiAgentPositionControl-v0", num_envs=2, render_mode="rgb_array")
