@@ -318,7 +318,7 @@ class BatchedEnv:
         return obs, reward, outcome.terminated, outcome.truncated, info
 
     def _advance_eager(self, u: Tensor, a_obs: Tensor | None) -> _StepResult:
-        """Eager step: the reset work runs only when some env finished (one host sync)."""
+        """Eager step: only the finished rows are reset (one ``nonzero`` host sync)."""
         state, t, outcome, final_obs, final_state = self._transition(
             self.state, self.params, self.task_state, self.counters.step_count, u, a_obs
         )
@@ -425,7 +425,7 @@ class BatchedEnv:
         if self.model.randomizes:
             new_params = self.model.params_from_noise(param_noise)
             self.params = tree_put(self.params, rows, new_params)
-        else:  # constant parameters: every row holds the defaults, so row 0 serves all
+        else:  # not randomized: every row holds the same (default) values, row 0 serves all
             new_params = tree_map(lambda x: x[:1].expand(k, *x.shape[1:]), self.params)
         new_state = self.model.initial_state(start, new_params)
         self.state = tree_put(self.state, rows, new_state)
