@@ -4,9 +4,16 @@ The batched PettingZoo env (``diffaero_envs.parallel_env(..., num_envs=N)``) bec
 multi-agent TorchRL ``EnvBase``: the group ``"agents"`` holds observations, actions and rewards,
 the global ``"state"`` is at the root. MAPPO as in TorchRL's multi-agent PPO tutorial: one
 ``TanhNormal`` actor shared by all drones (``MultiAgentMLP``, decentralized), a centralized
-critic on the root ``"state"`` giving one value per agent, GAE and ``ClipPPOLoss`` on the agent
-group. TensorBoard logs and the checkpoint go to ``--logdir``; the success rate (share of worlds
-whose first episode ends in success) of the untrained and trained policy is printed at the end.
+critic giving one value per agent, GAE and ``ClipPPOLoss`` on the agent group. Two choices
+make the 4-agent task learnable (issue 6, each measured by leaving it out, README): the actor
+sees its observation in its own yaw frame, the frame the point-mass action is read in
+(:func:`yaw_frame`; from the world-frame observation it would have to learn that rotation from
+q), and the critic of agent i sees agent i's actor input and the global state
+(:class:`AgentStateCritic`); the task's ``"rl"`` reward fading near other agents (SPEC.md 7.5)
+then lowers the collision rate. The advantages, recomputed before every epoch (once per batch
+learned much slower here), call the critic directly (:func:`direct_gae`). TensorBoard logs and
+the checkpoint go to ``--logdir``; the success rate (share of worlds whose first episode ends
+in success) of the untrained and trained policy is printed at the end.
 Needs ``pip install "diffaero-envs[torchrl]" tensorboard tqdm``.
 
     python examples/train_torchrl_mappo.py --n-agents 4 --total-steps 20000000
@@ -41,7 +48,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = base_parser(
         __doc__,
         logdir="runs/torchrl_mappo",
-        lr=5e-4,
+        lr=1e-3,
         eval_every="batches",
         eval_envs=128,
         multi_agent=True,
