@@ -73,7 +73,7 @@ class DiffAeroParallelEnv(ParallelEnv):
         n_agents: drones per world (>= 2).
         num_envs: ``None`` for the one-world numpy view, an int for the batched extension.
         max_cycles: episode step limit (default: the task's time limit).
-        render_mode: only ``None`` is supported.
+        render_mode: ``None`` or ``"rgb_array"`` (a chase camera behind agent 0).
         **kwargs: task config options (``dynamics``, ``device``, ``seed``, ...).
 
     """
@@ -94,8 +94,9 @@ class DiffAeroParallelEnv(ParallelEnv):
                 f"{name} is a single-agent task; use gym.make / gym.make_vec for it "
                 "(parallel_env is for multi-agent ids)"
             )
-        if render_mode is not None:
-            raise ValueError(f"render_mode {render_mode!r} is not supported; use None")
+        modes = list(task_cls.render_modes)
+        if render_mode is not None and render_mode not in modes:
+            raise ValueError(f"render_mode {render_mode!r} is not supported; use None or {modes}")
         self.batched = num_envs is not None
         if not self.batched:
             if kwargs.get("autoreset", False):
@@ -108,10 +109,14 @@ class DiffAeroParallelEnv(ParallelEnv):
         if max_cycles is not None:
             kwargs["max_episode_steps"] = max_cycles
         self.core = BatchedEnv(task_cls, build_config(task_cls.config_cls, kwargs, env_id))
-        self.render_mode = None
+        self.render_mode = render_mode
+        self._renderer = None
+        if render_mode is not None:
+            self._renderer = self.core.task.make_renderer(self.core, render_mode)
         self.metadata = {
             "name": getattr(task_cls, "pettingzoo_name", name),
-            "render_modes": [],
+            "render_modes": modes,
+            "render_fps": round(1.0 / self.core.dt),
             "is_parallelizable": True,
         }
         self.num_envs = num_envs
@@ -196,9 +201,16 @@ class DiffAeroParallelEnv(ParallelEnv):
         """Cut the autograd graph of every world (between differentiable rollouts)."""
         self.core.detach()
 
-    def render(self) -> None:
-        """No rendering (``render_mode`` is None)."""
-        return None
+    def render(self) -> np.ndarray | tuple[np.ndarray, ...] | None:
+        """The chase frame ``[H, W, 3]`` uint8 (``render_mode="rgb_array"``), else ``None``.
+
+        The camera follows agent 0; the batched env returns one frame per world.
+        """
+        if self._renderer is None:
+            return None
+        if not self.batched:
+            return self._renderer.render(env=0)
+        return tuple(self._renderer.render(env=i) for i in range(self.num_envs))
 
     def close(self) -> None:
         """Nothing to release: all state is tensors."""

@@ -26,6 +26,7 @@ _COLORS = {  # base colors (RGB in [0, 1])
     "box": (0.55, 0.62, 0.75),
     "cylinder": (0.65, 0.45, 0.30),
     "drone": (0.90, 0.10, 0.10),
+    "teammate": (0.20, 0.35, 0.95),
     "target": (0.15, 0.85, 0.25),
 }
 _LIGHT = np.array([0.4, 0.3, 0.85]) / np.linalg.norm([0.4, 0.3, 0.85])
@@ -56,13 +57,24 @@ def frame_rays(height: int, width: int, hfov_deg: float) -> Tensor:
 
 
 def _with_markers(
-    scene: Scene, env: int, drone: Tensor, nose: Tensor, target: Tensor, r: float
+    scene: Scene,
+    env: int,
+    drone: Tensor,
+    nose: Tensor,
+    target: Tensor,
+    r: float,
+    teammates: Tensor | None = None,
 ) -> Scene:
-    """Env ``env`` of the scene with the drone, its nose and the target appended as spheres."""
+    """Env ``env`` of the scene with the markers appended as spheres.
+
+    First the ``K`` teammates (``[K, 3]``, radius ``r``), then the drone, its nose and the target
+    (always the last three).
+    """
     one = scene.select(torch.tensor([env]))
     f64 = {k: v.double() if v.is_floating_point() else v for k, v in vars(one).items()}
-    extra_c = torch.stack((drone, nose, target)).double().unsqueeze(0)
-    extra_r = torch.tensor([[r, 0.45 * r, 0.3]], dtype=torch.float64)
+    mates = torch.zeros(0, 3) if teammates is None else teammates.detach().cpu()
+    extra_c = torch.cat((mates.double(), torch.stack((drone, nose, target)).double())).unsqueeze(0)
+    extra_r = torch.tensor([[r] * mates.shape[0] + [r, 0.45 * r, 0.3]], dtype=torch.float64)
     return build_scene(
         torch.cat((f64["sphere_center"], extra_c), 1),
         torch.cat((f64["sphere_radius"], extra_r), 1),
@@ -74,16 +86,16 @@ def _with_markers(
         f64["cyl_half_height"],
         f64["ground_z"],
         f64["ceiling_z"],
-        torch.cat((one.sphere_enabled, torch.ones(1, 3, dtype=torch.bool)), 1),
+        torch.cat((one.sphere_enabled, torch.ones(1, extra_c.shape[1], dtype=torch.bool)), 1),
         one.box_enabled,
         one.cyl_enabled,
     )
 
 
-def _without_markers(world: Scene) -> Scene:
-    """The world without its three marker spheres (the last three spheres)."""
+def _without_markers(world: Scene, n_markers: int = 3) -> Scene:
+    """The world without its marker spheres (the last ``n_markers`` spheres)."""
     keep = torch.ones_like(world.sphere_enabled)
-    keep[:, -3:] = False
+    keep[:, world.sphere_enabled.shape[1] - n_markers :] = False
     return build_scene(
         world.sphere_center,
         world.sphere_radius,
@@ -113,13 +125,19 @@ def cast_ids(scene: Scene, eye: Tensor, rot: Tensor, rays: Tensor) -> tuple[Tens
 
 
 def shade(
-    scene: Scene, eye: Tensor, rays_w: Tensor, t: Tensor, label: Tensor, size: tuple[int, int]
+    scene: Scene,
+    eye: Tensor,
+    rays_w: Tensor,
+    t: Tensor,
+    label: Tensor,
+    size: tuple[int, int],
+    n_teammates: int = 0,
 ) -> np.ndarray:
     """Lambertian shading with screen-space normals, a checkered ground and fog."""
     h, w = size
     S, B, C = scene.counts
     m = S + B + C
-    n_markers = 3
+    n_markers = 3 + n_teammates
     t_np = t.numpy().reshape(h, w)
     lab = label.numpy().reshape(h, w)
     hit = np.isfinite(t_np)
@@ -136,6 +154,7 @@ def shade(
     base = np.zeros((h, w, 3))
     kinds = np.full(lab.shape, "", dtype=object)
     kinds[(lab >= 0) & (lab < S - n_markers)] = "sphere"
+    kinds[(lab >= S - n_markers) & (lab < S - 3)] = "teammate"
     kinds[lab == S - 3] = "drone"
     kinds[lab == S - 2] = "drone"
     kinds[lab == S - 1] = "target"
@@ -166,30 +185,37 @@ def render_world(
     size: tuple[int, int] = (144, 192),
     distance: float = 4.0,
     height: float = 1.6,
+    teammates: Tensor | None = None,
 ) -> np.ndarray:
-    """A chase-camera frame ``[H, W, 3]`` of env ``env``: drone at ``position`` ``[3]``."""
+    """A chase-camera frame ``[H, W, 3]`` of env ``env``: drone at ``position`` ``[3]``.
+
+    ``teammates`` ``[K, 3]`` (multi-agent tasks) are drawn as blue spheres of radius ``r_drone``.
+    """
     p = position.detach().double().cpu()
     c, s = quat_yaw_cos_sin(quat.detach().double().cpu())
     heading = torch.stack((c, s, torch.zeros_like(c)))
     offset = -distance * heading + torch.tensor([0.0, 0.0, height], dtype=torch.float64)
     nose = p + 1.2 * r_drone * heading
-    world = _with_markers(scene, env, p, nose, target.detach().double().cpu(), r_drone)
+    world = _with_markers(scene, env, p, nose, target.detach().double().cpu(), r_drone, teammates)
+    k = 0 if teammates is None else teammates.shape[0]
     # Like a game's chase camera: stay in front of whatever lies between drone and camera
     # (room walls, the ceiling), casting one ray from the drone (markers excluded).
     reach = offset.norm()
     back = (offset / reach).view(1, 3)
     eye_rot = torch.eye(3, dtype=torch.float64)
-    t_back = primitive_distances(_without_markers(world), p, eye_rot, back)[:, 0].min()
+    t_back = primitive_distances(_without_markers(world, 3 + k), p, eye_rot, back)[:, 0].min()
     eye = p + offset / reach * torch.clamp(t_back - 0.15, 0.3, float(reach))
     rot = look_at(eye, p + 1.5 * heading)
     rays = frame_rays(*size, hfov_deg=75.0)
     rays_w = rays @ rot.T
     t, label = cast_ids(world, eye, rot, rays)
-    return shade(world, eye, rays_w, t, label, size)
+    return shade(world, eye, rays_w, t, label, size, k)
 
 
 class ChaseCamera:
-    """``rgb_array`` renderer of env 0 of an obstacle-avoidance core (the task's renderer).
+    """``rgb_array`` renderer of an obstacle-avoidance core (the task's renderer).
+
+    It follows agent 0 of the world; in the multi-agent task the other agents are blue spheres.
 
     ``record()`` is called after every reset and step; ``render()`` draws the current frame.
     """
@@ -214,6 +240,7 @@ class ChaseCamera:
             ts.target[env, 0],
             task.r_drone,
             self.size,
+            teammates=core.state.position[env, 1:],
         )
 
 
@@ -240,6 +267,7 @@ class PositionControlCamera:
 
     The drone (red sphere of radius ``r_drone``, nose marker) and its target (green) fly above a
     checkered floor at the bottom of the box (``z = −half_size``); nothing else is in the world.
+    In the multi-agent task the camera follows agent 0 and the other agents are blue spheres.
     """
 
     def __init__(self, core: Any, size: tuple[int, int] = (144, 192), r_drone: float = 0.15):
@@ -263,4 +291,5 @@ class PositionControlCamera:
             core.task_state.target[env, 0],
             self.r_drone,
             self.size,
+            teammates=core.state.position[env, 1:],
         )

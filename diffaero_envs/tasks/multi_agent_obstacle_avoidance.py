@@ -437,7 +437,6 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
     config_cls = MultiAgentObstacleAvoidanceConfig
     multi_agent = True
     pettingzoo_name = "obstacle_avoidance_v0"
-    render_modes = ()
 
     def __init__(
         self,

@@ -450,7 +450,6 @@ class MultiAgentPositionControl(PositionControl):
     """
 
     config_cls = MultiAgentPositionControlConfig
-    render_modes = ()  # the single-agent chase camera shows one drone: not offered here
     multi_agent = True
     pettingzoo_name = "position_control_v0"
 

@@ -6,6 +6,7 @@ contract, so a passing check means something.
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import gymnasium as gym
@@ -272,7 +273,38 @@ def test_position_control_rgb_array_frames():
     venv.reset(seed=1)
     frames = venv.render()
     assert len(frames) == 3 and not np.array_equal(frames[0], frames[1])
-    multi = gym.make_vec("DiffAero/MultiAgentPositionControl-v0", num_envs=2)
-    assert multi.metadata["render_modes"] == []
     with pytest.raises(ValueError, match="render_mode"):
-        gym.make_vec("DiffAero/MultiAgentPositionControl-v0", num_envs=2, render_mode="rgb_array")
+        gym.make(ENV_ID, render_mode="human")
+
+
+def _blue_pixels(frame: np.ndarray) -> int:
+    r, g, b = (frame[..., k].astype(int) for k in range(3))
+    return int(((b > 150) & (r < 90) & (g < 120)).sum())
+
+
+@pytest.mark.parametrize(
+    "env_id", ["DiffAero/MultiAgentPositionControl-v0", "DiffAero/MultiAgentObstacleAvoidance-v0"]
+)
+def test_multi_agent_rgb_array_frames_show_the_teammates(env_id):
+    """The chase camera follows agent 0 (red); its teammates are blue spheres."""
+    from diffaero_envs import parallel_env
+
+    venv = gym.make_vec(env_id, num_envs=2, n_agents=4, render_mode="rgb_array")
+    venv.reset(seed=0)
+    frames = venv.render()
+    assert len(frames) == 2 and all(f.shape == (144, 192, 3) for f in frames)
+    core = venv.unwrapped.core
+    far = core.state.position.clone()
+    far[:, 1:] += 1e3  # teammates far out of sight: no blue left
+    with_mates = frames[0]
+    core.state = dataclasses.replace(core.state, position=far)
+    without = venv.render()[0]
+    assert _red_pixels(with_mates) > 0 and _blue_pixels(with_mates) > _blue_pixels(without)
+    pz = parallel_env(env_id, n_agents=3, render_mode="rgb_array")
+    pz.reset(seed=0)
+    frame = pz.render()
+    assert frame.shape == (144, 192, 3) and frame.dtype == np.uint8
+    assert pz.metadata["render_modes"] == ["rgb_array"]
+    assert parallel_env(env_id, n_agents=3).render() is None
+    with pytest.raises(ValueError, match="render_mode"):
+        parallel_env(env_id, n_agents=3, render_mode="human")
