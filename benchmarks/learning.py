@@ -170,6 +170,9 @@ def plot(payload: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     env_counts = {run.get("num_envs") for run in payload["runs"]}
     rates = {run.get("learner_config", {}).get("actor_lr") for run in payload["runs"]}
+    labels = [(r["algorithm"], r["dynamics"], r.get("num_envs")) for r in payload["runs"]]
+    budgets = {run["curve"][-1]["env_steps"] for run in payload["runs"]}
+    budgets = budgets if len(set(labels)) < len(labels) else set()  # only to tell runs apart
     for run in payload["runs"]:
         label = f"{run['algorithm']} / {run['dynamics']}"
         if run.get("dynamics_preset"):
@@ -178,6 +181,8 @@ def plot(payload: dict, path: Path) -> None:
             label += f", {run.get('num_envs')} envs"
         if len(rates) > 1:
             label += f", lr {run.get('learner_config', {}).get('actor_lr'):g}"
+        if len(budgets) > 1:
+            label += f", {run['curve'][-1]['env_steps'] / 1e6:.1f} M steps"
         steps = [p["env_steps"] for p in run["curve"]]
         times = [p["time_s"] for p in run["curve"]]
         success = [p["success_rate"] for p in run["curve"]]
