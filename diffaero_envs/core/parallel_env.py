@@ -96,7 +96,10 @@ class DiffAeroParallelEnv(ParallelEnv):
             )
         modes = list(task_cls.render_modes)
         if render_mode is not None and render_mode not in modes:
-            raise ValueError(f"render_mode {render_mode!r} is not supported; use None or {modes}")
+            raise ValueError(
+                f"render_mode {render_mode!r} is not supported by {name}; "
+                f"use None{' or one of ' + str(modes) if modes else ''}"
+            )
         self.batched = num_envs is not None
         if not self.batched:
             if kwargs.get("autoreset", False):

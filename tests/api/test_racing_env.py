@@ -198,8 +198,8 @@ def test_rgb_array_frames_show_gates_target_and_path():
 def test_render_mode_errors_name_the_supported_modes():
     with pytest.raises(ValueError, match="one of \\['rgb_array'\\]"):
         gym.make(ENV_ID, render_mode="human")
-    with pytest.raises(ValueError, match="not supported by DiffAero/PositionControl-v0"):
-        gym.make("DiffAero/PositionControl-v0", render_mode="rgb_array")
+    with pytest.raises(ValueError, match="one of \\['rgb_array'\\]"):
+        gym.make("DiffAero/PositionControl-v0", render_mode="human")
     assert gym.make(ENV_ID).unwrapped.render() is None
 
 
