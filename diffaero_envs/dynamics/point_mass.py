@@ -191,7 +191,7 @@ class ContinuousPointMass(PointMassBase):
 
         The ODE is linear with constant input over the step, so the integrator's stages are
         evaluated in closed form (:func:`linear_step_coefficients`): ``x⁺ = T x + b(u)`` per
-        sub-step, 9 fused multiply-adds instead of 4 stage evaluations.
+        sub-step, 9 fused multiply-adds instead of evaluating the stages (RK4: 4 of them).
         """
         u_w = self.command_world(state, action)
         c = self.coefficients(params)
