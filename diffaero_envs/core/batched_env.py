@@ -359,9 +359,14 @@ class BatchedEnv:
                 self.state, self.params, self.task_state, self.counters.step_count, hover, None
             )
 
-    def _draw_reset_noise(self, force_params: bool) -> tuple[Tensor, Tensor | None]:
-        """Random draws for a reset of every row (parameters only if they vary)."""
-        n, a = self.num_envs, self.n_agents
+    def _draw_reset_noise(
+        self, force_params: bool, rows: int | None = None
+    ) -> tuple[Tensor, Tensor | None]:
+        """Random draws for a reset of ``rows`` rows (default: every row).
+
+        Parameters are drawn only if they vary (or ``force_params``).
+        """
+        n, a = self.num_envs if rows is None else rows, self.n_agents
         task_noise = self.task.episode_noise(self.generator, n)
         param_noise = None  # constant parameters need no draw
         if force_params or self.model.randomizes:
@@ -398,9 +403,13 @@ class BatchedEnv:
                 self.counters,
             )
         if mask is None or self.model.randomizes:
-            lo, hi = self.model.action_bounds(self.params)
-            self.action_low, self.action_scale = lo, 0.5 * (hi - lo)
+            self._update_action_bounds()
         return obs, priv
+
+    def _update_action_bounds(self) -> None:
+        """``action_low`` and ``action_scale`` of the current parameters (``[N, A, act_dim]``)."""
+        lo, hi = self.model.action_bounds(self.params)
+        self.action_low, self.action_scale = lo, 0.5 * (hi - lo)
 
     def _reset_some(
         self,
@@ -416,11 +425,8 @@ class BatchedEnv:
         pre-reset ``final_obs`` / ``final_state`` of a step the other rows' observation is
         reused; without them (``reset(options=...)``) every row is observed.
         """
-        k, a = rows.shape[0], self.n_agents
-        task_noise = self.task.episode_noise(self.generator, k)
-        param_noise = None
-        if self.model.randomizes:
-            param_noise = self.model.param_noise(self.generator, k, a, self.device, self.dtype)
+        k = rows.shape[0]
+        task_noise, param_noise = self._draw_reset_noise(force_params=False, rows=k)
         start, new_task_state = self.task.episodes_from_noise(task_noise)
         if self.model.randomizes:
             new_params = self.model.params_from_noise(param_noise)
@@ -436,8 +442,7 @@ class BatchedEnv:
         self.task_state = task_state
         self.counters = self.counters.zeroed_where(mask)
         if self.model.randomizes:
-            lo, hi = self.model.action_bounds(self.params)
-            self.action_low, self.action_scale = lo, 0.5 * (hi - lo)
+            self._update_action_bounds()
         if final_obs is None or final_state is None:
             obs = self.task.observe(self.state, self.task_state, self.counters.last_action)
             return obs, self.task.privileged_state(self.state, self.task_state)

@@ -213,32 +213,43 @@ def render_world(
 
 
 class ChaseCamera:
-    """``rgb_array`` renderer of an obstacle-avoidance core (the task's renderer).
+    """``rgb_array`` renderer of one world of a core (the task's renderer).
 
-    It follows agent 0 of the world; in the multi-agent task the other agents are blue spheres.
+    It follows agent 0 of the world; in the multi-agent tasks the other agents are blue spheres.
+    The obstacles are the task state's ``scene`` (obstacle tasks) or the fixed one-world
+    ``scene`` given here (PositionControl: :func:`open_sky`); the drone marker's radius is the
+    task's ``r_drone`` unless given.
 
     ``record()`` is called after every reset and step; ``render()`` draws the current frame.
     """
 
-    def __init__(self, core: Any, size: tuple[int, int] = (144, 192)) -> None:
+    def __init__(
+        self,
+        core: Any,
+        size: tuple[int, int] = (144, 192),
+        scene: Scene | None = None,
+        r_drone: float | None = None,
+    ) -> None:
         self.core = core
         self.size = size
+        self.scene = scene
+        task = getattr(core.task, "inner", core.task)
+        self.r_drone = task.r_drone if r_drone is None else r_drone
 
     def record(self) -> None:
         """Nothing to record: frames are drawn from the current state on demand."""
 
     def render(self, env: int = 0) -> np.ndarray:
-        """The chase frame of env ``env`` (``[H, W, 3]`` uint8)."""
+        """The chase frame of world ``env`` (``[H, W, 3]`` uint8)."""
         core = self.core
-        ts = core.task_state
-        task = getattr(core.task, "inner", core.task)
+        scene, row = (core.task_state.scene, env) if self.scene is None else (self.scene, 0)
         return render_world(
-            ts.scene,
-            env,
+            scene,
+            row,
             core.state.position[env, 0],
             core.state.quat[env, 0],
-            ts.target[env, 0],
-            task.r_drone,
+            core.task_state.target[env, 0],
+            self.r_drone,
             self.size,
             teammates=core.state.position[env, 1:],
         )
@@ -260,36 +271,3 @@ def open_sky(ground_z: float) -> Scene:
         ground_z=torch.full((1,), ground_z, **kw),
         ceiling_z=torch.full((1,), math.inf, **kw),
     )
-
-
-class PositionControlCamera:
-    """``rgb_array`` renderer of a PositionControl core: the chase frame of one world.
-
-    The drone (red sphere of radius ``r_drone``, nose marker) and its target (green) fly above a
-    checkered floor at the bottom of the box (``z = −half_size``); nothing else is in the world.
-    In the multi-agent task the camera follows agent 0 and the other agents are blue spheres.
-    """
-
-    def __init__(self, core: Any, size: tuple[int, int] = (144, 192), r_drone: float = 0.15):
-        self.core = core
-        self.size = size
-        self.r_drone = r_drone
-        task = getattr(core.task, "inner", core.task)
-        self.scene = open_sky(-float(task.config.half_size))
-
-    def record(self) -> None:
-        """Nothing to record: frames are drawn from the current state on demand."""
-
-    def render(self, env: int = 0) -> np.ndarray:
-        """The chase frame of world ``env`` (``[H, W, 3]`` uint8)."""
-        core = self.core
-        return render_world(
-            self.scene,
-            0,
-            core.state.position[env, 0],
-            core.state.quat[env, 0],
-            core.task_state.target[env, 0],
-            self.r_drone,
-            self.size,
-            teammates=core.state.position[env, 1:],
-        )

@@ -117,9 +117,9 @@ class PositionControl(Task):
 
     def make_renderer(self, core, render_mode: str):
         """A chase-camera renderer (``render_mode="rgb_array"``): drone, target, box floor."""
-        from diffaero_envs.render.frames import PositionControlCamera
+        from diffaero_envs.render.frames import ChaseCamera, open_sky
 
-        return PositionControlCamera(core)
+        return ChaseCamera(core, scene=open_sky(-float(self.config.half_size)), r_drone=0.15)
 
     # -- spaces -----------------------------------------------------------------------------
     def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
