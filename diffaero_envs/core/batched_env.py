@@ -69,6 +69,8 @@ class BatchedEnv:
             self.task = WithImu(self.task)
         # tasks that override after_reset build part of a new episode there (OA: the scene)
         self._task_builds_rows = type(self.task).after_reset is not Task.after_reset
+        # steps of such tasks cast post-step and first images together (render_images)
+        self._defers_render = bool(self.task.defers_render)
         self.n_agents = self.task.n_agents
         self.multi_agent = getattr(self.task, "multi_agent", False)
         self.action_dim = self.model.action_dim
@@ -225,16 +227,25 @@ class BatchedEnv:
         model, task = self.model, self.task
         randomizes = model.randomizes
 
-        def transition(state, params, task_state, step_count, u, a):
+        def evolve(state, params, task_state, step_count, u, render=True):
             heading = task.heading(state, task_state) if model.needs_heading else None
             new_state = model.step(state, u, params, heading)
             t = step_count + 1
-            outcome = task.evaluate(state, new_state, task_state, t)
+            if render:
+                outcome = task.evaluate(state, new_state, task_state, t)
+            else:  # the images follow in task.render_images
+                outcome = task.evaluate(state, new_state, task_state, t, render=False)
+            return new_state, t, outcome
+
+        def transition(state, params, task_state, step_count, u, a):
+            new_state, t, outcome = evolve(state, params, task_state, step_count, u)
             final_obs = task.observe(new_state, outcome.task_state, a, cache=outcome.cache)
             final_state = task.privileged_state(new_state, outcome.task_state)
             return new_state, t, outcome, final_obs, final_state
 
-        def masked_reset(mask, task_noise, param_noise, state, params, task_state, counters):
+        def start_masked(
+            mask, task_noise, param_noise, state, params, task_state, counters, render
+        ):
             start, new_task_state = task.episodes_from_noise(task_noise)
             new_params = model.params_from_noise(param_noise) if randomizes else params
             new_state = model.initial_state(start, new_params)
@@ -242,29 +253,45 @@ class BatchedEnv:
                 params = tree_where(mask, new_params, params)
             state = tree_where(mask, new_state, state)
             task_state = tree_where(mask, new_task_state, task_state)
-            task_state = task.after_reset(state, task_state, mask)  # e.g. first images
-            counters = counters.zeroed_where(mask)
+            if render:
+                task_state = task.after_reset(state, task_state, mask)  # e.g. first images
+            else:
+                task_state = task.after_reset(state, task_state, mask, render=False)
+            return state, params, task_state, counters.zeroed_where(mask)
+
+        def masked_reset(mask, task_noise, param_noise, state, params, task_state, counters):
+            state, params, task_state, counters = start_masked(
+                mask, task_noise, param_noise, state, params, task_state, counters, True
+            )
             obs = task.observe(state, task_state, counters.last_action)
             priv = task.privileged_state(state, task_state)
             return state, params, task_state, counters, obs, priv
 
         autoreset, multi_agent = self.config.autoreset, self.multi_agent
+        merge = bool(task.defers_render) and autoreset  # one ray cast per step (render_images)
 
         def fused_step(state, params, task_state, counters, u, a, task_noise, param_noise, bounds):
             """Transition and the masked reset in one graph: no host sync (``compile=True``)."""
-            state, t, outcome, final_obs, final_state = transition(
-                state, params, task_state, counters.step_count, u, a
-            )
+            post, t, outcome = evolve(state, params, task_state, counters.step_count, u, not merge)
             done = outcome.terminated | outcome.truncated
             team_reward = outcome.reward.sum(-1) if multi_agent else outcome.reward[:, 0]
             episode_return = counters.episode_return + team_reward
             counters = _Counters(t, episode_return, a)
-            task_state = outcome.task_state
+            state, task_state = post, outcome.task_state
+            if autoreset:
+                state, params, task_state, counters = start_masked(
+                    done, task_noise, param_noise, state, params, task_state, counters, not merge
+                )
+            post_ts = outcome.task_state
+            if merge:  # the post-step images and the reset rows' first images in one cast
+                reset = (state, task_state, done.nonzero().squeeze(1))
+                post_ts, task_state = task.render_images(post, post_ts, reset)
+            final_obs = task.observe(post, post_ts, a, cache=outcome.cache)
+            final_state = task.privileged_state(post, post_ts)
             obs, priv = final_obs, final_state
             if autoreset:
-                state, params, task_state, counters, obs, priv = masked_reset(
-                    done, task_noise, param_noise, state, params, task_state, counters
-                )
+                obs = task.observe(state, task_state, counters.last_action)
+                priv = task.privileged_state(state, task_state)
                 if randomizes:
                     lo, hi = model.action_bounds(params)
                     bounds = (lo, 0.5 * (hi - lo))
@@ -273,6 +300,7 @@ class BatchedEnv:
             )
             return state, params, task_state, counters, bounds, step
 
+        self._evolve = evolve
         self._transition = transition
         self._masked_reset = masked_reset
         self._fused_step = None
@@ -318,20 +346,36 @@ class BatchedEnv:
         return obs, reward, outcome.terminated, outcome.truncated, info
 
     def _advance_eager(self, u: Tensor, a_obs: Tensor | None) -> _StepResult:
-        """Eager step: only the finished rows are reset (one ``nonzero`` host sync)."""
-        state, t, outcome, final_obs, final_state = self._transition(
-            self.state, self.params, self.task_state, self.counters.step_count, u, a_obs
+        """Eager step: only the finished rows are reset (one ``nonzero`` host sync).
+
+        A task that defers rendering casts the post-step images of every row and the first
+        images of the reset rows together, after the reset (:meth:`Task.render_images`).
+        """
+        defer = self._defers_render
+        post, t, outcome = self._evolve(
+            self.state, self.params, self.task_state, self.counters.step_count, u, not defer
         )
         done = outcome.terminated | outcome.truncated
         team_reward = outcome.reward.sum(-1) if self.multi_agent else outcome.reward[:, 0]
         episode_return = self.counters.episode_return + team_reward
-        self.state, self.task_state = state, outcome.task_state
+        post_ts = outcome.task_state
+        self.state, self.task_state = post, post_ts
         self.counters = _Counters(t, episode_return, a_obs)
-        obs, priv = final_obs, final_state
+        rows = None
         if self.config.autoreset:
             rows = done.nonzero().squeeze(1)  # host sync: reset work for these rows only
-            if rows.shape[0] > 0:
-                obs, priv = self._reset_some(done, rows, final_obs, final_state)
+            if rows.shape[0] == 0:
+                rows = None
+        new_rows = None if rows is None else self._start_episodes(done, rows, render=not defer)
+        if defer:
+            reset = None if rows is None else (self.state, self.task_state, rows)
+            post_ts, first_ts = self.task.render_images(post, post_ts, reset)
+            self.task_state = post_ts if rows is None else first_ts
+        final_obs = self.task.observe(post, post_ts, a_obs, cache=outcome.cache)
+        final_state = self.task.privileged_state(post, post_ts)
+        obs, priv = final_obs, final_state
+        if rows is not None:
+            obs, priv = self._first_observation(rows, new_rows, final_obs, final_state)
         return _StepResult(
             outcome, final_obs, final_state, obs, priv, done, team_reward, episode_return, t
         )
@@ -411,19 +455,24 @@ class BatchedEnv:
         lo, hi = self.model.action_bounds(self.params)
         self.action_low, self.action_scale = lo, 0.5 * (hi - lo)
 
-    def _reset_some(
-        self,
-        mask: Tensor,
-        rows: Tensor,
-        final_obs: Obs | None = None,
-        final_state: Tensor | None = None,
-    ) -> tuple[Obs, Tensor]:
+    def _reset_some(self, mask: Tensor, rows: Tensor) -> tuple[Obs, Tensor]:
         """Eager reset of the rows ``rows`` ``[k]`` (``mask`` ``[N]`` as bool) only.
 
-        Draws, episode sampling, initial states and the first observation cost k rows, not N;
-        the k new rows are copied into the batch out of place (differentiable). With the
-        pre-reset ``final_obs`` / ``final_state`` of a step the other rows' observation is
-        reused; without them (``reset(options=...)``) every row is observed.
+        For ``reset(options=...)``: every row is observed afterwards.
+        """
+        self._start_episodes(mask, rows)
+        obs = self.task.observe(self.state, self.task_state, self.counters.last_action)
+        return obs, self.task.privileged_state(self.state, self.task_state)
+
+    def _start_episodes(
+        self, mask: Tensor, rows: Tensor, render: bool = True
+    ) -> tuple[Any, Any | None]:
+        """New episodes in the rows ``rows`` ``[k]`` (``mask`` ``[N]`` as bool).
+
+        Draws, episode sampling and initial states cost k rows, not N; the k new rows are
+        copied into the batch out of place (differentiable). ``render=False``: the task's
+        first images wait for :meth:`Task.render_images`. Returns the k rows' dynamics state
+        and task state (``None`` where the task completes its rows in ``after_reset``).
         """
         k = rows.shape[0]
         task_noise, param_noise = self._draw_reset_noise(force_params=False, rows=k)
@@ -437,15 +486,30 @@ class BatchedEnv:
         self.state = tree_put(self.state, rows, new_state)
         task_state = tree_put(self.task_state, rows, new_task_state)
         if self._task_builds_rows:  # e.g. obstacles and the first image of the new rows
-            task_state = self.task.after_reset(self.state, task_state, mask)
-            new_task_state = tree_take(task_state, rows)
+            if render:
+                task_state = self.task.after_reset(self.state, task_state, mask)
+            else:
+                task_state = self.task.after_reset(self.state, task_state, mask, render=False)
+            new_task_state = None  # completed in the batch: gathered back when observed
         self.task_state = task_state
         self.counters = self.counters.zeroed_where(mask)
         if self.model.randomizes:
             self._update_action_bounds()
-        if final_obs is None or final_state is None:
-            obs = self.task.observe(self.state, self.task_state, self.counters.last_action)
-            return obs, self.task.privileged_state(self.state, self.task_state)
+        return new_state, new_task_state
+
+    def _first_observation(
+        self, rows: Tensor, new_rows: tuple[Any, Any | None], final_obs: Obs, final_state: Tensor
+    ) -> tuple[Obs, Tensor]:
+        """The step's observation and privileged state.
+
+        The new episodes' first ones in the rows ``rows`` (``new_rows`` from
+        :meth:`_start_episodes`), the pre-reset ``final_obs`` / ``final_state`` (reused, not
+        recomputed) elsewhere.
+        """
+        k = rows.shape[0]
+        new_state, new_task_state = new_rows
+        if new_task_state is None:
+            new_task_state = tree_take(self.task_state, rows)
         last = self.counters.last_action
         last = None if last is None else last.new_zeros(k, *last.shape[1:])
         obs_k = self.task.observe(new_state, new_task_state, last)

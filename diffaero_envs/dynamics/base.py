@@ -154,6 +154,20 @@ def tree_take(tree: T, rows: Tensor) -> T:
     return tree_map(lambda x: x.index_select(0, rows), tree)
 
 
+def tree_cat(first: T, second: T) -> T:
+    """The rows of ``first`` then those of ``second`` for every field (``cat`` on dim 0).
+
+    Accepts plain tensors as well as dataclasses of them (nested ones recursively).
+    """
+    if isinstance(first, Tensor):
+        return torch.cat((first, second), dim=0)
+    out = {}
+    for f in dataclasses.fields(first):
+        a, b = getattr(first, f.name), getattr(second, f.name)
+        out[f.name] = None if a is None else tree_cat(a, b)
+    return type(first)(**out)
+
+
 def tree_put(tree: T, rows: Tensor, new: T) -> T:
     """``tree`` with its env rows ``rows`` ``[k]`` replaced by the ``[k, ...]`` fields of ``new``.
 

@@ -54,6 +54,9 @@ class Task:
     max_time: float  # seconds until the time limit
     obs_dim: int
     state_dim: int
+    # True if ``evaluate`` and ``after_reset`` take ``render=False`` and then leave the sensor
+    # images to :meth:`render_images` (an eager step casts all its images in one call).
+    defers_render: bool = False
 
     def __init__(
         self, config: EnvConfig, model: DynamicsModel, device: torch.device, dtype: torch.dtype
@@ -117,6 +120,18 @@ class Task:
         image of the new episodes here (only the reset rows). The default changes nothing.
         """
         return task_state
+
+    def render_images(
+        self, state: Any, task_state: Any, reset: tuple[Any, Any, Tensor] | None = None
+    ) -> tuple[Any, Any]:
+        """The sensor images deferred by ``evaluate(render=False)`` / ``after_reset(render=False)``.
+
+        ``state`` / ``task_state`` are the post-step ones; ``reset = (state, task_state, rows)``
+        the merged ones of a step whose rows ``rows`` ``[k]`` started new episodes. Returns
+        ``(post-step task state, reset task state or None)`` with their images. Only tasks
+        with :attr:`defers_render` implement it.
+        """
+        raise NotImplementedError(f"{type(self).__name__} does not defer rendering")
 
     def heading(self, state: Any, task_state: Any) -> Tensor | None:
         """Heading vector for point-mass yaw alignment (``align_yaw='target'``), ``[N, A, 3]``."""

@@ -500,10 +500,14 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
         return start, state
 
     def after_reset(
-        self, state: Any, task_state: ObstacleAvoidanceState, mask: Tensor | None
+        self,
+        state: Any,
+        task_state: ObstacleAvoidanceState,
+        mask: Tensor | None,
+        render: bool = True,
     ) -> ObstacleAvoidanceState:
-        """Targets, obstacles, geometry and first images of the rows that start new episodes."""
-        return _refresh_formation_rows(self, state, task_state, mask)
+        """Targets, obstacles, geometry and (if ``render``) first images of the reset rows."""
+        return _refresh_formation_rows(self, state, task_state, mask, render)
 
     def episode(self, keys: Tensor) -> tuple[Tensor, Tensor, Scene]:
         """Agent starts, agent targets ``[R, n, 3]`` and the scene of episodes with ``keys``."""
@@ -567,9 +571,17 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
         return self.pairs.collisions(position)
 
     def evaluate(
-        self, prev_state: Any, state: Any, task_state: ObstacleAvoidanceState, step_count: Tensor
+        self,
+        prev_state: Any,
+        state: Any,
+        task_state: ObstacleAvoidanceState,
+        step_count: Tensor,
+        render: bool = True,
     ) -> StepOutcome:
-        """Collisions (obstacles, planes, agents), truncations, both channels; renders."""
+        """Collisions (obstacles, planes, agents), truncations, both channels; renders.
+
+        ``render=False`` keeps the previous images (for :meth:`render_images`).
+        """
         ts = task_state
         dist_g, dist_t, tvel = self.target_geometry(state.position, ts)
         nearest, dist = self.geometry(ts.scene, state.position)
@@ -588,7 +600,7 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
         loss, reward, detached = self.channels(terms, hit, arrived)
         return self.outcome(
             state, ts, (loss, reward, terms, detached), (terminated, truncated, success),
-            arrive_time, nearest, dist, tvel,
+            arrive_time, nearest, dist, tvel, render,
         )  # fmt: skip
 
 
@@ -597,8 +609,11 @@ def _refresh_formation_rows(
     state: Any,
     ts: ObstacleAvoidanceState,
     mask: Tensor | None,
+    render: bool = True,
 ) -> ObstacleAvoidanceState:
     """Targets, obstacles, geometry and first images of the rows ``mask`` (all for ``None``).
+
+    ``render=False`` leaves the images to :meth:`ObstacleAvoidance.render_images`.
 
     Only the reset rows are built (gathered with ``nonzero``, a host sync of the ragged path,
     as in single-agent Obstacle Avoidance); the rows' drones are at their starts.
@@ -624,7 +639,7 @@ def _refresh_formation_rows(
             "nearest": put(ts.nearest, nearest),
             "dist": put(ts.dist, dist),
         }
-        if task.sensor is not None:
+        if task.sensor is not None and render:
             image = task.render(scene, position, quat, pick(ts.mount), None)  # noise-free
             changes["perception"] = put(ts.perception, image)
         out = dataclasses.replace(ts, **changes)

@@ -18,11 +18,12 @@ shaping of SPEC.md 7.3, gradient through v only), ``jerk``, ``pos`` (``1 − exp
 ``−exp(−d)``), ``coll`` and ``arrive`` (detached). Episode end: collision (terminated); time
 limit, arrival rule or leaving ``|x|, |y| > 1.5 L``, ``|z| > H`` (truncated).
 
-Rendering: the image of the current state lives in the task state. :meth:`evaluate` renders
-every env at its post-step pose (what the step reports as ``final_obs``), and
-:meth:`after_reset` renders only the rows that start a new episode, so the first observation
-of an episode always shows its own scene and a step renders each env once (twice for the few
-rows that reset).
+Rendering: the image of the current state lives in the task state. Every env is rendered at
+its post-step pose (what the step reports as ``final_obs``) and the rows that start a new
+episode once more at their start pose in the new scene, so the first observation of an
+episode always shows its own scene. A step of :class:`BatchedEnv` does both in one ray cast
+after the reset (:meth:`render_images`; ``evaluate`` and ``after_reset`` with
+``render=False``); called alone, :meth:`evaluate` and :meth:`after_reset` render themselves.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ import torch
 from torch import Tensor
 
 from diffaero_envs.core.config import EnvConfig, check_positive, check_range
-from diffaero_envs.dynamics.base import DynamicsModel, tree_map
+from diffaero_envs.dynamics.base import DynamicsModel, tree_cat, tree_map
 from diffaero_envs.math.rotations import quat_to_rotmat, stack_last
 from diffaero_envs.scene.obstacles import (
     PRESETS,
@@ -284,6 +285,7 @@ class ObstacleAvoidance(Task):
         self.obs_dim = self.state_width
         self.state_dim = 13 + math.prod(self.perception_shape) + 3 * self.n_obstacles
         self.camera_noise = config.sensor == "camera" and self.sensor.cfg.has_noise
+        self.defers_render = self.sensor is not None  # see Task.render_images
 
     # -- spaces ---------------------------------------------------------------------------
     def observation_bounds(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -393,15 +395,54 @@ class ObstacleAvoidance(Task):
         return dataclasses.replace(task_state, noise=draws)
 
     def after_reset(
-        self, state: Any, task_state: ObstacleAvoidanceState, mask: Tensor | None
+        self,
+        state: Any,
+        task_state: ObstacleAvoidanceState,
+        mask: Tensor | None,
+        render: bool = True,
     ) -> ObstacleAvoidanceState:
         """Target, obstacles, geometry and first image of the rows that start new episodes.
 
         Only the rows of ``mask`` (all rows if ``None``) are built: they are gathered with
         ``nonzero`` (a host sync, the ragged rendering path) so that a step with a few resets
-        samples and renders a few episodes, not N.
+        samples and renders a few episodes, not N. ``render=False`` leaves the first image to
+        :meth:`render_images`.
         """
-        return _refresh_rows(self, state, task_state, mask)
+        return _refresh_rows(self, state, task_state, mask, render)
+
+    def render_images(
+        self,
+        state: Any,
+        task_state: ObstacleAvoidanceState,
+        reset: tuple[Any, ObstacleAvoidanceState, Tensor] | None = None,
+    ) -> tuple[ObstacleAvoidanceState, ObstacleAvoidanceState | None]:
+        """Post-step images of every row and the reset rows' first images in one ray cast.
+
+        ``state`` / ``task_state`` are the post-step ones (``evaluate(render=False)``);
+        ``reset = (state, task_state, rows)`` the merged ones after ``after_reset(render=False)``
+        and the long rows ``[k]`` that start new episodes. One cast of N + k views costs about
+        one of N (each cast pays its culling ops, ~1.4 ms at 9 x 16, whatever its size).
+        Returns both task states with their images (the reset one ``None`` without ``reset``).
+        """
+        ts, n = task_state, task_state.perception.shape[0]
+        views = [ts.scene, state.position, state.quat, ts.mount, ts.noise]
+        if reset is not None:
+            new_state, new_ts, rows = reset
+            quiet = None  # first images are noise-free: no Gaussian draw, no dropout
+            if ts.noise is not None:
+                quiet = ts.noise.new_zeros(rows.shape[0], *ts.noise.shape[1:])
+                quiet[:, :, 1] = 1.0  # [k, A, (normal, uniform), H, W]: uniform 1 never drops
+            first = [new_ts.scene.select(rows), new_state.position.index_select(0, rows),
+                     new_state.quat.index_select(0, rows), new_ts.mount.index_select(0, rows),
+                     quiet]  # fmt: skip
+            views = [v if v is None else tree_cat(v, w) for v, w in zip(views, first, strict=True)]
+        with torch.no_grad():
+            images = self.render(*views)
+        post = dataclasses.replace(ts, perception=images[:n])
+        if reset is None:
+            return post, None
+        merged = post.perception.index_copy(0, reset[2], images[n:])
+        return post, dataclasses.replace(reset[1], perception=merged)
 
     def heading(self, state: Any, task_state: ObstacleAvoidanceState) -> Tensor:
         """Target velocity, for ``align_yaw='target'``."""
@@ -526,9 +567,17 @@ class ObstacleAvoidance(Task):
         return loss, reward, detached
 
     def evaluate(
-        self, prev_state: Any, state: Any, task_state: ObstacleAvoidanceState, step_count: Tensor
+        self,
+        prev_state: Any,
+        state: Any,
+        task_state: ObstacleAvoidanceState,
+        step_count: Tensor,
+        render: bool = True,
     ) -> StepOutcome:
-        """Collisions, truncations and both reward channels; renders the post-step image."""
+        """Collisions, truncations and both reward channels; renders the post-step image.
+
+        ``render=False`` keeps the previous image (for :meth:`render_images`).
+        """
         ts = task_state
         dist_g, dist_t, tvel = self.target_geometry(state.position, ts)
         nearest, dist = self.geometry(ts.scene, state.position)
@@ -542,7 +591,7 @@ class ObstacleAvoidance(Task):
         loss, reward, detached = self.channels(terms, hit, arrived)
         return self.outcome(
             state, ts, (loss, reward, terms, detached), (terminated, truncated, success),
-            arrive_time, nearest, dist, tvel,
+            arrive_time, nearest, dist, tvel, render,
         )  # fmt: skip
 
     def outcome(
@@ -555,14 +604,15 @@ class ObstacleAvoidance(Task):
         nearest: Tensor,
         dist: Tensor,
         tvel: Tensor,
+        render: bool = True,
     ) -> StepOutcome:
-        """Render the post-step image and pack the step's :class:`StepOutcome`.
+        """Render the post-step image (if ``render``) and pack the step's :class:`StepOutcome`.
 
         ``channels = (loss, reward, terms, detached terms)``, ``flags = (terminated, truncated,
         success)``.
         """
         perception = ts.perception
-        if self.sensor is not None:
+        if self.sensor is not None and render:
             perception = _render_region(self, ts, state.position, state.quat)
         new_state = dataclasses.replace(  # row-major nearest: one layout eager and compiled
             ts,
@@ -588,9 +638,16 @@ def _render_region(
 
 
 def _refresh_rows(
-    task: ObstacleAvoidance, state: Any, ts: ObstacleAvoidanceState, mask: Tensor | None
+    task: ObstacleAvoidance,
+    state: Any,
+    ts: ObstacleAvoidanceState,
+    mask: Tensor | None,
+    render: bool = True,
 ) -> ObstacleAvoidanceState:
-    """Target, obstacles, geometry and first image of the rows ``mask`` (all for ``None``)."""
+    """Target, obstacles, geometry and (if ``render``) first image of the rows ``mask``.
+
+    All rows for ``mask=None``.
+    """
     with torch.no_grad():
         if mask is None:
             rows = None
@@ -618,7 +675,7 @@ def _refresh_rows(
             "nearest": put(ts.nearest, nearest),
             "dist": put(ts.dist, dist),
         }
-        if task.sensor is not None:
+        if task.sensor is not None and render:
             image = task.render(scene, position, quat, pick(ts.mount), None)  # noise-free
             changes["perception"] = put(ts.perception, image)
         out = dataclasses.replace(ts, **changes)

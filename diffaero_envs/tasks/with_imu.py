@@ -61,6 +61,7 @@ class WithImu(Task):
         self.state_dim = inner.state_dim
         self.config_cls = inner.config_cls
         self.finite_diff_acc = inner.model.name == "pmd"  # SPEC.md 3.3: pmd's a_total is off
+        self.defers_render = inner.defers_render
 
     def __getattr__(self, name: str) -> Any:
         if name.startswith("__") or name == "inner":
@@ -106,9 +107,21 @@ class WithImu(Task):
             imu = dataclasses.replace(imu, noise=noise)
         return WithImuState(inner, imu)
 
-    def after_reset(self, state: Any, task_state: WithImuState, mask: Tensor | None) -> Any:
+    def after_reset(
+        self, state: Any, task_state: WithImuState, mask: Tensor | None, **kwargs: Any
+    ) -> Any:
         """Delegate to the inner task (e.g. rendering the new episodes' first images)."""
-        return WithImuState(self.inner.after_reset(state, task_state.inner, mask), task_state.imu)
+        inner = self.inner.after_reset(state, task_state.inner, mask, **kwargs)
+        return WithImuState(inner, task_state.imu)
+
+    def render_images(
+        self, state: Any, task_state: WithImuState, reset: tuple | None = None
+    ) -> tuple[WithImuState, WithImuState | None]:
+        """The inner task's deferred images."""
+        inner_reset = None if reset is None else (reset[0], reset[1].inner, reset[2])
+        post, first = self.inner.render_images(state, task_state.inner, inner_reset)
+        post = WithImuState(post, task_state.imu)
+        return post, None if reset is None else WithImuState(first, reset[1].imu)
 
     def heading(self, state: Any, task_state: WithImuState) -> Tensor | None:
         """The inner task's heading."""
@@ -127,13 +140,18 @@ class WithImu(Task):
         return self.inner.privileged_state(state, task_state.inner)
 
     def evaluate(
-        self, prev_state: Any, state: Any, task_state: WithImuState, step_count: Tensor
+        self,
+        prev_state: Any,
+        state: Any,
+        task_state: WithImuState,
+        step_count: Tensor,
+        **kwargs: Any,
     ) -> StepOutcome:
         """IMU step (SPEC.md 6, step 4), then the inner task's events and rewards."""
         imu = imu_step(
             self.imu_cfg, task_state.imu, prev_state, state, self.dt, self.finite_diff_acc
         )
-        outcome = self.inner.evaluate(prev_state, state, task_state.inner, step_count)
+        outcome = self.inner.evaluate(prev_state, state, task_state.inner, step_count, **kwargs)
         return dataclasses.replace(outcome, task_state=WithImuState(outcome.task_state, imu))
 
     def make_renderer(self, core: Any, render_mode: str) -> Any:

@@ -322,11 +322,38 @@ def test_scene_presets_and_counts():
     assert PRESETS["room"].n_obstacles == 17
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(
+SLOW_COMPILE = pytest.mark.skipif(
     not os.environ.get("DIFFAERO_SLOW_COMPILE"),
     reason="compiling the obstacle step takes minutes on a 2-core CPU; set DIFFAERO_SLOW_COMPILE=1",
 )
+
+
+@pytest.mark.parametrize(
+    "compile", [False, pytest.param(True, marks=[pytest.mark.slow, SLOW_COMPILE])]
+)
+def test_every_returned_image_shows_the_current_state_across_resets(compile):
+    """After each step every row's image is a fresh render of its current pose and scene: the
+    post-step pose for running rows, the start pose in the new scene for reset rows (one cast
+    serves both, ``Task.render_images``)."""
+    env = make(n=8, seed=4, compile=compile, max_episode_steps=3, camera_height=6,
+               camera_width=8).unwrapped  # fmt: skip
+    env.reset(seed=4)
+    core = env.core
+    core.step_count = torch.tensor([0, 1, 2, 0, 1, 2, 0, 1])
+    gen = torch.Generator().manual_seed(0)
+    resets = 0
+    with torch.no_grad():
+        for _ in range(5):
+            obs, _, term, trunc, _ = env.step(torch.rand((8, 3), generator=gen) * 2 - 1)
+            resets += int((term | trunc).sum())
+            ts, state = core.task_state, core.state
+            fresh = core.task.render(ts.scene, state.position, state.quat, ts.mount, None)
+            torch.testing.assert_close(obs["perception"][:, 0], fresh[:, 0], rtol=0, atol=1e-6)
+    assert resets >= 8
+
+
+@pytest.mark.slow
+@SLOW_COMPILE
 def test_compiled_step_matches_eager_until_a_reset():
     envs = [make(n=16, seed=3, compile=c) for c in (False, True)]
     for env in envs:

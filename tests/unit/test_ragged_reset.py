@@ -137,3 +137,57 @@ def test_reset_with_an_empty_or_partial_mask(case):
     _map_obs(lambda a, b: _assert_rows_equal(a, b, ~mask), obs, partial)
     _map_obs(lambda a, b: torch.testing.assert_close(a, b, rtol=0, atol=0), partial,
              env.unwrapped.core.get_obs())  # fmt: skip
+
+
+EXACT = {"rtol": 0, "atol": 0}
+DEFERRED = {
+    "oa_camera_noise_imu": (
+        "DiffAero/ObstacleAvoidance-v0",
+        {
+            "camera_height": 6,
+            "camera_width": 8,
+            "camera_noise_std": 0.05,
+            "camera_dropout": 0.2,
+            "imu_in_obs": True,
+        },
+    ),  # fmt: skip
+    "oa_lidar": ("DiffAero/ObstacleAvoidanceRoom-v0", {"sensor": "lidar", "dynamics": "quad"}),
+    "ma_oa_camera": CASES["ma_oa_camera"],
+    "ma_oa_lidar": CASES["ma_oa_lidar"],
+}
+
+
+@pytest.mark.parametrize("case", list(DEFERRED))
+def test_one_cast_of_post_step_and_first_images_equals_two_casts(case):
+    """An eager step casts the post-step images and the reset rows' first images together
+    (``Task.render_images``); observations, final observations and states must be those of
+    the two separate casts (post-step in ``evaluate``, first images in ``after_reset``)."""
+    env_id, kwargs = DEFERRED[case]
+    cores = []
+    for defer in (True, False):
+        env = gym.make_vec(env_id, num_envs=6, seed=5, randomize=True, max_episode_steps=4,
+                           **kwargs).unwrapped  # fmt: skip
+        env.reset(seed=5)
+        assert env.core.task.defers_render
+        env.core._defers_render = defer
+        env.core.step_count = torch.tensor([0, 1, 2, 3, 1, 2])
+        cores.append(env.core)
+    gen = torch.Generator().manual_seed(1)
+    resets = 0
+    with torch.no_grad():
+        for _ in range(6):
+            action = torch.rand(cores[0]._action_shape(), generator=gen) * 2 - 1
+            (obs_a, rew_a, term, trunc, info_a), (obs_b, rew_b, _, _, info_b) = (
+                core.step(action) for core in cores
+            )
+            resets += int((term | trunc).sum())
+            for a, b in ((obs_a, obs_b), (info_a["final_obs"], info_b["final_obs"])):
+                _map_obs(lambda x, y: torch.testing.assert_close(x, y, **EXACT), a, b)
+            for key in ("state", "final_state"):
+                torch.testing.assert_close(info_a[key], info_b[key], **EXACT)
+            torch.testing.assert_close(rew_a, rew_b, **EXACT)
+            for x, y in zip(
+                _leaves(cores[0].task_state), _leaves(cores[1].task_state), strict=True
+            ):
+                torch.testing.assert_close(x, y, **EXACT)
+    assert resets >= 6
