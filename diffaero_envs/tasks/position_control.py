@@ -337,25 +337,38 @@ MA_WEIGHTS = {
 MA_RL_NEAR_MARGIN = 3.0
 
 
+# Columns of one agent's entry in the feature rows that observations gather from
+# (:func:`observation_gather_index`): offset of each block, and the entry's width.
+FEATURE_OFFSETS = {"tvel": 0, "quat": 3, "vel": 7, "pos": 10, "tgt": 13}
+FEATURE_WIDTH = 16
+
+
 def observation_gather_index(n: int) -> tuple[list[int], list[int]]:
     """Column indices ``(a, b)`` of the observation gathers (construction time).
 
-    ``F`` is one world's feature row ``[target_vel (3n), q (4n), v (3n), p (3n), p* (3n)]``
-    (agent-major inside each block). Agent i's observation (SPEC.md 7.5) is ``F[a_i]`` with
-    ``F[b_i]`` subtracted from its relative part (the last ``9n − 6`` entries): every agent's
-    observation comes from two gathers of F, for all worlds at once.
+    ``F`` is one world's feature row ``[target_vel, q, v, p, p*]`` of agent 0, then of agent
+    1, … (16 values per agent, :data:`FEATURE_OFFSETS`). Agent i's observation (SPEC.md 7.5)
+    is ``F[a_i]`` with ``F[b_i]`` subtracted from its relative part (the last ``9n − 6``
+    entries): every agent's observation comes from two gathers of F, for all worlds at once.
     """
-    tvel, quat, vel, pos, tgt = 0, 3 * n, 7 * n, 10 * n, 13 * n
+
+    def col(block: str, j: int, c: int) -> int:
+        return FEATURE_WIDTH * j + FEATURE_OFFSETS[block] + c
+
     a: list[int] = []
     b: list[int] = []
     for i in range(n):
         others = [j for j in range(n) if j != i]
-        a += [tvel + k for k in range(3 * n)]
-        a += [quat + 4 * i + c for c in range(4)] + [vel + 3 * i + c for c in range(3)]
-        for block, base, minus in ((others, pos, pos), (others, vel, vel), (range(n), tgt, pos)):
-            for j in block:
-                a += [base + 3 * j + c for c in range(3)]
-                b += [minus + 3 * i + c for c in range(3)]
+        a += [col("tvel", j, c) for j in range(n) for c in range(3)]
+        a += [col("quat", i, c) for c in range(4)] + [col("vel", i, c) for c in range(3)]
+        for block, agents, minus in (
+            ("pos", others, "pos"),
+            ("vel", others, "vel"),
+            ("tgt", range(n), "pos"),
+        ):
+            for j in agents:
+                a += [col(block, j, c) for c in range(3)]
+                b += [col(minus, i, c) for c in range(3)]
     return a, b
 
 
@@ -528,7 +541,8 @@ class MultiAgentPositionControl(PositionControl):
             tvel = cache["target_vel"]
         quat = state.quat.detach() if self.point_mass else state.quat
         blocks = (tvel, quat, state.velocity, p, task_state.target)
-        features = torch.cat([x.reshape(num_envs, -1) for x in blocks], dim=-1)  # [N, 16 n]
+        # one copy of the (component-major) state into agent-major rows
+        features = torch.cat(blocks, dim=-1).reshape(num_envs, -1)  # [N, 16 n], a view
         obs = features.index_select(1, self._gather_a).view(num_envs, n, -1)
         # the relative blocks, in place (no third obs-sized buffer)
         relative = features.index_select(1, self._gather_b).view(num_envs, n, -1)
@@ -553,8 +567,12 @@ class MultiAgentPositionControl(PositionControl):
     # -- rewards and events -----------------------------------------------------------------
     def pair_distance_sq(self, position: Tensor) -> Tensor:
         """``‖p_i − p_j‖²`` of every pair i < j, ``[N, pairs]`` (detached)."""
-        p = position.detach().movedim(-1, 0)  # [3, N, n] (contiguous: component-major state)
-        d = p.index_select(2, self._pair_i) - p.index_select(2, self._pair_j)  # [3, N, pairs]
+        num_envs, n = position.shape[:2]
+        # [3 N, n] rows (a view: component-major state); a gather along the last axis of a 2-D
+        # tensor takes the fast path, along the last of [3, N, n] it ran 4.6x slower (n = 8)
+        p = position.detach().movedim(-1, 0).reshape(3 * num_envs, n)
+        d = p.index_select(1, self._pair_i) - p.index_select(1, self._pair_j)  # [3 N, pairs]
+        d = d.view(3, num_envs, -1)
         return (d * d).sum(0)
 
     def collisions(self, position: Tensor, dist_sq: Tensor | None = None) -> Tensor:

@@ -138,6 +138,25 @@ def test_collisions_against_brute_force(n_agents):
     assert torch.equal(out.loss_terms["coll"], expected.to(torch.float64))
 
 
+@pytest.mark.parametrize("n_agents", [2, 8])
+def test_pair_distances_against_brute_force_in_every_layout(n_agents):
+    """``pair_distance_sq`` (the i < j pairs, triu order) for the state's component-major
+    layout, a contiguous one and a strided slice: the 2-D gather it uses must not depend on it."""
+    env = make_ma(7, n_agents, seed=0)
+    task = env.core.task
+    gen = torch.Generator().manual_seed(1)
+    wide = torch.randn(7, n_agents, 5, generator=gen)
+    p = wide[..., 1:4]  # strided: rows of 5
+    pairs = list(itertools.combinations(range(n_agents), 2))
+    expected = torch.tensor(
+        [[math.dist(p[w, i].tolist(), p[w, j].tolist()) ** 2 for i, j in pairs] for w in range(7)]
+    )
+    soa = torch.stack(p.unbind(-1)).movedim(0, -1)
+    for layout in (soa, p.contiguous(), p):
+        torch.testing.assert_close(task.pair_distance_sq(layout), expected, rtol=1e-6, atol=0)
+    assert torch.equal(task.pair_distance_sq(soa), task.pair_distance_sq(p))
+
+
 def test_collision_radius_boundary_and_pair_symmetry():
     env = make_ma(1, 3, dtype="float64")
     task = env.core.task
