@@ -69,8 +69,8 @@ class BatchedEnv:
             self.task = WithImu(self.task)
         # tasks that override after_reset build part of a new episode there (OA: the scene)
         self._task_builds_rows = type(self.task).after_reset is not Task.after_reset
-        # steps of such tasks cast post-step and first images together (render_images)
-        self._defers_render = bool(self.task.defers_render)
+        # eager steps of such tasks cast post-step and first images together (render_images)
+        self._defers_render = bool(self.task.defers_render) and not config.compile
         self.n_agents = self.task.n_agents
         self.multi_agent = getattr(self.task, "multi_agent", False)
         self.action_dim = self.model.action_dim
@@ -233,7 +233,7 @@ class BatchedEnv:
             t = step_count + 1
             if render:
                 outcome = task.evaluate(state, new_state, task_state, t)
-            else:  # the images follow in task.render_images
+            else:  # the images follow in task.render_images (eager steps)
                 outcome = task.evaluate(state, new_state, task_state, t, render=False)
             return new_state, t, outcome
 
@@ -243,9 +243,7 @@ class BatchedEnv:
             final_state = task.privileged_state(new_state, outcome.task_state)
             return new_state, t, outcome, final_obs, final_state
 
-        def start_masked(
-            mask, task_noise, param_noise, state, params, task_state, counters, render
-        ):
+        def masked_reset(mask, task_noise, param_noise, state, params, task_state, counters):
             start, new_task_state = task.episodes_from_noise(task_noise)
             new_params = model.params_from_noise(param_noise) if randomizes else params
             new_state = model.initial_state(start, new_params)
@@ -253,45 +251,33 @@ class BatchedEnv:
                 params = tree_where(mask, new_params, params)
             state = tree_where(mask, new_state, state)
             task_state = tree_where(mask, new_task_state, task_state)
-            if render:
-                task_state = task.after_reset(state, task_state, mask)  # e.g. first images
-            else:
-                task_state = task.after_reset(state, task_state, mask, render=False)
-            return state, params, task_state, counters.zeroed_where(mask)
-
-        def masked_reset(mask, task_noise, param_noise, state, params, task_state, counters):
-            state, params, task_state, counters = start_masked(
-                mask, task_noise, param_noise, state, params, task_state, counters, True
-            )
+            task_state = task.after_reset(state, task_state, mask)  # e.g. first images
+            counters = counters.zeroed_where(mask)
             obs = task.observe(state, task_state, counters.last_action)
             priv = task.privileged_state(state, task_state)
             return state, params, task_state, counters, obs, priv
 
         autoreset, multi_agent = self.config.autoreset, self.multi_agent
-        merge = bool(task.defers_render) and autoreset  # one ray cast per step (render_images)
 
         def fused_step(state, params, task_state, counters, u, a, task_noise, param_noise, bounds):
-            """Transition and the masked reset in one graph: no host sync (``compile=True``)."""
-            post, t, outcome = evolve(state, params, task_state, counters.step_count, u, not merge)
+            """Transition and the masked reset in one graph: no host sync (``compile=True``).
+
+            Renders twice (post-step images in ``evaluate``, first images in ``after_reset``):
+            one shared cast of N + k views (dynamic) measured slower compiled than two.
+            """
+            state, t, outcome, final_obs, final_state = transition(
+                state, params, task_state, counters.step_count, u, a
+            )
             done = outcome.terminated | outcome.truncated
             team_reward = outcome.reward.sum(-1) if multi_agent else outcome.reward[:, 0]
             episode_return = counters.episode_return + team_reward
             counters = _Counters(t, episode_return, a)
-            state, task_state = post, outcome.task_state
-            if autoreset:
-                state, params, task_state, counters = start_masked(
-                    done, task_noise, param_noise, state, params, task_state, counters, not merge
-                )
-            post_ts = outcome.task_state
-            if merge:  # the post-step images and the reset rows' first images in one cast
-                reset = (state, task_state, done.nonzero().squeeze(1))
-                post_ts, task_state = task.render_images(post, post_ts, reset)
-            final_obs = task.observe(post, post_ts, a, cache=outcome.cache)
-            final_state = task.privileged_state(post, post_ts)
+            task_state = outcome.task_state
             obs, priv = final_obs, final_state
             if autoreset:
-                obs = task.observe(state, task_state, counters.last_action)
-                priv = task.privileged_state(state, task_state)
+                state, params, task_state, counters, obs, priv = masked_reset(
+                    done, task_noise, param_noise, state, params, task_state, counters
+                )
                 if randomizes:
                     lo, hi = model.action_bounds(params)
                     bounds = (lo, 0.5 * (hi - lo))

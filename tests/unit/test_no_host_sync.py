@@ -94,13 +94,6 @@ ALLOWED: dict[tuple[str, str, str], tuple[int | None, str]] = {
     # measured faster than rebuilding and rendering every row; tests/api/test_obstacle_
     # avoidance.py checks the result against a full rebuild).
     ("tasks/obstacle_avoidance.py", "_refresh_rows", "nonzero"): (1, "reset rows only"),
-    # Compiled steps of tasks that defer rendering gather the reset rows once more for the
-    # shared cast (Task.render_images); dynamo captures it (capture_dynamic_output_shape_ops,
-    # the obstacle tasks' compile setting), as it does the caster's own nonzero calls.
-    ("core/batched_env.py", "BatchedEnv._make_cores.fused_step", "nonzero"): (
-        1,
-        "reset rows of the shared cast (compiled, ragged)",
-    ),
     # The ray caster's ragged culling path gathers the surviving (view, tile) and (obstacle,
     # env, agent, tile) pairs with nonzero (SPEC.md 2.2 and 5.2: allowed because it measures
     # faster than the dense path; tests/unit/test_raycast.py checks both equal).
