@@ -200,33 +200,39 @@ def nearest_offsets(scene: Scene, p: Tensor, include_ceiling: bool) -> tuple[Ten
     """
     with torch.no_grad():
         px, py, pz = (x.unsqueeze(2) for x in p.detach().unbind(-1))  # [N, A, 1]
+        # Kinds with no primitive are skipped (an empty tensor still costs every op's dispatch).
+        n_spheres, n_boxes, n_cylinders = scene.counts
         parts: list[tuple[Tensor, Tensor, Tensor]] = []
-        # Spheres: nearest − p = (p − c)(min(1, r/‖p − c‖) − 1); 0 inside.
-        cx, cy, cz = (c.unsqueeze(1) for c in scene.sphere_center.unbind(-1))
-        dx, dy, dz = px - cx, py - cy, pz - cz
-        dn = (dx * dx + dy * dy + dz * dz).sqrt()
-        k = (scene.sphere_radius.unsqueeze(1) / dn.clamp_min(1e-30)).clamp_max(1.0) - 1.0
-        parts.append((dx * k, dy * k, dz * k))
-        # Boxes: R (clamp(local) − local), local = R_boxᵀ (p − c); 0 inside.
-        cx, cy, cz = (c.unsqueeze(1) for c in scene.box_center.unbind(-1))
-        rot = [r.unsqueeze(1) for r in scene.box_rot.flatten(-2).unbind(-1)]  # R_ij, row-major
-        half = [h.unsqueeze(1) for h in scene.box_half.unbind(-1)]
-        local = rotate(rot, (px - cx, py - cy, pz - cz), transpose=True)
-        step = [lk.clamp(-hk, hk) - lk for lk, hk in zip(local, half, strict=True)]
-        parts.append(tuple(rotate(rot, step, transpose=False)))
-        # Vertical cylinders: clamp the horizontal offset to r and z to the span.
-        cx, cy, cz = (c.unsqueeze(1) for c in scene.cyl_center.unbind(-1))
-        dx, dy = px - cx, py - cy
-        hn = (dx * dx + dy * dy).sqrt()
-        k = (scene.cyl_radius.unsqueeze(1) / hn.clamp_min(1e-30)).clamp_max(1.0) - 1.0
-        hh = scene.cyl_half_height.unsqueeze(1)
-        parts.append((dx * k, dy * k, torch.maximum(torch.minimum(pz, cz + hh), cz - hh) - pz))
+        if n_spheres:  # spheres: nearest − p = (p − c)(min(1, r/‖p − c‖) − 1); 0 inside
+            cx, cy, cz = (c.unsqueeze(1) for c in scene.sphere_center.unbind(-1))
+            dx, dy, dz = px - cx, py - cy, pz - cz
+            dn = (dx * dx + dy * dy + dz * dz).sqrt()
+            k = (scene.sphere_radius.unsqueeze(1) / dn.clamp_min(1e-30)).clamp_max(1.0) - 1.0
+            parts.append((dx * k, dy * k, dz * k))
+        if n_boxes:  # boxes: R (clamp(local) − local), local = R_boxᵀ (p − c); 0 inside
+            cx, cy, cz = (c.unsqueeze(1) for c in scene.box_center.unbind(-1))
+            rot = [r.unsqueeze(1) for r in scene.box_rot.flatten(-2).unbind(-1)]  # R_ij
+            half = [h.unsqueeze(1) for h in scene.box_half.unbind(-1)]
+            local = rotate(rot, (px - cx, py - cy, pz - cz), transpose=True)
+            step = [lk.clamp(-hk, hk) - lk for lk, hk in zip(local, half, strict=True)]
+            parts.append(tuple(rotate(rot, step, transpose=False)))
+        if n_cylinders:  # vertical cylinders: clamp the horizontal offset to r, z to the span
+            cx, cy, cz = (c.unsqueeze(1) for c in scene.cyl_center.unbind(-1))
+            dx, dy = px - cx, py - cy
+            hn = (dx * dx + dy * dy).sqrt()
+            k = (scene.cyl_radius.unsqueeze(1) / hn.clamp_min(1e-30)).clamp_max(1.0) - 1.0
+            hh = scene.cyl_half_height.unsqueeze(1)
+            z_off = torch.maximum(torch.minimum(pz, cz + hh), cz - hh) - pz
+            parts.append((dx * k, dy * k, z_off))
         enabled = [scene.sphere_enabled, scene.box_enabled, scene.cyl_enabled]
         if include_ceiling:  # the solid above z_c: (0, 0, max(z_c − p_z, 0))
             up = (scene.ceiling_z.view(-1, 1, 1) - pz).clamp_min(0.0)
             zero = torch.zeros_like(up)
             parts.append((zero, zero, up))
             enabled.append(torch.isfinite(scene.ceiling_z).unsqueeze(1))
+        if not parts:  # no obstacle at all: [N, A, 0]
+            empty = px[..., :0]
+            parts.append((empty, empty, empty))
         off = ~torch.cat(enabled, dim=1).unsqueeze(1)  # [N, 1, M] disabled
         comps = [torch.cat([q[k] for q in parts], dim=2).masked_fill_(off, 0.0) for k in range(3)]
         ox, oy, oz = comps

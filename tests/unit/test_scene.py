@@ -186,6 +186,35 @@ def test_nearest_points_against_brute_force():
     assert torch.all(d.diagonal(dim1=1, dim2=2) == 0)
 
 
+@pytest.mark.parametrize("kept", [(), ("sphere",), ("box", "cyl"), ("sphere", "box", "cyl")])
+def test_nearest_points_of_scenes_missing_primitive_kinds(kept):
+    """Kinds with no primitive are skipped: shapes ``[N, A, M(+1)]``, the others unchanged."""
+    full = build_scene(
+        torch.tensor([[[1.0, 2.0, 0.5]]]), torch.tensor([[0.8]]),
+        torch.tensor([[[-2.0, 0.0, 0.0]]]), torch.tensor([[[0.5, 0.3, 2.0]]]),
+        torch.eye(3).view(1, 1, 3, 3),
+        torch.tensor([[[0.0, -2.5, 0.0]]]), torch.tensor([[0.6]]), torch.tensor([[1.5]]),
+        torch.tensor([-3.0]), torch.tensor([2.5]),
+    )  # fmt: skip
+    n = {k: 1 if k in kept else 0 for k in ("sphere", "box", "cyl")}
+    scene = build_scene(
+        full.sphere_center[:, : n["sphere"]], full.sphere_radius[:, : n["sphere"]],
+        full.box_center[:, : n["box"]], full.box_half[:, : n["box"]],
+        full.box_rot[:, : n["box"]],
+        full.cyl_center[:, : n["cyl"]], full.cyl_radius[:, : n["cyl"]],
+        full.cyl_half_height[:, : n["cyl"]], full.ground_z, full.ceiling_z,
+    )  # fmt: skip
+    p = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 2.0, 3.0]]])
+    columns = [j for j, k in enumerate(("sphere", "box", "cyl")) if k in kept]
+    for ceiling in (False, True):
+        points, dist = nearest_points(scene, p, include_ceiling=ceiling)
+        want_pts, want_dist = nearest_points(full, p, include_ceiling=ceiling)
+        keep = columns + ([3] if ceiling else [])
+        assert dist.shape == (1, 2, len(keep)) and points.shape == (1, 2, len(keep), 3)
+        assert torch.equal(dist, want_dist[:, :, keep])
+        assert torch.equal(points, want_pts[:, :, keep])
+
+
 def test_culling_capsules_contain_their_primitives():
     _, _, _, _, scene = episode("outdoor_mixed", 8, seed=2)
     u = torch.rand(2000, 3) * 2 - 1
