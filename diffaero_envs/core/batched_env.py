@@ -113,6 +113,7 @@ class BatchedEnv:
                 raise TypeError(f"seed must be an int, got {seed!r}")
             self.generator.manual_seed(int(seed))
             self._seed = int(seed)
+            self.task.on_reseed()
         obs, priv = self._reset_rows(mask)
         return map_obs(Tensor.detach, self._public(obs)), {"state": priv.detach()}
 

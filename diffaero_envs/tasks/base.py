@@ -105,6 +105,9 @@ class Task:
         """Start positions ``[N, A, 3]`` and task state from :meth:`episode_noise` (pure)."""
         raise NotImplementedError
 
+    def on_reseed(self) -> None:
+        """Called when the env's generator is re-seeded (drop draws made ahead; default none)."""
+
     def prepare_step(self, task_state: Any, generator: torch.Generator) -> Any:
         """Per-step random draws (sensor and IMU noise), stored in the returned task state.
 

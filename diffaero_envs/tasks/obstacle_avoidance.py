@@ -186,6 +186,25 @@ class ObstacleAvoidanceState:
     pending: Tensor  # [N] int64 key of the episode's draws (target, obstacles: after_reset)
 
 
+EPISODE_BLOCK = 256  # episode keys drawn, and episodes built, together in eager mode
+
+
+@dataclass
+class EpisodeBlock:
+    """Episode keys drawn together from the env's generator and handed out in order.
+
+    An eager autoreset starts a few episodes per step, and building one costs about the same
+    ~350 small ops whatever the number of rows (1.6 ms for 20 rows, 4.4 ms for 256 on the
+    2-core CPU); so keys come in blocks whose targets and scenes are built in one batch when
+    first needed. Mutable: the cursor advances with every hand-out.
+    """
+
+    keys: Tensor  # [P] int64
+    cursor: int = 0  # keys handed out so far
+    last: tuple[int, int] = (0, 0)  # (first, count) of the latest hand-out
+    episodes: tuple[Tensor, Scene] | None = None  # (target [P, 3], scene [P]) once built
+
+
 # (loss weights, reward weights, reward constant C) of SPEC.md 7.3 by (family, room, preset).
 _PM_RL = {"vel": 0.06, "z": 0.2, "oa": 0.6, "jerk": 5e-4, "pos": 0.5, "arrive": 0.0, "coll": 5.0}
 _QUAD_LOSS = {"vel": 1.0, "oa": 1.0, "jerk": 1.0, "pos": 5.0, "coll": 0.0}
@@ -286,6 +305,9 @@ class ObstacleAvoidance(Task):
         self.state_dim = 13 + math.prod(self.perception_shape) + 3 * self.n_obstacles
         self.camera_noise = config.sensor == "camera" and self.sensor.cfg.has_noise
         self.defers_render = self.sensor is not None  # see Task.render_images
+        # compiled steps draw keys for every row at every step: nothing to amortize there
+        self.block_size = 0 if config.compile else EPISODE_BLOCK
+        self._block: EpisodeBlock | None = None
 
     # -- spaces ---------------------------------------------------------------------------
     def observation_bounds(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -316,9 +338,45 @@ class ObstacleAvoidance(Task):
         expands it, for the reset rows only (SPEC.md 4.2: the same seed and N give the same
         trajectories).
         """
-        return torch.randint(
-            0, 1 << 62, (num_envs,), generator=generator, device=self.device, dtype=torch.int64
-        )
+        if not self.block_size:
+            return self._draw_keys(generator, num_envs)
+        block = self._block
+        if block is None or block.cursor + num_envs > block.keys.shape[0]:
+            block = EpisodeBlock(self._draw_keys(generator, max(self.block_size, num_envs)))
+            self._block = block  # unused keys of the old block are dropped
+        first = block.cursor
+        block.cursor, block.last = first + num_envs, (first, num_envs)
+        return block.keys[first : first + num_envs]
+
+    def _draw_keys(self, generator: torch.Generator, n: int) -> Tensor:
+        kw = {"generator": generator, "device": self.device, "dtype": torch.int64}
+        return torch.randint(0, 1 << 62, (n,), **kw)
+
+    def on_reseed(self) -> None:
+        """Drop the keys drawn ahead (the env's generator was re-seeded)."""
+        self._block = None
+
+    def block_episodes(self, keys: Tensor) -> tuple[Tensor, Scene] | None:
+        """Targets ``[k, 3]`` and scene of ``keys`` from the current block, or ``None``.
+
+        Only the latest hand-out of :meth:`episode_noise` is served (checked key by key, a
+        host sync of the eager reset path); the block's episodes are built on first use.
+        """
+        block = self._block
+        if block is None or torch.compiler.is_compiling():
+            return None
+        first, count = block.last
+        if count == 0 or keys.shape[0] != count:
+            return None
+        if not torch.equal(keys, block.keys[first : first + count]):  # host sync
+            return None
+        if block.episodes is None:
+            draws = scene_noise_from_key(self.spec, block.keys, self.dtype)
+            _, target, _, scene = sample_episode(self.spec, draws, self.config.randomize)
+            block.episodes = (target, scene)
+        target, scene = block.episodes
+        rows = slice(first, first + count)
+        return target[rows], tree_map(lambda x: x[rows], scene)
 
     def episodes_from_noise(self, keys: Tensor) -> tuple[Tensor, ObstacleAvoidanceState]:
         """Start (SPEC.md 7.3), speed cap and sensor mount of every row.
@@ -664,8 +722,13 @@ def _refresh_rows(
             # (tree_where), owned by this state alone, so no copy of the whole batch is needed.
             return new.contiguous() if rows is None else old.index_copy_(0, rows, new)
 
-        draws = scene_noise_from_key(task.spec, pick(ts.pending), task.dtype)
-        _, target, _, scene = sample_episode(task.spec, draws, task.config.randomize)
+        keys = pick(ts.pending)
+        built = task.block_episodes(keys)
+        if built is None:
+            draws = scene_noise_from_key(task.spec, keys, task.dtype)
+            _, target, _, scene = sample_episode(task.spec, draws, task.config.randomize)
+        else:
+            target, scene = built
         position, quat = pick(state.position), pick(state.quat)
         nearest, dist = task.geometry(scene, position)
         target = target.unsqueeze(1).expand(-1, task.n_agents, 3)

@@ -158,6 +158,37 @@ def test_partial_reset_rebuilds_only_the_reset_rows_like_a_full_rebuild():
     torch.testing.assert_close(after.perception, fresh_render(core, torch.arange(8)))
 
 
+def test_episode_blocks_serve_every_reset_and_restart_with_the_seed():
+    """Eager resets take their episode keys from blocks built in one batch (EpisodeBlock):
+    every row's target and scene must be those of its own key, across block refills, and
+    ``reset(seed)`` must drop the keys drawn ahead (equal seeds, equal rollouts)."""
+    env = make(n=4, seed=7, max_episode_steps=3).unwrapped
+    core = env.core
+    core.task.block_size = 6  # small blocks: a refill every one or two resets
+    spec = core.task.spec
+
+    def rollout():
+        env.reset(seed=7)
+        core.step_count = torch.tensor([0, 1, 2, 1])
+        gen = torch.Generator().manual_seed(0)
+        out = []
+        with torch.no_grad():
+            for _ in range(9):
+                obs, *_ = env.step(torch.rand(4, 3, generator=gen) * 2 - 1)
+                out += [obs["perception"], obs["state"], core.task_state.pending]
+                ts = core.task_state
+                draws = scene_noise_from_key(spec, ts.pending, torch.float32)
+                _, target, _, scene = sample_episode(spec, draws, True)
+                assert torch.equal(target, ts.target[:, 0])
+                assert torch.equal(scene.box_center, ts.scene.box_center)
+                assert torch.equal(scene.sphere_radius, ts.scene.sphere_radius)
+        return out
+
+    a, b = rollout(), rollout()
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+    assert len({int(k) for k in torch.cat(a[2::3])}) > 6  # several blocks were used
+
+
 def test_seeding_is_deterministic():
     def rollout():
         env = make(n=4, seed=7, max_episode_steps=5)

@@ -101,6 +101,17 @@ ALLOWED: dict[tuple[str, str, str], tuple[int | None, str]] = {
     # Config-time integers of frozen dataclasses (Python bools and ints, no tensor).
     ("scene/obstacles.py", "SceneSpec.n_obstacles", "int()"): (1, "config arithmetic"),
     ("sensors/imu.py", "ImuConfig.draws_per_step", "int()"): (2, "config arithmetic"),
+    # Episode blocks (eager Obstacle Avoidance): the block refill test compares Python ints
+    # (cursor, block size), and a reset's keys are checked against the latest hand-out with one
+    # torch.equal (eager reset path only, next to its nonzero; compiled steps skip blocks).
+    ("tasks/obstacle_avoidance.py", "ObstacleAvoidance.episode_noise", "if-tensor"): (
+        1,
+        "Python ints: cursor + k > block size",
+    ),
+    ("tasks/obstacle_avoidance.py", "ObstacleAvoidance.block_episodes", "if-tensor"): (
+        1,
+        "keys of the latest hand-out (eager reset)",
+    ),
     # Multi-agent obstacle avoidance builds the reset rows the same way (one nonzero).
     ("tasks/multi_agent_obstacle_avoidance.py", "_refresh_formation_rows", "nonzero"): (
         1,
