@@ -522,6 +522,11 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
         scene = formation_scene(self.spec, draws, half, centre, target_c, ends)
         return starts, targets, scene
 
+    def build_episodes(self, keys: Tensor) -> tuple[Tensor, Scene]:
+        """Agent targets ``[R, n, 3]`` and the scene of the episodes with ``keys`` (pure)."""
+        _, targets, scene = self.episode(keys)
+        return targets, scene
+
     # -- geometry and sensors -------------------------------------------------------------
     def render(
         self, scene: Scene, position: Tensor, quat: Tensor, mount: Tensor, noise: Tensor | None
@@ -630,7 +635,9 @@ def _refresh_formation_rows(
             # in place: after a masked reset each field is a fresh output of the merge
             return new.contiguous() if rows is None else old.index_copy_(0, rows, new)
 
-        _, target, scene = task.episode(pick(ts.pending))
+        keys = pick(ts.pending)
+        built = task.block_episodes(keys)  # built in blocks (eager resets, EpisodeBlock)
+        target, scene = task.build_episodes(keys) if built is None else built
         position, quat = pick(state.position), pick(state.quat)
         nearest, dist = task.geometry(scene, position)
         changes = {

@@ -357,7 +357,7 @@ class ObstacleAvoidance(Task):
         self._block = None
 
     def block_episodes(self, keys: Tensor) -> tuple[Tensor, Scene] | None:
-        """Targets ``[k, 3]`` and scene of ``keys`` from the current block, or ``None``.
+        """:meth:`build_episodes` of ``keys`` taken from the current block, or ``None``.
 
         Only the latest hand-out of :meth:`episode_noise` is served (checked key by key, a
         host sync of the eager reset path); the block's episodes are built on first use.
@@ -371,12 +371,16 @@ class ObstacleAvoidance(Task):
         if not torch.equal(keys, block.keys[first : first + count]):  # host sync
             return None
         if block.episodes is None:
-            draws = scene_noise_from_key(self.spec, block.keys, self.dtype)
-            _, target, _, scene = sample_episode(self.spec, draws, self.config.randomize)
-            block.episodes = (target, scene)
+            block.episodes = self.build_episodes(block.keys)
         target, scene = block.episodes
         rows = slice(first, first + count)
         return target[rows], tree_map(lambda x: x[rows], scene)
+
+    def build_episodes(self, keys: Tensor) -> tuple[Tensor, Scene]:
+        """Targets ``[R, 3]`` and scene of the episodes with ``keys`` ``[R]`` (pure)."""
+        draws = scene_noise_from_key(self.spec, keys, self.dtype)
+        _, target, _, scene = sample_episode(self.spec, draws, self.config.randomize)
+        return target, scene
 
     def episodes_from_noise(self, keys: Tensor) -> tuple[Tensor, ObstacleAvoidanceState]:
         """Start (SPEC.md 7.3), speed cap and sensor mount of every row.
@@ -724,11 +728,7 @@ def _refresh_rows(
 
         keys = pick(ts.pending)
         built = task.block_episodes(keys)
-        if built is None:
-            draws = scene_noise_from_key(task.spec, keys, task.dtype)
-            _, target, _, scene = sample_episode(task.spec, draws, task.config.randomize)
-        else:
-            target, scene = built
+        target, scene = task.build_episodes(keys) if built is None else built
         position, quat = pick(state.position), pick(state.quat)
         nearest, dist = task.geometry(scene, position)
         target = target.unsqueeze(1).expand(-1, task.n_agents, 3)

@@ -158,14 +158,18 @@ def test_partial_reset_rebuilds_only_the_reset_rows_like_a_full_rebuild():
     torch.testing.assert_close(after.perception, fresh_render(core, torch.arange(8)))
 
 
-def test_episode_blocks_serve_every_reset_and_restart_with_the_seed():
+@pytest.mark.parametrize("env_id", [OA, "DiffAero/MultiAgentObstacleAvoidance-v0"])
+def test_episode_blocks_serve_every_reset_and_restart_with_the_seed(env_id):
     """Eager resets take their episode keys from blocks built in one batch (EpisodeBlock):
     every row's target and scene must be those of its own key, across block refills, and
     ``reset(seed)`` must drop the keys drawn ahead (equal seeds, equal rollouts)."""
-    env = make(n=4, seed=7, max_episode_steps=3).unwrapped
+    multi = env_id != OA
+    kw = {"n_agents": 2, "camera_height": 4, "camera_width": 6} if multi else {}
+    env = make(env_id, n=4, seed=7, max_episode_steps=3, **kw).unwrapped
     core = env.core
     core.task.block_size = 6  # small blocks: a refill every one or two resets
     spec = core.task.spec
+    shape = core._action_shape()
 
     def rollout():
         env.reset(seed=7)
@@ -174,12 +178,16 @@ def test_episode_blocks_serve_every_reset_and_restart_with_the_seed():
         out = []
         with torch.no_grad():
             for _ in range(9):
-                obs, *_ = env.step(torch.rand(4, 3, generator=gen) * 2 - 1)
+                obs, *_ = env.step(torch.rand(shape, generator=gen) * 2 - 1)
                 out += [obs["perception"], obs["state"], core.task_state.pending]
                 ts = core.task_state
-                draws = scene_noise_from_key(spec, ts.pending, torch.float32)
-                _, target, _, scene = sample_episode(spec, draws, True)
-                assert torch.equal(target, ts.target[:, 0])
+                if multi:  # the formation sampler, one fresh batch of these keys
+                    target, scene = core.task.build_episodes(ts.pending)
+                else:
+                    draws = scene_noise_from_key(spec, ts.pending, torch.float32)
+                    _, target, _, scene = sample_episode(spec, draws, True)
+                    target = target.unsqueeze(1)
+                assert torch.equal(target, ts.target)
                 assert torch.equal(scene.box_center, ts.scene.box_center)
                 assert torch.equal(scene.sphere_radius, ts.scene.sphere_radius)
         return out
