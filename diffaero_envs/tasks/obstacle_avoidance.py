@@ -187,6 +187,7 @@ class ObstacleAvoidanceState:
 
 
 EPISODE_BLOCK = 256  # episode keys drawn, and episodes built, together in eager mode
+SHARED_CAST_MAX_PIXELS = 1024  # largest image rendered in one cast with the reset rows' images
 
 
 @dataclass
@@ -304,7 +305,12 @@ class ObstacleAvoidance(Task):
         self.obs_dim = self.state_width
         self.state_dim = 13 + math.prod(self.perception_shape) + 3 * self.n_obstacles
         self.camera_noise = config.sensor == "camera" and self.sensor.cfg.has_noise
-        self.defers_render = self.sensor is not None  # see Task.render_images
+        # One cast for the post-step and the first images (Task.render_images) saves a cast's
+        # fixed culling cost; above ~32 x 32 pixels per image the per-pixel work dominates and
+        # the varying N + k image buffer costs more in allocator page faults (64 x 64: +3 ms).
+        self.defers_render = (
+            self.sensor is not None and math.prod(self.sensor.shape) <= SHARED_CAST_MAX_PIXELS
+        )
         # compiled steps draw keys for every row at every step: nothing to amortize there
         self.block_size = 0 if config.compile else EPISODE_BLOCK
         self._block: EpisodeBlock | None = None
@@ -484,7 +490,9 @@ class ObstacleAvoidance(Task):
         ``reset = (state, task_state, rows)`` the merged ones after ``after_reset(render=False)``
         and the long rows ``[k]`` that start new episodes. One cast of N + k views costs about
         one of N (each cast pays its culling ops, ~1.4 ms at 9 x 16, whatever its size).
-        Returns both task states with their images (the reset one ``None`` without ``reset``).
+        Returns both task states with their images (the reset one ``None`` without ``reset``);
+        the reset state's image buffer is overwritten in place (it must be owned by that state,
+        as the env's out-of-place row merge makes it).
         """
         ts, n = task_state, task_state.perception.shape[0]
         views = [ts.scene, state.position, state.quat, ts.mount, ts.noise]
@@ -503,7 +511,9 @@ class ObstacleAvoidance(Task):
         post = dataclasses.replace(ts, perception=images[:n])
         if reset is None:
             return post, None
-        merged = post.perception.index_copy(0, reset[2], images[n:])
+        # The merged state's image buffer is its own (a fresh copy from the env's row merge):
+        # fill it in place rather than allocate another N images (64 x 64: 16 MB per step).
+        merged = reset[1].perception.copy_(post.perception).index_copy_(0, reset[2], images[n:])
         return post, dataclasses.replace(reset[1], perception=merged)
 
     def heading(self, state: Any, task_state: ObstacleAvoidanceState) -> Tensor:
