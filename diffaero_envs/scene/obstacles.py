@@ -446,11 +446,25 @@ def hash_uniform(key: Tensor, rows: int, dtype: torch.dtype, first: int = 0) -> 
     be regenerated on its own: a reset draws one key per env from the env's generator and the
     episode's scene is expanded from it only for the rows that reset.
     """
-    z = key.view(1, -1) + _stream(first, rows, key.device).view(-1, 1)  # wraps mod 2^64
+    z = _mix(key.view(1, -1) + _stream(first, rows, key.device).view(-1, 1))  # wraps mod 2^64
+    return (_shift_right(z, 40).to(dtype) + 0.5) * (1.0 / (1 << 24))
+
+
+def _mix(z: Tensor) -> Tensor:
+    """The splitmix64 output function of int64 states ``z``."""
     z = (z ^ _shift_right(z, 30)) * _MIX1
     z = (z ^ _shift_right(z, 27)) * _MIX2
-    z = z ^ _shift_right(z, 31)
-    return (_shift_right(z, 40).to(dtype) + 0.5) * (1.0 / (1 << 24))
+    return z ^ _shift_right(z, 31)
+
+
+def derive_keys(key: Tensor, count: int) -> Tensor:
+    """``count`` further 62-bit episode keys ``[count]`` from one int64 key ``[1]`` (no draw).
+
+    splitmix64 outputs on the last rows of the stream table, which scene draws (the first
+    rows, :func:`hash_uniform`) never reach.
+    """
+    z = _mix(key.view(1) + _stream(_STREAM_ROWS - count, count, key.device))
+    return z & ((1 << 62) - 1)
 
 
 def scene_noise_from_key(spec: SceneSpec, key: Tensor, dtype: torch.dtype) -> Tensor:

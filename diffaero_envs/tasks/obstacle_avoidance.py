@@ -45,6 +45,7 @@ from diffaero_envs.scene.obstacles import (
     Scene,
     SceneSpec,
     build_scene,
+    derive_keys,
     hash_uniform,
     nearest_offsets,
     sample_episode,
@@ -192,12 +193,14 @@ SHARED_CAST_MAX_PIXELS = 1024  # largest image rendered in one cast with the res
 
 @dataclass
 class EpisodeBlock:
-    """Episode keys drawn together from the env's generator and handed out in order.
+    """Episode keys made together and handed out in order (eager resets).
 
-    An eager autoreset starts a few episodes per step, and building one costs about the same
-    ~350 small ops whatever the number of rows (1.6 ms for 20 rows, 4.4 ms for 256 on the
-    2-core CPU); so keys come in blocks whose targets and scenes are built in one batch when
-    first needed. Mutable: the cursor advances with every hand-out.
+    An eager autoreset starts a few episodes per step, and building them costs about the same
+    ~350 small ops whatever their number (1.6 ms for 20 rows, 4.4 ms for 256 on the 2-core
+    CPU); so keys come in blocks whose targets and scenes are built in one batch when first
+    needed. A block holds the keys of the request that opened it (drawn from the env's
+    generator) and keys derived from them (:func:`derive_keys`). Mutable: the cursor advances
+    with every hand-out.
     """
 
     keys: Tensor  # [P] int64
@@ -344,12 +347,16 @@ class ObstacleAvoidance(Task):
         expands it, for the reset rows only (SPEC.md 4.2: the same seed and N give the same
         trajectories).
         """
-        if not self.block_size:
+        if not self.block_size or num_envs == 0:
             return self._draw_keys(generator, num_envs)
         block = self._block
         if block is None or block.cursor + num_envs > block.keys.shape[0]:
-            block = EpisodeBlock(self._draw_keys(generator, max(self.block_size, num_envs)))
-            self._block = block  # unused keys of the old block are dropped
+            # The request's keys are a direct draw and the keys ahead derive from them, so the
+            # generator advances as without blocks (the first reset after a seed, parameter
+            # draws included, equals the compiled path's).
+            own = self._draw_keys(generator, num_envs)
+            ahead = derive_keys(own[-1:], max(self.block_size - num_envs, 0))
+            block = self._block = EpisodeBlock(torch.cat((own, ahead)))  # old block dropped
         first = block.cursor
         block.cursor, block.last = first + num_envs, (first, num_envs)
         return block.keys[first : first + num_envs]

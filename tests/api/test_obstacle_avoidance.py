@@ -197,6 +197,15 @@ def test_episode_blocks_serve_every_reset_and_restart_with_the_seed(env_id):
     assert len({int(k) for k in torch.cat(a[2::3])}) > 6  # several blocks were used
 
 
+def test_the_first_reset_after_a_seed_draws_its_keys_directly():
+    """A block starts with the request's own keys (then the keys drawn ahead), so the episodes
+    after ``reset(seed)`` are those of a direct draw, as the compiled path (no blocks) makes."""
+    env = make(n=5, seed=3).unwrapped
+    env.reset(seed=11)
+    direct = torch.randint(0, 1 << 62, (5,), generator=torch.Generator().manual_seed(11))
+    assert torch.equal(env.core.task_state.pending, direct)
+
+
 def test_seeding_is_deterministic():
     def rollout():
         env = make(n=4, seed=7, max_episode_steps=5)

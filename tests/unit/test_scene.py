@@ -16,6 +16,7 @@ from diffaero_envs.scene.obstacles import (
     ROOM,
     SceneSpec,
     build_scene,
+    derive_keys,
     hash_uniform,
     nearest_points,
     obstacle_counts,
@@ -213,6 +214,19 @@ def test_nearest_points_of_scenes_missing_primitive_kinds(kept):
         assert dist.shape == (1, 2, len(keep)) and points.shape == (1, 2, len(keep), 3)
         assert torch.equal(dist, want_dist[:, :, keep])
         assert torch.equal(points, want_pts[:, :, keep])
+
+
+def test_derived_episode_keys_are_distinct_62_bit_and_reproducible():
+    key = torch.tensor([123456789012345], dtype=torch.int64)
+    keys = derive_keys(key, 256)
+    assert keys.shape == (256,) and keys.dtype == torch.int64
+    assert ((keys >= 0) & (keys < 2**62)).all()
+    assert len(set(keys.tolist())) == 256 and int(key) not in set(keys.tolist())
+    assert torch.equal(keys, derive_keys(key, 256))
+    assert not torch.equal(keys[:8], derive_keys(key + 1, 8))
+    # Their episodes' uniforms look independent: mean and spread of U(0, 1).
+    u = hash_uniform(keys, 64, torch.float64)
+    assert abs(float(u.mean()) - 0.5) < 0.01 and abs(float(u.std()) - 12**-0.5) < 0.01
 
 
 def test_culling_capsules_contain_their_primitives():
