@@ -345,15 +345,16 @@ class ObstacleAvoidance(Task):
         reset (and storing them until the rows are built) cost more than the rest of a reset,
         so the generator draws a key and :func:`~diffaero_envs.scene.obstacles.hash_uniform`
         expands it, for the reset rows only (SPEC.md 4.2: the same seed and N give the same
-        trajectories).
+        trajectories). Eager keys come from an :class:`EpisodeBlock` (its episodes are built
+        together); compiled ones are drawn directly.
         """
         if not self.block_size or num_envs == 0:
             return self._draw_keys(generator, num_envs)
         block = self._block
         if block is None or block.cursor + num_envs > block.keys.shape[0]:
-            # The request's keys are a direct draw and the keys ahead derive from them, so the
-            # generator advances as without blocks (the first reset after a seed, parameter
-            # draws included, equals the compiled path's).
+            # The request's keys are a direct draw and the keys ahead derive from them: opening
+            # a block advances the generator exactly as a direct draw, so the first reset after
+            # a seed (parameter draws included) equals the compiled path's.
             own = self._draw_keys(generator, num_envs)
             ahead = derive_keys(own[-1:], max(self.block_size - num_envs, 0))
             block = self._block = EpisodeBlock(torch.cat((own, ahead)))  # old block dropped
