@@ -635,9 +635,7 @@ def _refresh_formation_rows(
             # in place: after a masked reset each field is a fresh output of the merge
             return new.contiguous() if rows is None else old.index_copy_(0, rows, new)
 
-        keys = pick(ts.pending)
-        built = task.block_episodes(keys)  # built in blocks (eager resets, EpisodeBlock)
-        target, scene = task.build_episodes(keys) if built is None else built
+        target, scene = task.episodes_of(pick(ts.pending))  # eager: from an EpisodeBlock
         position, quat = pick(state.position), pick(state.quat)
         nearest, dist = task.geometry(scene, position)
         changes = {

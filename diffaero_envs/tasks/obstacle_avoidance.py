@@ -370,11 +370,18 @@ class ObstacleAvoidance(Task):
         """Drop the keys drawn ahead (the env's generator was re-seeded)."""
         self._block = None
 
-    def block_episodes(self, keys: Tensor) -> tuple[Tensor, Scene] | None:
-        """:meth:`build_episodes` of ``keys`` taken from the current block, or ``None``.
+    def episodes_of(self, keys: Tensor) -> tuple[Tensor, Scene]:
+        """:meth:`build_episodes` of ``keys``, served from the current block when possible.
 
-        Only the latest hand-out of :meth:`episode_noise` is served (checked key by key, a
-        host sync of the eager reset path); the block's episodes are built on first use.
+        Eager resets hand out block keys (:meth:`episode_noise`); other keys are built now.
+        """
+        served = self._from_block(keys)
+        return self.build_episodes(keys) if served is None else served
+
+    def _from_block(self, keys: Tensor) -> tuple[Tensor, Scene] | None:
+        """The block's episodes of ``keys`` if they are its latest hand-out, else ``None``.
+
+        Checked key by key (a host sync of the eager reset path); built on first use.
         """
         block = self._block
         if block is None or torch.compiler.is_compiling():
@@ -744,9 +751,7 @@ def _refresh_rows(
             # (tree_where), owned by this state alone, so no copy of the whole batch is needed.
             return new.contiguous() if rows is None else old.index_copy_(0, rows, new)
 
-        keys = pick(ts.pending)
-        built = task.block_episodes(keys)
-        target, scene = task.build_episodes(keys) if built is None else built
+        target, scene = task.episodes_of(pick(ts.pending))
         position, quat = pick(state.position), pick(state.quat)
         nearest, dist = task.geometry(scene, position)
         target = target.unsqueeze(1).expand(-1, task.n_agents, 3)

@@ -108,7 +108,7 @@ ALLOWED: dict[tuple[str, str, str], tuple[int | None, str]] = {
         1,
         "Python ints: cursor + k > block size",
     ),
-    ("tasks/obstacle_avoidance.py", "ObstacleAvoidance.block_episodes", "if-tensor"): (
+    ("tasks/obstacle_avoidance.py", "ObstacleAvoidance._from_block", "if-tensor"): (
         1,
         "keys of the latest hand-out (eager reset)",
     ),
