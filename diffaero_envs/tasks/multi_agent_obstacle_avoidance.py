@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from diffaero_envs.core.config import check_positive
-from diffaero_envs.dynamics.base import DynamicsModel, tree_map
+from diffaero_envs.dynamics.base import DynamicsModel
 from diffaero_envs.math.rotations import cross, dot, rotate_z_cs, stack_last
 from diffaero_envs.scene.obstacles import (
     Scene,
@@ -49,9 +49,11 @@ from diffaero_envs.sensors.relpos import relative_positions
 from diffaero_envs.tasks.base import StepOutcome, safe_norm
 from diffaero_envs.tasks.obstacle_avoidance import (
     VEL_BOUND,
+    Episodes,
     ObstacleAvoidance,
     ObstacleAvoidanceConfig,
     ObstacleAvoidanceState,
+    StartRows,
 )
 
 POS_BOUND = 1e4  # finite observation bound for relative positions [m]
@@ -474,7 +476,7 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
         first = self.spec.n_uniform + 2 * self.spec.n_random
         return hash_uniform(keys, 2 + 3 * self.n_agents, self.dtype, first)
 
-    def episodes_from_noise(self, keys: Tensor) -> tuple[Tensor, ObstacleAvoidanceState]:
+    def episode_starts(self, keys: Tensor) -> StartRows:
         """Agent starts ``[N, n, 3]`` (centre + vertex), speed cap and sensor mounts.
 
         Target and obstacles are built for the reset rows only, in :meth:`after_reset`.
@@ -497,17 +499,7 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
             mount = torch.eye(3, device=start.device, dtype=start.dtype).expand(n, a, 3, 3)
         blank = self._blank(n, start)
         state = dataclasses.replace(blank, v_max=v_max, half_size=half, mount=mount, pending=keys)
-        return start, state
-
-    def after_reset(
-        self,
-        state: Any,
-        task_state: ObstacleAvoidanceState,
-        mask: Tensor | None,
-        render: bool = True,
-    ) -> ObstacleAvoidanceState:
-        """Targets, obstacles, geometry and (if ``render``) first images of the reset rows."""
-        return _refresh_formation_rows(self, state, task_state, mask, render)
+        return StartRows(start, state)
 
     def episode(self, keys: Tensor) -> tuple[Tensor, Tensor, Scene]:
         """Agent starts, agent targets ``[R, n, 3]`` and the scene of episodes with ``keys``."""
@@ -522,10 +514,11 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
         scene = formation_scene(self.spec, draws, half, centre, target_c, ends)
         return starts, targets, scene
 
-    def build_episodes(self, keys: Tensor) -> tuple[Tensor, Scene]:
-        """Agent targets ``[R, n, 3]`` and the scene of the episodes with ``keys`` (pure)."""
-        _, targets, scene = self.episode(keys)
-        return targets, scene
+    def build_episodes(self, keys: Tensor) -> Episodes:
+        """Agent targets ``[R, n, 3]``, scenes and start geometry of episodes ``keys`` (pure)."""
+        starts, targets, scene = self.episode(keys)
+        nearest, dist = self.geometry(scene, starts)
+        return Episodes(targets, scene, nearest, dist)
 
     # -- geometry and sensors -------------------------------------------------------------
     def render(
@@ -607,47 +600,3 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
             state, ts, (loss, reward, terms, detached), (terminated, truncated, success),
             arrive_time, nearest, dist, tvel, render,
         )  # fmt: skip
-
-
-def _refresh_formation_rows(
-    task: MultiAgentObstacleAvoidance,
-    state: Any,
-    ts: ObstacleAvoidanceState,
-    mask: Tensor | None,
-    render: bool = True,
-) -> ObstacleAvoidanceState:
-    """Targets, obstacles, geometry and first images of the rows ``mask`` (all for ``None``).
-
-    ``render=False`` leaves the images to :meth:`ObstacleAvoidance.render_images`.
-
-    Only the reset rows are built (gathered with ``nonzero``, a host sync of the ragged path,
-    as in single-agent Obstacle Avoidance); the rows' drones are at their starts.
-    """
-    with torch.no_grad():
-        rows = None if mask is None else mask.nonzero().squeeze(-1)  # host sync: reset rows
-        if rows is not None and not torch.compiler.is_compiling() and rows.shape[0] == 0:
-            return ts
-
-        def pick(x: Tensor) -> Tensor:
-            return x if rows is None else x.index_select(0, rows)
-
-        def put(old: Tensor, new: Tensor) -> Tensor:
-            # in place: after a masked reset each field is a fresh output of the merge
-            return new.contiguous() if rows is None else old.index_copy_(0, rows, new)
-
-        target, scene = task.episodes_of(pick(ts.pending))  # eager: from an EpisodeBlock
-        position, quat = pick(state.position), pick(state.quat)
-        nearest, dist = task.geometry(scene, position)
-        changes = {
-            "target": put(ts.target, target),
-            "scene": scene if rows is None else ts.scene.put(rows, scene, inplace=True),
-            "nearest": put(ts.nearest, nearest),
-            "dist": put(ts.dist, dist),
-        }
-        if task.sensor is not None and render:
-            image = task.render(scene, position, quat, pick(ts.mount), None)  # noise-free
-            changes["perception"] = put(ts.perception, image)
-        out = dataclasses.replace(ts, **changes)
-        if rows is None:  # standard strides, as a compiled step returns them
-            out = tree_map(lambda x: x.new_empty(x.shape).copy_(x), out)
-    return out

@@ -191,22 +191,45 @@ EPISODE_BLOCK = 256  # episode keys drawn, and episodes built, together in eager
 SHARED_CAST_MAX_PIXELS = 1024  # largest image rendered in one cast with the reset rows' images
 
 
+@dataclass(frozen=True)
+class Episodes:
+    """What an episode key determines beyond the start state: target, scene, start geometry.
+
+    Rows ``[R]``; the geometry is that of the agents' start positions, where every new episode
+    begins (hover at the start), so a reset needs no distance query of its own.
+    """
+
+    target: Tensor  # [R, A, 3] m
+    scene: Scene  # [R] obstacles, ground and ceiling
+    nearest: Tensor  # [R, A, M, 3] m, nearest point − start per obstacle (world)
+    dist: Tensor  # [R, A, M] m, distance from the start to each obstacle (+inf: disabled)
+
+
+@dataclass(frozen=True)
+class StartRows:
+    """New episodes' start positions ``[R, A, 3]`` and task-state rows (with placeholders)."""
+
+    start: Tensor
+    state: ObstacleAvoidanceState
+
+
 @dataclass
 class EpisodeBlock:
     """Episode keys made together and handed out in order (eager resets).
 
     An eager autoreset starts a few episodes per step, and building them costs about the same
     ~350 small ops whatever their number (1.6 ms for 20 rows, 4.4 ms for 256 on the 2-core
-    CPU); so keys come in blocks whose targets and scenes are built in one batch when first
-    needed. A block holds the keys of the request that opened it (drawn from the env's
-    generator) and keys derived from them (:func:`derive_keys`). Mutable: the cursor advances
-    with every hand-out.
+    CPU); so keys come in blocks whose episodes (start rows, targets, scenes, start geometry)
+    are built in one batch when first needed. A block holds the keys of the request that
+    opened it (drawn from the env's generator) and keys derived from them
+    (:func:`derive_keys`). Mutable: the cursor advances with every hand-out.
     """
 
     keys: Tensor  # [P] int64
     cursor: int = 0  # keys handed out so far
     last: tuple[int, int] = (0, 0)  # (first, count) of the latest hand-out
-    episodes: tuple[Tensor, Scene] | None = None  # (target [P, 3], scene [P]) once built
+    built: dict[str, Any] = dataclasses.field(default_factory=dict)  # products of all P keys
+    filled: tuple[int, int] | None = None  # a hand-out whose start rows carry their episodes
 
 
 # (loss weights, reward weights, reward constant C) of SPEC.md 7.3 by (family, room, preset).
@@ -370,46 +393,92 @@ class ObstacleAvoidance(Task):
         """Drop the keys drawn ahead (the env's generator was re-seeded)."""
         self._block = None
 
-    def episodes_of(self, keys: Tensor) -> tuple[Tensor, Scene]:
+    def episodes_of(self, keys: Tensor) -> Episodes:
         """:meth:`build_episodes` of ``keys``, served from the current block when possible.
 
         Eager resets hand out block keys (:meth:`episode_noise`); other keys are built now.
         """
-        served = self._from_block(keys)
+        served = self._from_block(keys, "episodes", self.build_episodes)
         return self.build_episodes(keys) if served is None else served
 
-    def _from_block(self, keys: Tensor) -> tuple[Tensor, Scene] | None:
-        """The block's episodes of ``keys`` if they are its latest hand-out, else ``None``.
+    def _handed_out(self, keys: Tensor) -> bool:
+        """Whether ``keys`` are the current block's latest hand-out (eager resets only).
 
-        Checked key by key (a host sync of the eager reset path); built on first use.
+        Checked key by key (a host sync of the eager reset path).
         """
         block = self._block
         if block is None or torch.compiler.is_compiling():
-            return None
+            return False
         first, count = block.last
         if count == 0 or keys.shape[0] != count:
-            return None
-        if not torch.equal(keys, block.keys[first : first + count]):  # host sync
-            return None
-        if block.episodes is None:
-            block.episodes = self.build_episodes(block.keys)
-        target, scene = block.episodes
-        rows = slice(first, first + count)
-        return target[rows], tree_map(lambda x: x[rows], scene)
+            return False
+        return torch.equal(keys, block.keys[first : first + count])  # host sync
 
-    def build_episodes(self, keys: Tensor) -> tuple[Tensor, Scene]:
-        """Targets ``[R, 3]`` and scene of the episodes with ``keys`` ``[R]`` (pure)."""
+    def _from_block(self, keys: Tensor, name: str, build: Any) -> Any:
+        """``build(keys)`` from the block if ``keys`` are its latest hand-out, else ``None``.
+
+        ``build`` maps keys ``[R]`` to a dataclass of ``[R, ...]`` tensors, row by row; it runs
+        once per block, on all of its keys, and each hand-out takes its rows.
+        """
+        if not self._handed_out(keys):
+            return None
+        block = self._block
+        if name not in block.built:
+            block.built[name] = build(block.keys)
+        first, count = block.last
+        return tree_map(lambda x: x[first : first + count], block.built[name])
+
+    def episode_changes(
+        self, ts: ObstacleAvoidanceState, rows: Tensor | None, pick: Any, put: Any
+    ) -> tuple[dict[str, Any], Episodes]:
+        """The fields ``after_reset`` sets in ``rows`` and the rows' :class:`Episodes`.
+
+        The fields are target, scene and geometry; none when :meth:`episodes_from_noise`
+        already filled them in from the block.
+        ``pick`` gathers the rows of a batch tensor, ``put(old, new)`` writes them back.
+        """
+        keys = pick(ts.pending)
+        new = self.episodes_of(keys)
+        block = self._block
+        if block is not None and block.filled == block.last and self._handed_out(keys):
+            return {}, new
+        changes = {
+            "target": put(ts.target, new.target),
+            "scene": new.scene if rows is None else ts.scene.put(rows, new.scene, inplace=True),
+            "nearest": put(ts.nearest, new.nearest),
+            "dist": put(ts.dist, new.dist),
+        }
+        return changes, new
+
+    def build_episodes(self, keys: Tensor) -> Episodes:
+        """Targets, scenes and start geometry of the episodes with ``keys`` ``[R]`` (pure)."""
         draws = scene_noise_from_key(self.spec, keys, self.dtype)
-        _, target, _, scene = sample_episode(self.spec, draws, self.config.randomize)
-        return target, scene
+        start, target, _, scene = sample_episode(self.spec, draws, self.config.randomize)
+        a = self.n_agents
+        start = start.unsqueeze(1).expand(-1, a, 3)
+        nearest, dist = self.geometry(scene, start)
+        return Episodes(target.unsqueeze(1).expand(-1, a, 3), scene, nearest, dist)
 
     def episodes_from_noise(self, keys: Tensor) -> tuple[Tensor, ObstacleAvoidanceState]:
         """Start (SPEC.md 7.3), speed cap and sensor mount of every row.
 
         Target and obstacles depend on the start and are the expensive part, so the rows
         keep their keys (``pending``) and :meth:`after_reset` builds them for the reset rows
-        only: the returned state holds placeholders there.
+        only: the returned state holds placeholders there. Eager resets take the rows from
+        the current :class:`EpisodeBlock`, episodes included (targets, scenes and start
+        geometry; :meth:`after_reset` then only renders).
         """
+        rows = self._from_block(keys, "starts", self.episode_starts)
+        if rows is None:
+            rows = self.episode_starts(keys)
+            return rows.start, rows.state
+        new = self._from_block(keys, "episodes", self.build_episodes)
+        self._block.filled = self._block.last
+        fields = {"target": new.target, "scene": new.scene, "nearest": new.nearest}
+        return rows.start, dataclasses.replace(rows.state, dist=new.dist, **fields)
+
+    def episode_starts(self, keys: Tensor) -> StartRows:
+        """The rows of :meth:`episodes_from_noise` for ``keys``, computed now (pure)."""
         n, a = keys.shape[0], self.n_agents
         head = hash_uniform(keys, 5, self.dtype)  # rows 0-4 of the scene draws: L, target, start
         half, start = start_from_noise(self.spec, head, self.config.randomize)
@@ -423,7 +492,7 @@ class ObstacleAvoidance(Task):
             mount = torch.eye(3, device=start.device, dtype=start.dtype).expand(n, a, 3, 3)
         blank = self._blank(n, start)
         state = dataclasses.replace(blank, v_max=v_max, half_size=half, mount=mount, pending=keys)
-        return start.unsqueeze(1).expand(n, a, 3), state
+        return StartRows(start.unsqueeze(1).expand(n, a, 3), state)
 
     def _blank(self, n: int, like: Tensor) -> ObstacleAvoidanceState:
         """Placeholder rows (shapes only): one cached row expanded to ``n`` (any reset size).
@@ -751,18 +820,10 @@ def _refresh_rows(
             # (tree_where), owned by this state alone, so no copy of the whole batch is needed.
             return new.contiguous() if rows is None else old.index_copy_(0, rows, new)
 
-        target, scene = task.episodes_of(pick(ts.pending))
-        position, quat = pick(state.position), pick(state.quat)
-        nearest, dist = task.geometry(scene, position)
-        target = target.unsqueeze(1).expand(-1, task.n_agents, 3)
-        changes = {
-            "target": put(ts.target, target),
-            "scene": scene if rows is None else ts.scene.put(rows, scene, inplace=True),
-            "nearest": put(ts.nearest, nearest),
-            "dist": put(ts.dist, dist),
-        }
+        changes, new = task.episode_changes(ts, rows, pick, put)  # drones hover at the starts
         if task.sensor is not None and render:
-            image = task.render(scene, position, quat, pick(ts.mount), None)  # noise-free
+            position, quat = pick(state.position), pick(state.quat)
+            image = task.render(new.scene, position, quat, pick(ts.mount), None)  # noise-free
             changes["perception"] = put(ts.perception, image)
         out = dataclasses.replace(ts, **changes)
         if rows is None:

@@ -171,18 +171,22 @@ def test_episode_blocks_serve_every_reset_and_restart_with_the_seed(env_id):
     spec = core.task.spec
     shape = core._action_shape()
 
+    reset_rows = 0
+
     def rollout():
+        nonlocal reset_rows
         env.reset(seed=7)
         core.step_count = torch.tensor([0, 1, 2, 1])
         gen = torch.Generator().manual_seed(0)
         out = []
         with torch.no_grad():
             for _ in range(9):
-                obs, *_ = env.step(torch.rand(shape, generator=gen) * 2 - 1)
+                obs, _, term, trunc, _ = env.step(torch.rand(shape, generator=gen) * 2 - 1)
                 out += [obs["perception"], obs["state"], core.task_state.pending]
                 ts = core.task_state
                 if multi:  # the formation sampler, one fresh batch of these keys
-                    target, scene = core.task.build_episodes(ts.pending)
+                    built = core.task.build_episodes(ts.pending)
+                    target, scene = built.target, built.scene
                 else:
                     draws = scene_noise_from_key(spec, ts.pending, torch.float32)
                     _, target, _, scene = sample_episode(spec, draws, True)
@@ -190,11 +194,19 @@ def test_episode_blocks_serve_every_reset_and_restart_with_the_seed(env_id):
                 assert torch.equal(target, ts.target)
                 assert torch.equal(scene.box_center, ts.scene.box_center)
                 assert torch.equal(scene.sphere_radius, ts.scene.sphere_radius)
+                # New episodes' geometry (from the block's start geometry) is that of the
+                # drones where they are: a fresh distance query of the reset rows.
+                new = term | trunc
+                nearest, dist = core.task.geometry(ts.scene, core.state.position)
+                assert torch.equal(ts.nearest[new], nearest[new])
+                assert torch.equal(ts.dist[new], dist[new])
+                reset_rows += int(new.sum())
         return out
 
     a, b = rollout(), rollout()
     assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
     assert len({int(k) for k in torch.cat(a[2::3])}) > 6  # several blocks were used
+    assert reset_rows > 6
 
 
 def test_the_first_reset_after_a_seed_draws_its_keys_directly():

@@ -89,10 +89,10 @@ ALLOWED: dict[tuple[str, str, str], tuple[int | None, str]] = {
     ("core/parallel_env.py", "DiffAeroParallelEnv.reset", "int()"): (1, "numpy seed -> int"),
     # Config-time integer: max_steps reads the frozen config (Python numbers, no tensor).
     ("tasks/base.py", "Task.max_steps", "int()"): (2, "config arithmetic"),
-    # Obstacle avoidance: after an autoreset only the reset rows get a new scene and a first
-    # image; they are gathered with one nonzero (the ragged rendering path of DESIGN.md 5,
-    # measured faster than rebuilding and rendering every row; tests/api/test_obstacle_
-    # avoidance.py checks the result against a full rebuild).
+    # Obstacle avoidance (single- and multi-agent): after an autoreset only the reset rows get
+    # a new scene and a first image; they are gathered with one nonzero (the ragged rendering
+    # path of DESIGN.md 5, measured faster than rebuilding and rendering every row;
+    # tests/api/test_obstacle_avoidance.py checks the result against a full rebuild).
     ("tasks/obstacle_avoidance.py", "_refresh_rows", "nonzero"): (1, "reset rows only"),
     # The ray caster's ragged culling path gathers the surviving (view, tile) and (obstacle,
     # env, agent, tile) pairs with nonzero (SPEC.md 2.2 and 5.2: allowed because it measures
@@ -102,20 +102,12 @@ ALLOWED: dict[tuple[str, str, str], tuple[int | None, str]] = {
     ("scene/obstacles.py", "SceneSpec.n_obstacles", "int()"): (1, "config arithmetic"),
     ("sensors/imu.py", "ImuConfig.draws_per_step", "int()"): (2, "config arithmetic"),
     # Episode blocks (eager Obstacle Avoidance): the block refill test compares Python ints
-    # (cursor, block size), and a reset's keys are checked against the latest hand-out with one
-    # torch.equal (eager reset path only, next to its nonzero; compiled steps skip blocks).
+    # (cursor, block size); a reset's keys are checked against the latest hand-out with
+    # torch.equal (ObstacleAvoidance._handed_out, not an if: eager reset path only, next to
+    # its nonzero; compiled steps skip blocks).
     ("tasks/obstacle_avoidance.py", "ObstacleAvoidance.episode_noise", "if-tensor"): (
         1,
         "Python ints: cursor + k > block size",
-    ),
-    ("tasks/obstacle_avoidance.py", "ObstacleAvoidance._from_block", "if-tensor"): (
-        1,
-        "keys of the latest hand-out (eager reset)",
-    ),
-    # Multi-agent obstacle avoidance builds the reset rows the same way (one nonzero).
-    ("tasks/multi_agent_obstacle_avoidance.py", "_refresh_formation_rows", "nonzero"): (
-        1,
-        "reset rows only",
     ),
 }
 
