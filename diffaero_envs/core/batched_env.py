@@ -13,6 +13,8 @@ finished).
 from __future__ import annotations
 
 import dataclasses
+import types
+import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -35,6 +37,62 @@ def map_obs(fn: Callable[[Tensor], Tensor], obs: Obs) -> Obs:
     if isinstance(obs, dict):
         return {k: fn(v) for k, v in obs.items()}
     return fn(obs)
+
+
+class PrivateCompiled:
+    """``torch.compile`` of a private copy of the closure ``fn``, guarded on its inputs only.
+
+    Dynamo caches compiled graphs per code object and tells them apart by guards: here about
+    450 per call, most on the task's and model's Python attributes that a step reads (~70 µs
+    of a ~0.9 ms compiled Position Control step at 4096 envs). Those objects (frozen config,
+    constants set at construction) never change once an env is built, so only the guards that
+    can fail are kept (:func:`input_guards`), and the copy gives every env a cache of its own:
+    envs with equal shapes but other settings (e.g. ``max_episode_steps``) never share a graph.
+
+    That holds for one whole graph only (``fullgraph=True``): a graph break would compile the
+    functions it calls on their shared code objects. If a configuration breaks the graph, the
+    core falls back to a plain ``torch.compile`` with every guard (and says so once).
+    """
+
+    def __init__(self, fn: Callable) -> None:
+        code = fn.__code__.replace()  # a new code object: a cache of its own
+        own = types.FunctionType(code, fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__)
+        arguments = set(code.co_varnames[: code.co_argcount])
+        options = {"guard_filter_fn": lambda entries: input_guards(entries, arguments)}
+        self._fn = fn
+        self._strict = torch.compile(own, dynamic=False, fullgraph=True, options=options)
+        self._guarded: Callable | None = None
+
+    def __call__(self, *args: Any) -> Any:
+        """Run the compiled core (compiling it on first use and on new input metadata)."""
+        if self._guarded is None:
+            try:
+                return self._strict(*args)
+            except torch._dynamo.exc.Unsupported as err:  # a graph break: keep every guard
+                first_line = str(err).splitlines()[0] if str(err) else type(err).__name__
+                warnings.warn(
+                    f"compile=True: the step does not compile to one graph ({first_line}); "
+                    "compiling it with every dynamo guard instead (slower per step)",
+                    stacklevel=3,
+                )
+                self._guarded = torch.compile(self._fn, dynamic=False)
+        return self._guarded(*args)
+
+
+def input_guards(entries: list, arguments: set[str]) -> list[bool]:
+    """Which dynamo guards to keep: global state and everything about the arguments.
+
+    Global state (grad mode, autocast, default device, dynamic-shape facts) has an empty source
+    name; guards on the arguments (tensor shape, stride, dtype, device, ``requires_grad``,
+    which inputs are one tensor, which are ``None``, container types) are named from the
+    argument. Guards on closure variables and globals (the env's fixed objects) are dropped.
+    """
+    keep = []
+    for entry in entries:
+        name = entry.name
+        root = name.split(".", 1)[0].split("[", 1)[0]
+        keep.append(name == "" or (not entry.is_global and root in arguments))
+    return keep
 
 
 def _squeeze_agent(x: Tensor) -> Tensor:
@@ -292,8 +350,8 @@ class BatchedEnv:
         self._masked_reset = masked_reset
         self._fused_step = None
         if self.config.compile:
-            self._fused_step = torch.compile(fused_step, dynamic=False)
-            self._masked_reset = torch.compile(masked_reset, dynamic=False)
+            self._fused_step = PrivateCompiled(fused_step)
+            self._masked_reset = PrivateCompiled(masked_reset)
 
     def _advance(self, u: Tensor, a: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
         a_obs = a.detach() if self.config.last_action_in_obs else None

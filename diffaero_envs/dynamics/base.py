@@ -94,7 +94,7 @@ def param_noise(
     The generator advances by the same amount whether or not randomization is on, and resets
     stay loop-free (the env merges the rows it resets with ``torch.where``).
     """
-    n_params = len(dataclasses.fields(params_cls))
+    n_params = len(param_names(params_cls))
     return torch.rand((n_params, *shape), generator=generator, device=device, dtype=dtype)
 
 
@@ -103,13 +103,22 @@ def params_from_noise(
 ) -> T:
     """Map uniform noise ``[P, N, A]`` to parameters: ``low + (high − low) u``, or the defaults."""
     values = {}
-    for i, f in enumerate(dataclasses.fields(params_cls)):
-        spec = specs[f.name]
+    for i, name in enumerate(param_names(params_cls)):
+        spec = specs[name]
         if randomize and spec.high > spec.low:
-            values[f.name] = spec.low + (spec.high - spec.low) * noise[i]
+            values[name] = spec.low + (spec.high - spec.low) * noise[i]
         else:
-            values[f.name] = torch.full_like(noise[i], spec.default)
+            values[name] = torch.full_like(noise[i], spec.default)
     return params_cls(**values)
+
+
+def param_names(params_cls: type) -> tuple[str, ...]:
+    """The field names of a parameter dataclass, in order.
+
+    Read from ``__dataclass_fields__`` (parameter classes have no ``ClassVar``): dynamo traces
+    that, while ``dataclasses.fields`` of a class broke the compiled step's graph in two.
+    """
+    return tuple(params_cls.__dataclass_fields__)
 
 
 def sample_params(

@@ -93,3 +93,42 @@ def test_fused_core_equals_eager_transition_plus_masked_reset():
     torch.testing.assert_close(got_reset[0].position, ref[0].position)
     torch.testing.assert_close(got_reset[4], ref[4], rtol=1e-5, atol=1e-5)
     assert not torch.equal(ref[0].position[done], state.position[done])  # the reset did happen
+
+
+@pytest.mark.slow
+def test_compiled_envs_keep_their_own_graphs_and_grad_mode():
+    """Compiled cores guard on tensors and global state only (``compile_private``): two envs with
+    equal shapes but different settings must not share a graph, and a graph compiled without
+    gradients must not serve a step that needs them."""
+    kw = {"num_envs": 4, "dynamics": "pmc", "seed": 0, "compile": True, "randomize": False}
+    short, long_ = (gym.make_vec(ENV_ID, max_episode_steps=m, **kw) for m in (2, 3))
+    zero = torch.zeros((4, 3))
+    truncated = {2: [], 3: []}
+    for env, limit in ((short, 2), (long_, 3)):
+        env.reset(seed=0)
+    with torch.no_grad():
+        for _ in range(3):
+            for env, limit in ((short, 2), (long_, 3)):
+                truncated[limit].append(bool(env.step(zero)[3].all()))
+    assert truncated == {2: [False, True, False], 3: [False, False, True]}
+    action = torch.zeros((4, 3), requires_grad=True)
+    _, _, _, _, info = short.step(action)  # grad mode on: a second graph, with autograd
+    info["diff_reward"].sum().backward()
+    assert action.grad is not None and torch.isfinite(action.grad).all()
+    assert action.grad.abs().sum() > 0
+
+
+def test_a_graph_break_falls_back_to_a_fully_guarded_compile():
+    """PrivateCompiled drops guards only for one whole graph; a break must warn and compile with
+    every guard instead, with the same results."""
+    from diffaero_envs.core.batched_env import PrivateCompiled
+
+    def core(x):
+        y = x + 1.0
+        torch._dynamo.graph_break()
+        return y * 2.0
+
+    compiled = PrivateCompiled(core)
+    with pytest.warns(UserWarning, match="does not compile to one graph"):
+        assert torch.equal(compiled(torch.ones(3)), torch.full((3,), 4.0))
+    assert torch.equal(compiled(torch.zeros(3)), torch.full((3,), 2.0))
