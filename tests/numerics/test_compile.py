@@ -104,7 +104,7 @@ def test_compiled_envs_keep_their_own_graphs_and_grad_mode():
     short, long_ = (gym.make_vec(ENV_ID, max_episode_steps=m, **kw) for m in (2, 3))
     zero = torch.zeros((4, 3))
     truncated = {2: [], 3: []}
-    for env, limit in ((short, 2), (long_, 3)):
+    for env in (short, long_):
         env.reset(seed=0)
     with torch.no_grad():
         for _ in range(3):
