@@ -353,7 +353,12 @@ def main() -> None:
         help="--multi-agent: position control (pc) or obstacle avoidance (oa)",
     )
     parser.add_argument(
-        "--threads", type=int, default=None, help="torch CPU threads (default: all cores)"
+        "--threads",
+        type=int,
+        nargs="+",
+        default=None,
+        help="torch CPU threads (default: all cores); several: each PC point runs with each and "
+        "keeps the fastest (the multi-agent grid uses the first)",
     )
     parser.add_argument(
         "--cpu-time",
@@ -372,6 +377,8 @@ def main() -> None:
         help=argparse.SUPPRESS,
     )
     args = parser.parse_args()
+    thread_counts = args.threads or [None]
+    args.threads = thread_counts[0]  # the per-point subprocesses and the multi-agent grid
 
     if args.point:
         dyn, n, mode, comp, steps = args.point
@@ -405,26 +412,23 @@ def main() -> None:
                 for comp in (False, True):
                     if comp and n not in args.compile_num_envs:
                         continue
-                    r = _run_subprocess(
-                        [
-                            *_thread_args(args),
-                            "--device",
-                            args.device,
-                            "--point",
-                            dyn,
-                            str(n),
-                            mode,
-                            str(int(comp)),
-                            str(args.steps),
-                        ]
-                    )
+                    point = ["--point", dyn, str(n), mode, str(int(comp)), str(args.steps)]
+                    runs = []
+                    for threads in thread_counts:
+                        args.threads = threads
+                        r = _run_subprocess([*_thread_args(args), "--device", args.device, *point])
+                        r["threads"] = threads or os.cpu_count()
+                        runs.append(r)
+                    r = max(runs, key=lambda run: run["fps"])  # the fastest thread count
+                    r["fps_by_threads"] = {str(run["threads"]): run["fps"] for run in runs}
                     results.append(r)
                     print(
                         f"{dyn:12s} N={n:5d} {mode:8s} {'compiled' if comp else 'eager   '} "
                         f"{r['fps'] / 1e6:7.3f} M env-steps/s  {r['us_per_step']:8.1f} us/step  "
-                        f"resets/step {r['resets_per_step']:7.2f}",
+                        f"resets/step {r['resets_per_step']:7.2f}  ({r['threads']} threads)",
                         flush=True,
                     )
+                    args.threads = thread_counts[0]
         m = _run_subprocess(
             ["--device", args.device, "--memory-point", dyn, str(args.memory_num_envs)]
         )

@@ -44,6 +44,9 @@ def test_fps_benchmark_smoke(tmp_path: Path) -> None:
         "--compile-num-envs",
         "--memory-num-envs",
         "64",
+        "--threads",
+        "1",
+        "2",
         "--out",
         str(stem),
     ]
@@ -55,6 +58,9 @@ def test_fps_benchmark_smoke(tmp_path: Path) -> None:
     assert payload["machine"] and payload["results"]
     point = payload["results"][0]
     assert point["fps"] > 0 and point["num_envs"] == 64
+    # each point ran with both thread counts and keeps the faster
+    assert set(point["fps_by_threads"]) == {"1", "2"}
+    assert point["fps"] == max(point["fps_by_threads"].values())
     assert stem.with_suffix(".png").stat().st_size > 1000
 
 
