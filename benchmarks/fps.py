@@ -415,8 +415,8 @@ def main() -> None:
                     point = ["--point", dyn, str(n), mode, str(int(comp)), str(args.steps)]
                     runs = []
                     for threads in thread_counts:
-                        args.threads = threads
-                        r = _run_subprocess([*_thread_args(args), "--device", args.device, *point])
+                        cmd = [*_thread_args(args, threads), "--device", args.device, *point]
+                        r = _run_subprocess(cmd)
                         r["threads"] = threads or os.cpu_count()
                         runs.append(r)
                     r = max(runs, key=lambda run: run["fps"])  # the fastest thread count
@@ -428,7 +428,6 @@ def main() -> None:
                         f"resets/step {r['resets_per_step']:7.2f}  ({r['threads']} threads)",
                         flush=True,
                     )
-                    args.threads = thread_counts[0]
         m = _run_subprocess(
             ["--device", args.device, "--memory-point", dyn, str(args.memory_num_envs)]
         )
@@ -458,9 +457,10 @@ def main() -> None:
     print(f"wrote {stem.with_suffix('.json')} and {stem.with_suffix('.png')}")
 
 
-def _thread_args(args: argparse.Namespace) -> list[str]:
-    """Options forwarded to the per-point subprocesses."""
-    out = [] if args.threads is None else ["--threads", str(args.threads)]
+def _thread_args(args: argparse.Namespace, threads: int | None = None) -> list[str]:
+    """Options forwarded to the per-point subprocesses (``threads``: else ``args.threads``)."""
+    threads = args.threads if threads is None else threads
+    out = [] if threads is None else ["--threads", str(threads)]
     return out + (["--cpu-time"] if args.cpu_time else [])
 
 
