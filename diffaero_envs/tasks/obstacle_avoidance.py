@@ -398,8 +398,9 @@ class ObstacleAvoidance(Task):
 
         Eager resets hand out block keys (:meth:`episode_noise`); other keys are built now.
         """
-        served = self._from_block(keys, "episodes", self.build_episodes)
-        return self.build_episodes(keys) if served is None else served
+        if self._handed_out(keys):
+            return self._handed_out_rows("episodes", self.build_episodes)
+        return self.build_episodes(keys)
 
     def _handed_out(self, keys: Tensor) -> bool:
         """Whether ``keys`` are the current block's latest hand-out (eager resets only).
@@ -414,14 +415,12 @@ class ObstacleAvoidance(Task):
             return False
         return torch.equal(keys, block.keys[first : first + count])  # host sync
 
-    def _from_block(self, keys: Tensor, name: str, build: Any) -> Any:
-        """``build(keys)`` from the block if ``keys`` are its latest hand-out, else ``None``.
+    def _handed_out_rows(self, name: str, build: Any) -> Any:
+        """The latest hand-out's rows of ``build(block keys)`` (the caller checked the keys).
 
         ``build`` maps keys ``[R]`` to a dataclass of ``[R, ...]`` tensors, row by row; it runs
         once per block, on all of its keys, and each hand-out takes its rows.
         """
-        if not self._handed_out(keys):
-            return None
         block = self._block
         if name not in block.built:
             block.built[name] = build(block.keys)
@@ -429,19 +428,19 @@ class ObstacleAvoidance(Task):
         return tree_map(lambda x: x[first : first + count], block.built[name])
 
     def episode_changes(
-        self, ts: ObstacleAvoidanceState, rows: Tensor | None, pick: Any, put: Any
-    ) -> tuple[dict[str, Any], Episodes]:
-        """The fields ``after_reset`` sets in ``rows`` and the rows' :class:`Episodes`.
+        self, ts: ObstacleAvoidanceState, rows: Tensor | None, pick: Any, put: Any, need: bool
+    ) -> tuple[dict[str, Any], Episodes | None]:
+        """The fields ``after_reset`` sets in ``rows`` and (if ``need``) the rows' episodes.
 
         The fields are target, scene and geometry; none when :meth:`episodes_from_noise`
-        already filled them in from the block.
+        already filled them in from the block (the episodes are then ``None`` unless needed).
         ``pick`` gathers the rows of a batch tensor, ``put(old, new)`` writes them back.
         """
         keys = pick(ts.pending)
-        new = self.episodes_of(keys)
         block = self._block
         if block is not None and block.filled == block.last and self._handed_out(keys):
-            return {}, new
+            return {}, self._handed_out_rows("episodes", self.build_episodes) if need else None
+        new = self.episodes_of(keys)
         changes = {
             "target": put(ts.target, new.target),
             "scene": new.scene if rows is None else ts.scene.put(rows, new.scene, inplace=True),
@@ -468,11 +467,11 @@ class ObstacleAvoidance(Task):
         the current :class:`EpisodeBlock`, episodes included (targets, scenes and start
         geometry; :meth:`after_reset` then only renders).
         """
-        rows = self._from_block(keys, "starts", self.episode_starts)
-        if rows is None:
+        if not self._handed_out(keys):
             rows = self.episode_starts(keys)
             return rows.start, rows.state
-        new = self._from_block(keys, "episodes", self.build_episodes)
+        rows = self._handed_out_rows("starts", self.episode_starts)
+        new = self._handed_out_rows("episodes", self.build_episodes)
         self._block.filled = self._block.last
         fields = {"target": new.target, "scene": new.scene, "nearest": new.nearest}
         return rows.start, dataclasses.replace(rows.state, dist=new.dist, **fields)
@@ -820,8 +819,9 @@ def _refresh_rows(
             # (tree_where), owned by this state alone, so no copy of the whole batch is needed.
             return new.contiguous() if rows is None else old.index_copy_(0, rows, new)
 
-        changes, new = task.episode_changes(ts, rows, pick, put)  # drones hover at the starts
-        if task.sensor is not None and render:
+        rendering = task.sensor is not None and render
+        changes, new = task.episode_changes(ts, rows, pick, put, rendering)  # hover at the starts
+        if rendering:
             position, quat = pick(state.position), pick(state.quat)
             image = task.render(new.scene, position, quat, pick(ts.mount), None)  # noise-free
             changes["perception"] = put(ts.perception, image)
