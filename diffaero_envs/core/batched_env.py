@@ -5,9 +5,9 @@ SPEC.md section 6). It is assembled at construction from a dynamics model and a 
 config; ``step`` contains no branching on the model type.
 
 Host synchronisations (DESIGN.md section 5), each marked ``# host sync`` where it happens: the
-action finiteness check (off with ``check_actions=False``) and, in eager mode, one ``nonzero`` per
-step that gathers the finished rows (the reset then costs those rows only; none when no env
-finished).
+action finiteness check (off with ``check_actions=False``; compiled steps compute it in their
+graph and read one flag) and, in eager mode, one ``nonzero`` per step that gathers the finished
+rows (the reset then costs those rows only; none when no env finished).
 """
 
 from __future__ import annotations
@@ -23,9 +23,15 @@ import torch
 from torch import Tensor
 
 from diffaero_envs.core.config import EnvConfig
-from diffaero_envs.core.validation import validate_action, validate_reset_mask
+from diffaero_envs.core.validation import (
+    non_finite_action,
+    non_finite_rows,
+    validate_action,
+    validate_reset_mask,
+)
 from diffaero_envs.dynamics import make_dynamics
 from diffaero_envs.dynamics.base import tree_detach, tree_map, tree_put, tree_take, tree_where
+from diffaero_envs.math.splitmix import GOLDEN, KeyedNoise, draw_key, mix
 from diffaero_envs.tasks.base import StepOutcome, Task
 from diffaero_envs.tasks.with_imu import WithImu
 
@@ -144,6 +150,13 @@ class BatchedEnv:
         )
         self.generator.manual_seed(seed)
         self._seed = seed
+        # compiled steps check action finiteness in their graph, unless the task draws per-step
+        # noise before the step (the check must come before the env changes)
+        self._check_in_graph = (
+            config.compile
+            and config.check_actions
+            and type(self.task).prepare_step is Task.prepare_step
+        )
         self._make_cores()
         self._reset_rows(None)
         if self.config.compile:
@@ -181,10 +194,12 @@ class BatchedEnv:
         Returns ``(obs, reward, terminated, truncated, info)`` per DESIGN.md section 4.
         """
         a = validate_action(
-            action, self._action_shape(), self.device, self.dtype, self.config.check_actions
+            action, self._action_shape(), self.device, self.dtype, self._checks_eagerly
         )
         if not self.multi_agent:
             a = a.unsqueeze(1)
+        if self._fused_step is not None:  # clipping and rescaling happen in the graph
+            return self._advance(a, a, normalized=True)
         if self.config.clip_actions:
             a = a.clamp(-1.0, 1.0)
         u = torch.addcmul(self.action_low, self.action_scale, a + 1.0)  # low + scale (a + 1)
@@ -193,10 +208,12 @@ class BatchedEnv:
     def step_physical(self, action: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
         """Step with a physical action (model units, no rescaling or clipping); benchmark parity."""
         u = validate_action(
-            action, self._action_shape(), self.device, self.dtype, self.config.check_actions
+            action, self._action_shape(), self.device, self.dtype, self._checks_eagerly
         )
         if not self.multi_agent:
             u = u.unsqueeze(1)
+        if self._fused_step is not None:
+            return self._advance(u, u, normalized=False)
         # The normalized action is only observed (last_action_in_obs); skip it otherwise.
         a = (u - self.action_low) / self.action_scale - 1.0 if self.config.last_action_in_obs else u
         return self._advance(u, a)
@@ -264,6 +281,10 @@ class BatchedEnv:
     # ------------------------------------------------------------------------------------------
     # internals
     # ------------------------------------------------------------------------------------------
+    @property
+    def _checks_eagerly(self) -> bool:
+        return self.config.check_actions and not self._check_in_graph
+
     def _action_shape(self) -> tuple[int, ...]:
         if self.multi_agent:
             return (self.num_envs, self.n_agents, self.action_dim)
@@ -285,6 +306,13 @@ class BatchedEnv:
         """
         model, task = self.model, self.task
         randomizes = model.randomizes
+        self._keyed_noise = self._noise_state = None
+        if self.config.compile:
+            # the structure of one full-batch reset draw, from a draw that leaves no trace
+            saved = self.generator.get_state()
+            like = self._draw_reset_noise(force_params=False)
+            self.generator.set_state(saved)
+            self._keyed_noise = KeyedNoise(like, self.device)
 
         def evolve(state, params, task_state, step_count, u, render=True):
             heading = task.heading(state, task_state) if model.needs_heading else None
@@ -317,13 +345,32 @@ class BatchedEnv:
             return state, params, task_state, counters, obs, priv
 
         autoreset, multi_agent = self.config.autoreset, self.multi_agent
+        clip, with_action = self.config.clip_actions, self.config.last_action_in_obs
+        keyed_noise = self._keyed_noise
 
-        def fused_step(state, params, task_state, counters, u, a, task_noise, param_noise, bounds):
+        def fused_step(
+            state, params, task_state, counters, action, noise_state, bounds, normalized, check
+        ):
             """Transition and the masked reset in one graph: no host sync (``compile=True``).
+
+            ``action`` is normalized (clipped and rescaled here) if ``normalized``, else
+            physical; ``check`` adds its finiteness flag to the outputs. The reset draws expand
+            from the next key of the env's splitmix64 stream ``noise_state`` ``[1]``.
 
             Renders twice (post-step images in ``evaluate``, first images in ``after_reset``):
             one shared cast of N + k views (dynamic) measured slower compiled than two.
             """
+            finite = torch.isfinite(action).all() if check else None
+            low, scale = bounds
+            if normalized:
+                a = action.clamp(-1.0, 1.0) if clip else action
+                u = torch.addcmul(low, scale, a + 1.0)
+            else:
+                u = action
+                a = (u - low) / scale - 1.0 if with_action else u
+            a = a.detach() if with_action else None
+            noise_state = noise_state + GOLDEN  # splitmix64: one key per step
+            task_noise, param_noise = keyed_noise(mix(noise_state))
             state, t, outcome, final_obs, final_state = transition(
                 state, params, task_state, counters.step_count, u, a
             )
@@ -341,9 +388,10 @@ class BatchedEnv:
                     lo, hi = model.action_bounds(params)
                     bounds = (lo, 0.5 * (hi - lo))
             step = _StepResult(
-                outcome, final_obs, final_state, obs, priv, done, team_reward, episode_return, t
-            )
-            return state, params, task_state, counters, bounds, step
+                outcome, final_obs, final_state, obs, priv, done, team_reward, episode_return, t,
+                -outcome.loss, -outcome.loss.sum(-1) if multi_agent else None,
+            )  # fmt: skip
+            return state, params, task_state, counters, bounds, noise_state, finite, step
 
         self._evolve = evolve
         self._transition = transition
@@ -353,13 +401,20 @@ class BatchedEnv:
             self._fused_step = PrivateCompiled(fused_step)
             self._masked_reset = PrivateCompiled(masked_reset)
 
-    def _advance(self, u: Tensor, a: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
-        a_obs = a.detach() if self.config.last_action_in_obs else None
+    def _advance(
+        self, u: Tensor, a: Tensor, normalized: bool = False
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
+        """Step with the physical action ``u`` and the normalized one ``a`` (``[N, A, act]``).
+
+        Compiled steps take the validated action as given (``u`` is ``a``) and whether it is
+        ``normalized``; their graph rescales it.
+        """
         # Per-step noise of the task's sensors (none for most tasks), drawn eagerly.
         self.task_state = self.task.prepare_step(self.task_state, self.generator)
         if self._fused_step is not None:
-            step = self._advance_fused(u, a_obs)
+            step = self._advance_fused(u, normalized)
         else:
+            a_obs = a.detach() if self.config.last_action_in_obs else None
             step = self._advance_eager(u, a_obs)
         outcome, done, final_obs = step.outcome, step.done, step.final_obs
         obs = self._public(step.obs)
@@ -368,7 +423,7 @@ class BatchedEnv:
         episode = {"return": step.episode_return, "length": step.length, "success": outcome.success}
         episode.update(outcome.episode_stats or {})  # task statistics, e.g. racing gates
         info = {
-            "diff_reward": self._public(-outcome.loss),
+            "diff_reward": self._public(step.diff_reward),
             "state": step.priv.detach(),
             "success": outcome.success,
             "reward_terms": {k: self._public(v) for k, v in outcome.reward_terms.items()},
@@ -386,7 +441,7 @@ class BatchedEnv:
         }
         if self.multi_agent:
             info["team_reward"] = step.team_reward
-            info["team_diff_reward"] = -outcome.loss.sum(-1)
+            info["team_diff_reward"] = step.team_diff_reward
         reward = self._public(outcome.reward)
         return obs, reward, outcome.terminated, outcome.truncated, info
 
@@ -422,19 +477,25 @@ class BatchedEnv:
         if rows is not None:
             obs, priv = self._first_observation(rows, new_rows, final_obs, final_state)
         return _StepResult(
-            outcome, final_obs, final_state, obs, priv, done, team_reward, episode_return, t
-        )
-
-    def _advance_fused(self, u: Tensor, a_obs: Tensor | None) -> _StepResult:
-        """Compiled step: reset noise is drawn every step and the masked reset always runs."""
-        task_noise, param_noise = self._draw_reset_noise(force_params=False)
-        bounds = (self.action_low, self.action_scale)
-        self.state, self.params, self.task_state, self.counters, bounds, step = self._fused_step(
-            self.state, self.params, self.task_state, self.counters, u, a_obs,
-            task_noise, param_noise, bounds,
+            outcome, final_obs, final_state, obs, priv, done, team_reward, episode_return, t,
+            -outcome.loss, -outcome.loss.sum(-1) if self.multi_agent else None,
         )  # fmt: skip
+
+    def _advance_fused(self, action: Tensor, normalized: bool) -> _StepResult:
+        """Compiled step: the masked reset always runs, on draws expanded in the graph.
+
+        Nothing of the env changes before the graph's finiteness flag was read.
+        """
+        check = self._check_in_graph
+        out = self._fused_step(
+            self.state, self.params, self.task_state, self.counters, action, self._noise_state,
+            (self.action_low, self.action_scale), normalized, check,
+        )  # fmt: skip
+        if check and not bool(out[6]):  # host sync: the finiteness check, outputs discarded
+            raise non_finite_action(non_finite_rows(action), self._action_shape(), self.dtype)
+        self.state, self.params, self.task_state, self.counters, bounds, self._noise_state = out[:6]
         self.action_low, self.action_scale = bounds
-        return step
+        return out[7]
 
     def _warm_caches(self) -> None:
         """Run one eager transition (result discarded) before tracing.
@@ -481,6 +542,8 @@ class BatchedEnv:
             )
             obs = self.task.observe(self.state, self.task_state, self.counters.last_action)
             priv = self.task.privileged_state(self.state, self.task_state)
+            if self._keyed_noise is not None:  # the compiled steps' stream starts after the reset
+                self._noise_state = draw_key(self.generator, self.device)
         else:
             self.state, self.params, self.task_state, self.counters, obs, priv = self._masked_reset(
                 mask,
@@ -571,13 +634,16 @@ class BatchedEnv:
         def copy(tree):
             return tree_map(lambda x: x.detach().clone(), tree)
 
-        return {
+        snap = {
             "state": copy(self.state),
             "params": copy(self.params),
             "task_state": copy(self.task_state),
             "counters": copy(self.counters),
             "generator": self.generator.get_state().clone(),
         }
+        if self._noise_state is not None:  # compiled steps' splitmix64 stream
+            snap["noise_state"] = self._noise_state.clone()
+        return snap
 
 
 @dataclasses.dataclass(frozen=True)
@@ -622,3 +688,5 @@ class _StepResult(NamedTuple):
     team_reward: Tensor  # [N]
     episode_return: Tensor  # [N], including this step
     length: Tensor  # [N] long, steps of the episode including this step
+    diff_reward: Tensor  # [N, A], −loss, graph-carrying
+    team_diff_reward: Tensor | None  # [N], summed over agents (multi-agent tasks)

@@ -56,16 +56,26 @@ def validate_action(
         )
     tensor = tensor.to(dtype)  # check after the cast: float64 beyond float32's range -> inf
     if check_finite and not bool(torch.isfinite(tensor.sum())):  # host sync: finiteness check
-        bad = ~torch.isfinite(tensor).reshape(shape[0], -1).all(-1)
-        rows = torch.nonzero(bad).flatten().tolist()
+        rows = non_finite_rows(tensor)  # a finite action's sum may still overflow to inf
         if rows:
-            shown = rows[:10] + (["..."] if len(rows) > 10 else [])
-            raise ValueError(
-                f"action contains NaN or inf (in {dtype}) in env rows {shown} "
-                f"({len(rows)} of {shape[0]}); check the policy output, or pass "
-                f"check_actions=False to skip this check"
-            )
+            raise non_finite_action(rows, shape, dtype)
     return tensor
+
+
+def non_finite_rows(action: Tensor) -> list[int]:
+    """The env rows (first axis) of ``action`` that hold NaN or inf."""
+    bad = ~torch.isfinite(action).reshape(action.shape[0], -1).all(-1)
+    return torch.nonzero(bad).flatten().tolist()
+
+
+def non_finite_action(rows: list[int], shape: tuple[int, ...], dtype: torch.dtype) -> ValueError:
+    """The error for an action with NaN or inf in the env rows ``rows``."""
+    shown = rows[:10] + (["..."] if len(rows) > 10 else [])
+    return ValueError(
+        f"action contains NaN or inf (in {dtype}) in env rows {shown} "
+        f"({len(rows)} of {shape[0]}); check the policy output, or pass "
+        f"check_actions=False to skip this check"
+    )
 
 
 def validate_reset_mask(mask: Any, num_envs: int, device: torch.device) -> Tensor:

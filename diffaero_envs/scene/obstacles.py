@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from diffaero_envs.math.rotations import cross, dot, stack_last
+from diffaero_envs.math.splitmix import mix, shift_right, stream_offsets
 
 MAX_OBSTACLES = 512  # per env and type: a bound on the padded arrays (memory, culling cost)
 
@@ -411,21 +412,9 @@ def scene_noise(spec: SceneSpec, generator: torch.Generator, num_envs: int, **kw
     return torch.cat((u, n))
 
 
-# splitmix64 constants as signed int64 (0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB)
-_GOLDEN = -7046029254386353131
-_MIX1 = -4658895280553007687
-_MIX2 = -7723592293110705685
-
-
-def _shift_right(x: Tensor, s: int) -> Tensor:
-    """Logical right shift of int64 (torch's ``>>`` is arithmetic)."""
-    return (x >> s) & ((1 << (64 - s)) - 1)
-
-
-# The splitmix64 stream offsets (i + 1)·γ mod 2^64 as a constant table (compiled code must not
-# see ``arange * γ``: inductor folds it into an index expression that overflows int64).
+# The splitmix64 stream offsets (i + 1)·γ mod 2^64 as a constant table (stream_offsets).
 _STREAM_ROWS = 1 << 14
-_STREAM = torch.arange(1, _STREAM_ROWS + 1, dtype=torch.int64) * _GOLDEN
+_STREAM = stream_offsets(0, _STREAM_ROWS)
 _STREAM_BY_DEVICE: dict[torch.device, Tensor] = {}
 
 
@@ -446,15 +435,8 @@ def hash_uniform(key: Tensor, rows: int, dtype: torch.dtype, first: int = 0) -> 
     be regenerated on its own: a reset draws one key per env from the env's generator and the
     episode's scene is expanded from it only for the rows that reset.
     """
-    z = _mix(key.view(1, -1) + _stream(first, rows, key.device).view(-1, 1))  # wraps mod 2^64
-    return (_shift_right(z, 40).to(dtype) + 0.5) * (1.0 / (1 << 24))
-
-
-def _mix(z: Tensor) -> Tensor:
-    """The splitmix64 output function of int64 states ``z``."""
-    z = (z ^ _shift_right(z, 30)) * _MIX1
-    z = (z ^ _shift_right(z, 27)) * _MIX2
-    return z ^ _shift_right(z, 31)
+    z = mix(key.view(1, -1) + _stream(first, rows, key.device).view(-1, 1))  # wraps mod 2^64
+    return (shift_right(z, 40).to(dtype) + 0.5) * (1.0 / (1 << 24))
 
 
 def derive_keys(key: Tensor, count: int) -> Tensor:
@@ -463,7 +445,7 @@ def derive_keys(key: Tensor, count: int) -> Tensor:
     splitmix64 outputs on the last rows of the stream table, which scene draws (the first
     rows, :func:`hash_uniform`) never reach.
     """
-    z = _mix(key.view(1) + _stream(_STREAM_ROWS - count, count, key.device))
+    z = mix(key.view(1) + _stream(_STREAM_ROWS - count, count, key.device))
     return z & ((1 << 62) - 1)
 
 

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 import diffaero_envs  # noqa: F401
+from diffaero_envs.math.splitmix import GOLDEN, mix
 
 ENV_ID = "DiffAero/PositionControl-v0"
 N = 16
@@ -55,7 +56,8 @@ def test_fused_core_equals_eager_transition_plus_masked_reset():
     u = ce.rescale_action(torch.rand((N, 3), generator=gen, dtype=torch.float64) * 2 - 1).unsqueeze(
         1
     )
-    task_noise, param_noise = ce._draw_reset_noise(force_params=True)
+    # the compiled step expands its reset draws from the next key of its splitmix64 stream
+    task_noise, param_noise = cc._keyed_noise(mix(cc._noise_state + GOLDEN))
     # Eager reference: transition, then the masked reset of the finished rows.
     state, t, outcome, final_obs, final_state = ce._transition(
         ce.state, ce.params, ce.task_state, ce.counters.step_count, u, None
@@ -72,10 +74,11 @@ def test_fused_core_equals_eager_transition_plus_masked_reset():
     fused = cc._fused_step
     with torch.no_grad():
         got = fused(
-            cc.state, cc.params, cc.task_state, cc.counters, u, None, task_noise, param_noise,
-            (cc.action_low, cc.action_scale),
+            cc.state, cc.params, cc.task_state, cc.counters, u, cc._noise_state,
+            (cc.action_low, cc.action_scale), False, False,
         )  # fmt: skip
-    step = got[5]
+    step = got[7]
+    assert torch.equal(got[5], cc._noise_state + GOLDEN)  # the stream advanced by one key
     # No env of a fresh episode finishes in one small step, so compare the no-reset rows and
     # the transition outputs; then the reset rows through the reference with done = step.done.
     torch.testing.assert_close(step.final_obs, final_obs, rtol=1e-5, atol=1e-5)
@@ -132,3 +135,52 @@ def test_a_graph_break_falls_back_to_a_fully_guarded_compile():
     with pytest.warns(UserWarning, match="does not compile to one graph"):
         assert torch.equal(compiled(torch.ones(3)), torch.full((3,), 4.0))
     assert torch.equal(compiled(torch.zeros(3)), torch.full((3,), 2.0))
+
+
+@pytest.mark.slow
+def test_compiled_steps_check_actions_in_their_graph_and_change_nothing_on_error():
+    """The finiteness flag comes out of the graph; a bad action raises before any state moves."""
+    from conftest import assert_snapshots_equal
+
+    env = gym.make_vec(ENV_ID, num_envs=4, dynamics="pmc", seed=0, compile=True)
+    env.reset(seed=0)
+    core = env.unwrapped.core
+    assert core._check_in_graph
+    zero = torch.zeros((4, 3))
+    with torch.no_grad():
+        env.step(zero)
+        for method, bad_value in (("step", float("nan")), ("step_physical", -float("inf"))):
+            bad = zero.clone()
+            bad[2, 1] = bad_value
+            before = core.snapshot()
+            with pytest.raises(ValueError, match=r"NaN or inf .* rows \[2\]"):
+                getattr(env, method)(bad)
+            assert_snapshots_equal(before, core.snapshot())
+        inf = zero.clone()
+        inf[0, 0] = float("inf")  # clipping would turn it into 1: still rejected
+        with pytest.raises(ValueError, match="NaN or inf"):
+            env.step(inf)
+        obs = env.step(zero)[0]  # the env steps on after a rejected action
+        assert torch.isfinite(obs).all()
+
+
+@pytest.mark.slow
+def test_compiled_resets_follow_the_seed():
+    """Reset draws of compiled steps come from a splitmix64 stream seeded by ``reset(seed)``."""
+    kw = {"num_envs": 4, "dynamics": "pmc", "compile": True, "max_episode_steps": 3}
+    first, second = (gym.make_vec(ENV_ID, seed=0, **kw) for _ in range(2))
+    zero = torch.zeros((4, 3))
+
+    def starts(env, seed):  # the first observations of two auto-reset episodes
+        env.reset(seed=seed)
+        with torch.no_grad():
+            out = [env.step(zero) for _ in range(6)]
+        assert out[2][3].all() and out[5][3].all()  # every env truncated at steps 3 and 6
+        return out[2][0], out[5][0]
+
+    a = starts(first, 5)
+    b = starts(second, 5)
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])  # same seed, same episodes
+    assert not torch.equal(a[0], a[1])  # the stream moves on between resets
+    c = starts(second, 6)
+    assert not torch.equal(a[0], c[0])  # another seed, other episodes

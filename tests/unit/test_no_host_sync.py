@@ -64,8 +64,12 @@ ALLOWED: dict[tuple[str, str, str], tuple[int | None, str]] = {
     # reduced tensor, in an `if`; its error path lists the offending rows with nonzero/tolist.
     ("core/validation.py", "validate_action", "bool()"): (1, "finiteness check"),
     ("core/validation.py", "validate_action", "if-tensor"): (1, "finiteness check"),
-    ("core/validation.py", "validate_action", "nonzero"): (1, "error path: names env rows"),
-    ("core/validation.py", "validate_action", ".tolist()"): (1, "error path: names env rows"),
+    ("core/validation.py", "non_finite_rows", "nonzero"): (1, "error path: names env rows"),
+    ("core/validation.py", "non_finite_rows", ".tolist()"): (1, "error path: names env rows"),
+    ("core/batched_env.py", "BatchedEnv._advance_fused", "bool()"): (
+        1,
+        "finiteness check: the compiled graph's flag (before any state is replaced)",
+    ),
     # Eager mode gathers the finished rows with one nonzero per step (SPEC.md 2.2): the reset
     # work then covers those k rows only, and none runs when k = 0. reset(options=reset_mask)
     # gathers its rows the same way.
