@@ -54,7 +54,8 @@ def validate_action(
             f"action has shape {tuple(tensor.shape)}, expected {tuple(shape)} "
             "(num_envs first, then [n_agents,] action_dim)"
         )
-    tensor = tensor.to(dtype)  # check after the cast: float64 beyond float32's range -> inf
+    if tensor.dtype != dtype:  # check after the cast: float64 beyond float32's range -> inf
+        tensor = tensor.to(dtype)
     if check_finite and not bool(torch.isfinite(tensor.sum())):  # host sync: finiteness check
         rows = non_finite_rows(tensor)  # a finite action's sum may still overflow to inf
         if rows:
