@@ -105,6 +105,10 @@ def _squeeze_agent(x: Tensor) -> Tensor:
     return x.squeeze(1)
 
 
+def _identity(x: Tensor) -> Tensor:
+    return x
+
+
 class BatchedEnv:
     """``num_envs`` worlds of one task, simulated as batched tensors on one device.
 
@@ -346,6 +350,7 @@ class BatchedEnv:
 
         autoreset, multi_agent = self.config.autoreset, self.multi_agent
         clip, with_action = self.config.clip_actions, self.config.last_action_in_obs
+        obs_with_grad = self.config.obs_with_grad
         keyed_noise = self._keyed_noise
 
         def fused_step(
@@ -391,7 +396,13 @@ class BatchedEnv:
                 outcome, final_obs, final_state, obs, priv, done, team_reward, episode_return, t,
                 -outcome.loss, -outcome.loss.sum(-1) if multi_agent else None,
             )  # fmt: skip
-            return state, params, task_state, counters, bounds, noise_state, finite, step
+            public = public_step(step, multi_agent, obs_with_grad)
+            # what the info dict reads besides `public` (fewer graph outputs to wrap)
+            outcome = dataclasses.replace(
+                outcome, loss_terms={}, reward_terms={}, task_state=None, cache=None
+            )
+            step = step._replace(outcome=outcome, final_obs=None, obs=None, priv=None)
+            return state, params, task_state, counters, bounds, noise_state, finite, step, public
 
         self._evolve = evolve
         self._transition = transition
@@ -412,25 +423,21 @@ class BatchedEnv:
         # Per-step noise of the task's sensors (none for most tasks), drawn eagerly.
         self.task_state = self.task.prepare_step(self.task_state, self.generator)
         if self._fused_step is not None:
-            step = self._advance_fused(u, normalized)
+            step, public = self._advance_fused(u, normalized)
         else:
             a_obs = a.detach() if self.config.last_action_in_obs else None
             step = self._advance_eager(u, a_obs)
-        outcome, done, final_obs = step.outcome, step.done, step.final_obs
-        obs = self._public(step.obs)
-        if not self.config.obs_with_grad:
-            obs = map_obs(Tensor.detach, obs)
+            public = public_step(step, self.multi_agent, self.config.obs_with_grad)
+        outcome, done = step.outcome, step.done
         episode = {"return": step.episode_return, "length": step.length, "success": outcome.success}
         episode.update(outcome.episode_stats or {})  # task statistics, e.g. racing gates
         info = {
-            "diff_reward": self._public(step.diff_reward),
-            "state": step.priv.detach(),
+            "diff_reward": public.diff_reward,
+            "state": public.state,
             "success": outcome.success,
-            "reward_terms": {k: self._public(v) for k, v in outcome.reward_terms.items()},
-            "diff_reward_terms": {
-                k: self._public(v.detach()) for k, v in outcome.loss_terms.items()
-            },
-            "final_obs": self._public(final_obs),
+            "reward_terms": public.reward_terms,
+            "diff_reward_terms": public.diff_reward_terms,
+            "final_obs": public.final_obs,
             "_final_obs": done,
             "final_state": step.final_state,
             "episode": episode,
@@ -442,8 +449,7 @@ class BatchedEnv:
         if self.multi_agent:
             info["team_reward"] = step.team_reward
             info["team_diff_reward"] = step.team_diff_reward
-        reward = self._public(outcome.reward)
-        return obs, reward, outcome.terminated, outcome.truncated, info
+        return public.obs, public.reward, outcome.terminated, outcome.truncated, info
 
     def _advance_eager(self, u: Tensor, a_obs: Tensor | None) -> _StepResult:
         """Eager step: only the finished rows are reset (one ``nonzero`` host sync).
@@ -481,7 +487,7 @@ class BatchedEnv:
             -outcome.loss, -outcome.loss.sum(-1) if self.multi_agent else None,
         )  # fmt: skip
 
-    def _advance_fused(self, action: Tensor, normalized: bool) -> _StepResult:
+    def _advance_fused(self, action: Tensor, normalized: bool) -> tuple[_StepResult, _PublicStep]:
         """Compiled step: the masked reset always runs, on draws expanded in the graph.
 
         Nothing of the env changes before the graph's finiteness flag was read.
@@ -495,7 +501,7 @@ class BatchedEnv:
             raise non_finite_action(non_finite_rows(action), self._action_shape(), self.dtype)
         self.state, self.params, self.task_state, self.counters, bounds, self._noise_state = out[:6]
         self.action_low, self.action_scale = bounds
-        return out[7]
+        return out[7], out[8]
 
     def _warm_caches(self) -> None:
         """Run one eager transition (result discarded) before tracing.
@@ -676,14 +682,42 @@ class _Counters:
         )
 
 
+class _PublicStep(NamedTuple):
+    """A step's outputs as the env returns them (no agent axis for single-agent tasks)."""
+
+    obs: Obs  # next observation, detached unless obs_with_grad
+    reward: Tensor  # [N(, A)] non-differentiable reward
+    diff_reward: Tensor  # [N(, A)] −loss, graph-carrying
+    reward_terms: dict[str, Tensor]  # name -> [N(, A)], detached
+    diff_reward_terms: dict[str, Tensor]  # name -> [N(, A)], detached
+    final_obs: Obs  # pre-reset observation, graph-carrying
+    state: Tensor  # [N, S] next privileged state, detached
+
+
+def public_step(step: _StepResult, multi_agent: bool, obs_with_grad: bool) -> _PublicStep:
+    """The public shapes of a step's outputs (pure: compiled steps compute it in their graph)."""
+    squeeze = _identity if multi_agent else _squeeze_agent
+    outcome = step.outcome
+    obs = map_obs(squeeze, step.obs)
+    return _PublicStep(
+        obs if obs_with_grad else map_obs(Tensor.detach, obs),
+        squeeze(outcome.reward),
+        squeeze(step.diff_reward),
+        {k: squeeze(v) for k, v in outcome.reward_terms.items()},
+        {k: squeeze(v.detach()) for k, v in outcome.loss_terms.items()},
+        map_obs(squeeze, step.final_obs),
+        step.priv.detach(),
+    )
+
+
 class _StepResult(NamedTuple):
     """What one step produced, before the info dict is assembled."""
 
     outcome: StepOutcome
-    final_obs: Obs  # pre-reset observation, graph-carrying
+    final_obs: Obs  # pre-reset observation, graph-carrying (compiled: None, see _PublicStep)
     final_state: Tensor  # pre-reset privileged state, graph-carrying
-    obs: Obs  # next observation (new episode for reset rows)
-    priv: Tensor  # next privileged state
+    obs: Obs  # next observation (new episode for reset rows; compiled: None)
+    priv: Tensor  # next privileged state (compiled: None)
     done: Tensor  # [N] bool
     team_reward: Tensor  # [N]
     episode_return: Tensor  # [N], including this step

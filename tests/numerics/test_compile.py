@@ -77,18 +77,18 @@ def test_fused_core_equals_eager_transition_plus_masked_reset():
             cc.state, cc.params, cc.task_state, cc.counters, u, cc._noise_state,
             (cc.action_low, cc.action_scale), False, False,
         )  # fmt: skip
-    step = got[7]
+    step, public = got[7], got[8]  # public: the env's output shapes (no agent axis)
     assert torch.equal(got[5], cc._noise_state + GOLDEN)  # the stream advanced by one key
     # No env of a fresh episode finishes in one small step, so compare the no-reset rows and
     # the transition outputs; then the reset rows through the reference with done = step.done.
-    torch.testing.assert_close(step.final_obs, final_obs, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(public.final_obs, final_obs[:, 0], rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(step.final_state, final_state, rtol=1e-5, atol=1e-5)
     assert torch.equal(step.done, outcome.terminated | outcome.truncated)
     ref_same = ce._masked_reset(
         step.done, task_noise, param_noise, state, ce.params, outcome.task_state, counters
     )
     torch.testing.assert_close(got[0].position, ref_same[0].position, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(step.obs, ref_same[4], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(public.obs, ref_same[4][:, 0], rtol=1e-5, atol=1e-5)
     # The masked reset itself (compiled separately in compile mode) agrees with eager.
     got_reset = cc._masked_reset(
         done, task_noise, param_noise, state, ce.params, outcome.task_state, counters
