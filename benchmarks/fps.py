@@ -4,6 +4,8 @@ Method (the original DiffAero benchmark's): PositionControl, ``randomize=False``
 ``reset()`` called, clock started right after the reset, ``steps`` calls of ``step`` under
 ``torch.no_grad()``, device synchronized before the clock stops. Everything in ``step`` is
 timed: action checks, dynamics, termination, rewards, observations and same-step autoresets.
+Each point repeats reset + timed steps ``--rounds`` times (default 3) and reports the best round
+(``fps``) with the median and every round (``fps_median``, ``fps_rounds``).
 
 Variants: ``freefall`` (zero *physical* action through ``step_physical``, so drones fall out of
 the box and resets happen continuously) and ``random`` (uniform normalized actions drawn inside
@@ -119,6 +121,7 @@ def measure_point(
     compile_: bool,
     threads: int | None = None,
     cpu_time: bool = False,
+    rounds: int = 3,
 ) -> dict:
     """Time one configuration in this process (called inside the per-point subprocess)."""
     torch.set_num_threads(threads or max(1, os.cpu_count() or 1))
@@ -132,14 +135,17 @@ def measure_point(
             one_step()
         _sync(device)
         compile_s = time.perf_counter() - t_compile
-        env.reset(seed=0)
-        resets = torch.zeros((), device=device, dtype=torch.long)
-        _sync(device)
-        start = clock()
-        for _ in range(steps):
-            resets += one_step().sum()
-        _sync(device)
-        seconds = clock() - start
+        times = []
+        for _ in range(rounds):  # every round starts from the same reset
+            env.reset(seed=0)
+            resets = torch.zeros((), device=device, dtype=torch.long)
+            _sync(device)
+            start = clock()
+            for _ in range(steps):
+                resets += one_step().sum()
+            _sync(device)
+            times.append(clock() - start)
+    seconds = min(times)
     return {
         "dynamics": dynamics,
         "num_envs": num_envs,
@@ -149,6 +155,8 @@ def measure_point(
         "steps": steps,
         "seconds": seconds,
         "fps": num_envs * steps / seconds,
+        "fps_median": num_envs * steps / sorted(times)[len(times) // 2],
+        "fps_rounds": [num_envs * steps / t for t in times],
         "us_per_step": seconds / steps * 1e6,
         "resets_per_step": float(resets) / steps,
         "warmup_seconds": compile_s,
@@ -338,6 +346,9 @@ def main() -> None:
         default=[4096, 8192],
         help="env counts also measured with compile=True (empty: none)",
     )
+    parser.add_argument(
+        "--rounds", type=int, default=3, help="timed rounds per point (the best is reported)"
+    )
     parser.add_argument("--memory-num-envs", type=int, default=4096)
     parser.add_argument("--quick", action="store_true", help="small grid: 1024/4096 envs, 50 steps")
     parser.add_argument(
@@ -383,8 +394,9 @@ def main() -> None:
     if args.point:
         dyn, n, mode, comp, steps = args.point
         r = measure_point(
-            dyn, int(n), mode, args.device, int(steps), comp == "1", args.threads, args.cpu_time
-        )
+            dyn, int(n), mode, args.device, int(steps), comp == "1", args.threads, args.cpu_time,
+            args.rounds,
+        )  # fmt: skip
         print(json.dumps(r))
         return
     if args.ma_point:
@@ -461,6 +473,7 @@ def _thread_args(args: argparse.Namespace, threads: int | None = None) -> list[s
     """Options forwarded to the per-point subprocesses (``threads``: else ``args.threads``)."""
     threads = args.threads if threads is None else threads
     out = [] if threads is None else ["--threads", str(threads)]
+    out += ["--rounds", str(args.rounds)]
     return out + (["--cpu-time"] if args.cpu_time else [])
 
 
