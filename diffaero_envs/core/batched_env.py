@@ -157,9 +157,7 @@ class BatchedEnv:
         # compiled steps check action finiteness in their graph, unless the task draws per-step
         # noise before the step (the check must come before the env changes)
         self._check_in_graph = (
-            config.compile
-            and config.check_actions
-            and type(self.task).prepare_step is Task.prepare_step
+            config.compile and config.check_actions and not self.task.draws_per_step
         )
         self._make_cores()
         self._reset_rows(None)

@@ -108,6 +108,11 @@ class Task:
     def on_reseed(self) -> None:
         """Called when the env's generator is re-seeded (drop draws made ahead; default none)."""
 
+    @property
+    def draws_per_step(self) -> bool:
+        """Whether :meth:`prepare_step` draws from the generator (tasks that override it do)."""
+        return type(self).prepare_step is not Task.prepare_step
+
     def prepare_step(self, task_state: Any, generator: torch.Generator) -> Any:
         """Per-step random draws (sensor and IMU noise), stored in the returned task state.
 

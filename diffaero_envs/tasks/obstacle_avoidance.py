@@ -533,6 +533,11 @@ class ObstacleAvoidance(Task):
             self._blank_cache = cached
         return tree_map(lambda x: x.expand(n, *x.shape[1:]), cached[key])
 
+    @property
+    def draws_per_step(self) -> bool:
+        """Only camera noise or dropout draws per step."""
+        return bool(self.camera_noise)
+
     def prepare_step(
         self, task_state: ObstacleAvoidanceState, generator: torch.Generator
     ) -> ObstacleAvoidanceState:

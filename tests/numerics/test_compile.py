@@ -184,3 +184,24 @@ def test_compiled_resets_follow_the_seed():
     assert not torch.equal(a[0], a[1])  # the stream moves on between resets
     c = starts(second, 6)
     assert not torch.equal(a[0], c[0])  # another seed, other episodes
+
+
+@pytest.mark.parametrize(
+    "env_id, kwargs, in_graph",
+    [
+        (ENV_ID, {}, True),
+        (ENV_ID, {"check_actions": False}, False),
+        (ENV_ID, {"imu_in_obs": True}, False),  # IMU noise is drawn before the step
+        ("DiffAero/ObstacleAvoidance-v0", {}, True),
+        ("DiffAero/ObstacleAvoidance-v0", {"camera_noise_std": 0.05}, False),
+    ],
+)
+def test_the_finiteness_check_moves_into_the_graph_only_without_per_step_draws(
+    env_id, kwargs, in_graph
+):
+    """A task that draws per-step noise before the step keeps the eager check, which runs
+    before anything (the generator included) changes; construction does not compile."""
+    env = gym.make_vec(env_id, num_envs=2, compile=True, **kwargs)
+    core = env.unwrapped.core
+    assert core._check_in_graph is in_graph
+    assert core._checks_eagerly is (not in_graph and core.config.check_actions)
