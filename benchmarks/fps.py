@@ -81,8 +81,11 @@ def make_stepper(
 ) -> tuple[object, object]:
     """``(env, one_step)``: the env (``randomize=False``, seed 0) and a step of ``mode``.
 
-    ``one_step()`` returns the done mask; ``freefall`` is the zero physical action,
-    ``random`` uniform normalized actions from a seeded generator (drawn inside the step).
+    ``one_step()`` returns ``(terminated, truncated)``; ``freefall`` is the zero physical
+    action, ``random`` uniform normalized actions from a seeded generator (drawn inside the
+    step). The timed loops keep the step's masks, as a rollout buffer would, and count the
+    resets after the clock stopped (:func:`count_resets`): a reduction per step costs ~5 % of a
+    compiled step at 4096 envs.
     """
     import gymnasium as gym
 
@@ -96,15 +99,20 @@ def make_stepper(
     gen = torch.Generator(device=device).manual_seed(0)
     zero_physical = torch.zeros(shape, device=device)
 
-    def one_step() -> torch.Tensor:
+    def one_step() -> tuple[torch.Tensor, torch.Tensor]:
         if mode == "freefall":
             _, _, term, trunc, _ = env.step_physical(zero_physical)
         else:
             action = torch.rand(shape, generator=gen, device=device) * 2 - 1
             _, _, term, trunc, _ = env.step(action)
-        return term | trunc
+        return term, trunc
 
     return env, one_step
+
+
+def count_resets(masks: list[tuple[torch.Tensor, torch.Tensor]]) -> int:
+    """Envs that finished (terminated or truncated) over the kept ``(term, trunc)`` masks."""
+    return sum(int((term | trunc).sum()) for term, trunc in masks)
 
 
 def _clock(cpu_time: bool):
@@ -138,13 +146,12 @@ def measure_point(
         times = []
         for _ in range(rounds):  # every round starts from the same reset
             env.reset(seed=0)
-            resets = torch.zeros((), device=device, dtype=torch.long)
             _sync(device)
             start = clock()
-            for _ in range(steps):
-                resets += one_step().sum()
+            masks = [one_step() for _ in range(steps)]
             _sync(device)
             times.append(clock() - start)
+            resets = count_resets(masks)
     seconds = min(times)
     return {
         "dynamics": dynamics,
@@ -158,7 +165,7 @@ def measure_point(
         "fps_median": num_envs * steps / sorted(times)[len(times) // 2],
         "fps_rounds": [num_envs * steps / t for t in times],
         "us_per_step": seconds / steps * 1e6,
-        "resets_per_step": float(resets) / steps,
+        "resets_per_step": resets / steps,
         "warmup_seconds": compile_s,
         "peak_memory_mb": _peak_memory_mb(device),
     }
@@ -205,15 +212,13 @@ def measure_multi_agent(
         for _ in range(rounds):
             for name, (env, one_step) in cases.items():
                 env.reset(seed=0)
-                count = torch.zeros((), device=device, dtype=torch.long)
                 _sync(device)
                 start = clock()
-                for _ in range(steps):
-                    count += one_step().sum()
+                masks = [one_step() for _ in range(steps)]
                 _sync(device)
                 times[name].append(clock() - start)
                 if name == "ma":
-                    resets = float(count) / steps
+                    resets = count_resets(masks) / steps
     ns = {k: min(v) / (steps * agents[k]) * 1e9 for k, v in times.items()}
     median = {k: sorted(v)[len(v) // 2] / (steps * agents[k]) * 1e9 for k, v in times.items()}
     return {
