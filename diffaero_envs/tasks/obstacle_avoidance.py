@@ -536,7 +536,7 @@ class ObstacleAvoidance(Task):
     @property
     def draws_per_step(self) -> bool:
         """Only camera noise or dropout draws per step."""
-        return bool(self.camera_noise)
+        return self.camera_noise
 
     def prepare_step(
         self, task_state: ObstacleAvoidanceState, generator: torch.Generator

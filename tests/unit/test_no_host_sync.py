@@ -365,9 +365,8 @@ def test_the_core_step_functions_are_scanned():
     # A planted sync in the real step core is caught (reachability reaches it).
     sources = package_sources()
     planted = sources["core/batched_env.py"].replace(
-        "        outcome, done, final_obs = step.outcome, step.done, step.final_obs\n",
-        "        outcome, done, final_obs = step.outcome, step.done, step.final_obs\n"
-        "        done.sum().item()\n",
+        "        outcome, done = step.outcome, step.done\n",
+        "        outcome, done = step.outcome, step.done\n        done.sum().item()\n",
         1,
     )
     assert planted != sources["core/batched_env.py"]
