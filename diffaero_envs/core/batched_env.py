@@ -55,16 +55,22 @@ class PrivateCompiled:
     can fail are kept (:func:`input_guards`), and the copy gives every env a cache of its own:
     envs with equal shapes but other settings (e.g. ``max_episode_steps``) never share a graph.
 
+    ``cpp_wrapper`` (the task's :attr:`~diffaero_envs.tasks.base.Task.compile_cpp_wrapper`)
+    generates the code that allocates buffers and calls the kernels in C++ instead of Python.
+
     That holds for one whole graph only (``fullgraph=True``): a graph break would compile the
     functions it calls on their shared code objects. If a configuration breaks the graph, the
     core falls back to a plain ``torch.compile`` with every guard (and says so once).
     """
 
-    def __init__(self, fn: Callable) -> None:
+    def __init__(self, fn: Callable, cpp_wrapper: bool = False) -> None:
         code = fn.__code__.replace()  # a new code object: a cache of its own
         own = types.FunctionType(code, fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__)
         arguments = set(code.co_varnames[: code.co_argcount])
-        options = {"guard_filter_fn": lambda entries: input_guards(entries, arguments)}
+        options = {
+            "guard_filter_fn": lambda entries: input_guards(entries, arguments),
+            "cpp_wrapper": cpp_wrapper,  # the wrapper around the kernels in C++, not Python
+        }
         self._fn = fn
         self._strict = torch.compile(own, dynamic=False, fullgraph=True, options=options)
         self._guarded: Callable | None = None
@@ -407,8 +413,9 @@ class BatchedEnv:
         self._masked_reset = masked_reset
         self._fused_step = None
         if self.config.compile:
-            self._fused_step = PrivateCompiled(fused_step)
-            self._masked_reset = PrivateCompiled(masked_reset)
+            cpp_wrapper = self.task.compile_cpp_wrapper
+            self._fused_step = PrivateCompiled(fused_step, cpp_wrapper)
+            self._masked_reset = PrivateCompiled(masked_reset, cpp_wrapper)
 
     def _advance(
         self, u: Tensor, a: Tensor, normalized: bool = False

@@ -57,6 +57,10 @@ class Task:
     # True if ``evaluate`` and ``after_reset`` take ``render=False`` and then leave the sensor
     # images to :meth:`render_images` (an eager step casts all its images in one call).
     defers_render: bool = False
+    # ``compile=True``: generate the graph's wrapper in C++ (inductor's ``cpp_wrapper``). Pays off
+    # for the sensor tasks' large graphs (~190 buffers per step: 11 % faster at 9x16, 1024 envs);
+    # about even for Position Control's, whose compile it slows.
+    compile_cpp_wrapper: bool = False
 
     def __init__(
         self, config: EnvConfig, model: DynamicsModel, device: torch.device, dtype: torch.dtype

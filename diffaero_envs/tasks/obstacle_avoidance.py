@@ -533,6 +533,8 @@ class ObstacleAvoidance(Task):
             self._blank_cache = cached
         return tree_map(lambda x: x.expand(n, *x.shape[1:]), cached[key])
 
+    compile_cpp_wrapper = True  # see Task
+
     @property
     def draws_per_step(self) -> bool:
         """Only camera noise or dropout draws per step."""

@@ -62,6 +62,7 @@ class WithImu(Task):
         self.config_cls = inner.config_cls
         self.finite_diff_acc = inner.model.name == "pmd"  # SPEC.md 3.3: pmd's a_total is off
         self.defers_render = inner.defers_render
+        self.compile_cpp_wrapper = inner.compile_cpp_wrapper
 
     def __getattr__(self, name: str) -> Any:
         if name.startswith("__") or name == "inner":
