@@ -35,7 +35,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fps import RESULTS, _peak_memory_mb, _sync, machine_name  # noqa: E402
+from fps import RESULTS, _peak_memory_mb, _sync, count_resets, machine_name  # noqa: E402
 
 ENV_ID = "DiffAero/ObstacleAvoidance-v0"
 
@@ -88,14 +88,15 @@ def measure_point(
         _sync(device)
         warmup = time.perf_counter() - t0
         env.reset(seed=0)
-        resets = torch.zeros((), device=device, dtype=torch.long)
         _sync(device)
         start = time.perf_counter()
+        masks = []  # kept as a rollout buffer would; resets counted after the clock (fps.py)
         for _ in range(steps):
             _, _, term, trunc, _ = env.step_physical(zero)
-            resets += (term | trunc).sum()
+            masks.append((term, trunc))
         _sync(device)
         seconds = time.perf_counter() - start
+        resets = count_resets(masks)
     pixels = height * width if sensor == "camera" else 5 * 36
     fps = num_envs * steps / seconds
     return {
@@ -111,7 +112,7 @@ def measure_point(
         "images_per_s": fps,
         "rays_per_s": fps * pixels,
         "ms_per_step": seconds / steps * 1e3,
-        "resets_per_step": float(resets) / steps,
+        "resets_per_step": resets / steps,
         "warmup_seconds": warmup,
         "peak_memory_mb": _peak_memory_mb(device),
     }
