@@ -283,6 +283,7 @@ class ObstacleAvoidance(Task):
 
     config_cls = ObstacleAvoidanceConfig
     render_modes = ("rgb_array",)
+    compile_cpp_wrapper = True  # a large graph: its wrapper in C++ (see Task)
 
     def __init__(
         self,
@@ -532,8 +533,6 @@ class ObstacleAvoidance(Task):
             )
             self._blank_cache = cached
         return tree_map(lambda x: x.expand(n, *x.shape[1:]), cached[key])
-
-    compile_cpp_wrapper = True  # see Task
 
     @property
     def draws_per_step(self) -> bool:
