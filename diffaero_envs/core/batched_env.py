@@ -31,7 +31,7 @@ from diffaero_envs.core.validation import (
 )
 from diffaero_envs.dynamics import make_dynamics
 from diffaero_envs.dynamics.base import tree_detach, tree_map, tree_put, tree_take, tree_where
-from diffaero_envs.math.splitmix import GOLDEN, KeyedNoise, draw_key, mix
+from diffaero_envs.math.splitmix import GOLDEN, KeyedNoise, draw_keys, mix
 from diffaero_envs.tasks.base import StepOutcome, Task
 from diffaero_envs.tasks.with_imu import WithImu
 
@@ -113,6 +113,25 @@ def _squeeze_agent(x: Tensor) -> Tensor:
 
 def _identity(x: Tensor) -> Tensor:
     return x
+
+
+def physical_action(
+    action: Tensor, bounds: tuple[Tensor, Tensor], normalized: bool, clip: bool, observed: bool
+) -> tuple[Tensor, Tensor | None]:
+    """``(physical action, detached normalized action or None)`` of a validated action.
+
+    A normalized ``action`` is clipped to [-1, 1] (``clip``) and mapped to ``low + scale (a + 1)``
+    with ``bounds = (low, scale)``; a physical one is taken as is, and normalized only when it
+    is ``observed`` (``last_action_in_obs``).
+    """
+    low, scale = bounds
+    if normalized:
+        a = action.clamp(-1.0, 1.0) if clip else action
+        u = torch.addcmul(low, scale, a + 1.0)
+    else:
+        u = action
+        a = (u - low) / scale - 1.0 if observed else u
+    return u, (a.detach() if observed else None)
 
 
 class BatchedEnv:
@@ -206,12 +225,7 @@ class BatchedEnv:
         )
         if not self.multi_agent:
             a = a.unsqueeze(1)
-        if self._fused_step is not None:  # clipping and rescaling happen in the graph
-            return self._advance(a, a, normalized=True)
-        if self.config.clip_actions:
-            a = a.clamp(-1.0, 1.0)
-        u = torch.addcmul(self.action_low, self.action_scale, a + 1.0)  # low + scale (a + 1)
-        return self._advance(u, a)
+        return self._advance(a, normalized=True)
 
     def step_physical(self, action: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
         """Step with a physical action (model units, no rescaling or clipping); benchmark parity."""
@@ -220,11 +234,7 @@ class BatchedEnv:
         )
         if not self.multi_agent:
             u = u.unsqueeze(1)
-        if self._fused_step is not None:
-            return self._advance(u, u, normalized=False)
-        # The normalized action is only observed (last_action_in_obs); skip it otherwise.
-        a = (u - self.action_low) / self.action_scale - 1.0 if self.config.last_action_in_obs else u
-        return self._advance(u, a)
+        return self._advance(u, normalized=False)
 
     def rescale_action(self, action: Tensor) -> Tensor:
         """Map normalized actions in [-1, 1] to the per-env physical range."""
@@ -370,14 +380,7 @@ class BatchedEnv:
             one shared cast of N + k views (dynamic) measured slower compiled than two.
             """
             finite = torch.isfinite(action).all() if check else None
-            low, scale = bounds
-            if normalized:
-                a = action.clamp(-1.0, 1.0) if clip else action
-                u = torch.addcmul(low, scale, a + 1.0)
-            else:
-                u = action
-                a = (u - low) / scale - 1.0 if with_action else u
-            a = a.detach() if with_action else None
+            u, a = physical_action(action, bounds, normalized, clip, with_action)
             noise_state = noise_state + GOLDEN  # splitmix64: one key per step
             task_noise, param_noise = keyed_noise(mix(noise_state))
             state, t, outcome, final_obs, final_state = transition(
@@ -418,19 +421,21 @@ class BatchedEnv:
             self._masked_reset = PrivateCompiled(masked_reset, cpp_wrapper)
 
     def _advance(
-        self, u: Tensor, a: Tensor, normalized: bool = False
+        self, action: Tensor, normalized: bool
     ) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
-        """Step with the physical action ``u`` and the normalized one ``a`` (``[N, A, act]``).
+        """Step with the validated action ``[N, A, act]``, normalized or physical.
 
-        Compiled steps take the validated action as given (``u`` is ``a``) and whether it is
-        ``normalized``; their graph rescales it.
+        Compiled steps rescale it in their graph (:func:`physical_action`).
         """
         # Per-step noise of the task's sensors (none for most tasks), drawn eagerly.
         self.task_state = self.task.prepare_step(self.task_state, self.generator)
         if self._fused_step is not None:
-            step, public = self._advance_fused(u, normalized)
+            step, public = self._advance_fused(action, normalized)
         else:
-            a_obs = a.detach() if self.config.last_action_in_obs else None
+            u, a_obs = physical_action(
+                action, (self.action_low, self.action_scale), normalized,
+                self.config.clip_actions, self.config.last_action_in_obs,
+            )  # fmt: skip
             step = self._advance_eager(u, a_obs)
             public = public_step(step, self.multi_agent, self.config.obs_with_grad)
         outcome, done = step.outcome, step.done
@@ -554,7 +559,7 @@ class BatchedEnv:
             obs = self.task.observe(self.state, self.task_state, self.counters.last_action)
             priv = self.task.privileged_state(self.state, self.task_state)
             if self._keyed_noise is not None:  # the compiled steps' stream starts after the reset
-                self._noise_state = draw_key(self.generator, self.device)
+                self._noise_state = draw_keys(self.generator, 1, self.device)
         else:
             self.state, self.params, self.task_state, self.counters, obs, priv = self._masked_reset(
                 mask,

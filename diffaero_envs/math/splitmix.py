@@ -54,9 +54,9 @@ def bits_to_uniform(z: Tensor, dtype: torch.dtype) -> Tensor:
     return (shift_right(z, 64 - bits).to(dtype) + 0.5) * (1.0 / (1 << bits))
 
 
-def draw_key(generator: torch.Generator, device: torch.device) -> Tensor:
-    """One key ``[1]`` (int64, uniform in [0, 2^62)) from ``generator``."""
-    return torch.randint(0, 1 << KEY_BITS, (1,), generator=generator, device=device)
+def draw_keys(generator: torch.Generator, n: int, device: torch.device) -> Tensor:
+    """``n`` keys ``[n]`` (int64, uniform in [0, 2^62)) from ``generator``."""
+    return torch.randint(0, 1 << KEY_BITS, (n,), generator=generator, device=device)
 
 
 class NoiseSpec(NamedTuple):

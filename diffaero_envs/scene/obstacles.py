@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from diffaero_envs.math.rotations import cross, dot, stack_last
-from diffaero_envs.math.splitmix import mix, shift_right, stream_offsets
+from diffaero_envs.math.splitmix import KEY_BITS, mix, shift_right, stream_offsets
 
 MAX_OBSTACLES = 512  # per env and type: a bound on the padded arrays (memory, culling cost)
 
@@ -446,7 +446,7 @@ def derive_keys(key: Tensor, count: int) -> Tensor:
     rows, :func:`hash_uniform`) never reach.
     """
     z = mix(key.view(1) + _stream(_STREAM_ROWS - count, count, key.device))
-    return z & ((1 << 62) - 1)
+    return z & ((1 << KEY_BITS) - 1)
 
 
 def scene_noise_from_key(spec: SceneSpec, key: Tensor, dtype: torch.dtype) -> Tensor:

@@ -40,6 +40,7 @@ from torch import Tensor
 from diffaero_envs.core.config import EnvConfig, check_positive, check_range
 from diffaero_envs.dynamics.base import DynamicsModel, tree_cat, tree_map
 from diffaero_envs.math.rotations import quat_to_rotmat, stack_last
+from diffaero_envs.math.splitmix import draw_keys
 from diffaero_envs.scene.obstacles import (
     PRESETS,
     Scene,
@@ -373,22 +374,18 @@ class ObstacleAvoidance(Task):
         together); compiled ones are drawn directly.
         """
         if not self.block_size or num_envs == 0:
-            return self._draw_keys(generator, num_envs)
+            return draw_keys(generator, num_envs, self.device)
         block = self._block
         if block is None or block.cursor + num_envs > block.keys.shape[0]:
             # The request's keys are a direct draw and the keys ahead derive from them: opening
             # a block advances the generator exactly as a direct draw, so the first reset after
             # a seed (parameter draws included) equals the compiled path's.
-            own = self._draw_keys(generator, num_envs)
+            own = draw_keys(generator, num_envs, self.device)
             ahead = derive_keys(own[-1:], max(self.block_size - num_envs, 0))
             block = self._block = EpisodeBlock(torch.cat((own, ahead)))  # old block dropped
         first = block.cursor
         block.cursor, block.last = first + num_envs, (first, num_envs)
         return block.keys[first : first + num_envs]
-
-    def _draw_keys(self, generator: torch.Generator, n: int) -> Tensor:
-        kw = {"generator": generator, "device": self.device, "dtype": torch.int64}
-        return torch.randint(0, 1 << 62, (n,), **kw)
 
     def on_reseed(self) -> None:
         """Drop the keys drawn ahead (the env's generator was re-seeded)."""
