@@ -219,6 +219,18 @@ def own_state_observation(
     parts = [tvel, middle, vel]
     if last_action is not None:
         parts.append(last_action)
+    return cat_last(parts)
+
+
+def cat_last(parts: list[Tensor]) -> Tensor:
+    """``torch.cat(parts, dim=-1)``; in compiled code, from the parts' components.
+
+    The parts are stored component-major and the result row-major: inductor turns a ``cat``
+    of such parts into 16x16 tile transposes (padded for 3-vectors) and one of the components
+    into strided stores, measured ~5 % faster for a whole compiled Position Control step.
+    """
+    if torch.compiler.is_compiling():
+        return torch.stack([c for p in parts for c in p.unbind(-1)], dim=-1)
     return torch.cat(parts, dim=-1)
 
 

@@ -16,6 +16,7 @@ from diffaero_envs.math.rotations import (
     stack_last,
 )
 from diffaero_envs.tasks.base import (
+    cat_last,
     StepOutcome,
     Task,
     own_state_observation,
@@ -170,7 +171,7 @@ class PositionControl(Task):
         """``[p* − p, q, v, a_total | ω]`` (13); p and q detached (SPEC.md 7.2)."""
         rel = (task_state.target - state.position).detach()
         last = state.acc_total if self.point_mass else state.body_rate
-        out = torch.cat([rel, state.quat.detach(), state.velocity, last], dim=-1)
+        out = cat_last([rel, state.quat.detach(), state.velocity, last])
         return out[:, 0]
 
     # -- rewards and events -----------------------------------------------------------------
