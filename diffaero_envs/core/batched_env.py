@@ -31,7 +31,7 @@ from diffaero_envs.core.validation import (
 )
 from diffaero_envs.dynamics import make_dynamics
 from diffaero_envs.dynamics.base import tree_detach, tree_map, tree_put, tree_take, tree_where
-from diffaero_envs.math.splitmix import GOLDEN, KeyedNoise, draw_keys, mix
+from diffaero_envs.math.splitmix import GOLDEN, KeyedNoise, draw_keys, mix, row_axes
 from diffaero_envs.tasks.base import StepOutcome, Task
 from diffaero_envs.tasks.with_imu import WithImu
 
@@ -145,6 +145,12 @@ class BatchedEnv:
     observations ``[N, obs_dim]``, rewards ``[N]``. Multi-agent tasks keep ``[N, A, ...]``.
 
     """
+
+    # How a compiled step resets finished envs: "rows" (only those rows, through a nonzero in
+    # the graph), "masked" (every row, then a select: no host sync) or "auto" (the task's
+    # choice, Task.compiled_reset_rows, on the CPU; masked on accelerators). Both follow the
+    # same keyed draws (tests compare them).
+    compiled_reset = "auto"
 
     def __init__(self, task_cls: type[Task], config: EnvConfig) -> None:
         if not isinstance(config, task_cls.config_cls):
@@ -325,12 +331,16 @@ class BatchedEnv:
         model, task = self.model, self.task
         randomizes = model.randomizes
         self._keyed_noise = self._noise_state = None
+        row_reset = self.config.compile and self.config.autoreset and self._compiled_resets_rows()
+        if row_reset:  # the graph traces the nonzero's size (process-wide, only ever turned on)
+            torch._dynamo.config.capture_dynamic_output_shape_ops = True
         if self.config.compile:
-            # the structure of one full-batch reset draw, from a draw that leaves no trace
+            # the structure of one full-batch reset draw, from draws that leave no trace
             saved = self.generator.get_state()
             like = self._draw_reset_noise(force_params=False)
+            axes = row_axes(*(self._draw_reset_noise(False, rows=k) for k in (2, 3)))
             self.generator.set_state(saved)
-            self._keyed_noise = KeyedNoise(like, self.device)
+            self._keyed_noise = KeyedNoise(like, self.device, axes)
 
         def evolve(state, params, task_state, step_count, u, render=True):
             heading = task.heading(state, task_state) if model.needs_heading else None
@@ -362,6 +372,37 @@ class BatchedEnv:
             priv = task.privileged_state(state, task_state)
             return state, params, task_state, counters, obs, priv
 
+        builds_rows = self._task_builds_rows
+        spare_row = torch.zeros(1, dtype=torch.long, device=self.device)
+
+        def put_but_spare(tree: Tensor, rows: Tensor, new: Tensor) -> Tensor:
+            return tree.index_copy(0, rows[:-1], new[:-1])
+
+        def reset_finished_rows(
+            done, rows, noise, state, params, task_state, counters, final_obs, final_state
+        ):
+            """New episodes in the finished rows only, their draws given (pure).
+
+            ``rows`` ``[k + 1]`` holds the finished rows and a spare one (row 0), so that the
+            gathers of :func:`gathered_put` stay in bounds when no row finished.
+            """
+            slot = (done.cumsum(0) - 1).clamp_min(0)  # each finished row's index into rows
+            put = gathered_put(done, slot)
+            state, params, task_state, new_rows = start_rows(
+                task, model, rows, noise, state, params, task_state, put
+            )
+            if builds_rows:  # e.g. obstacles and the first image of the new rows
+                task_state = task.after_reset(state, task_state, done)
+                new_rows = (new_rows[0], None)
+            counters = counters.zeroed_where(done)
+            # row-major observations: a copy with the k rows written (the select of
+            # gathered_put reads every row's slot: slower at 1024 x 8 x 97); not the spare
+            obs, priv = first_observation(
+                task, rows, new_rows, task_state, counters.last_action, final_obs, final_state,
+                put_but_spare,
+            )  # fmt: skip
+            return state, params, task_state, counters, obs, priv
+
         autoreset, multi_agent = self.config.autoreset, self.multi_agent
         clip, with_action = self.config.clip_actions, self.config.last_action_in_obs
         obs_with_grad = self.config.obs_with_grad
@@ -382,7 +423,7 @@ class BatchedEnv:
             finite = torch.isfinite(action).all() if check else None
             u, a = physical_action(action, bounds, normalized, clip, with_action)
             noise_state = noise_state + GOLDEN  # splitmix64: one key per step
-            task_noise, param_noise = keyed_noise(mix(noise_state))
+            key = mix(noise_state)
             state, t, outcome, final_obs, final_state = transition(
                 state, params, task_state, counters.step_count, u, a
             )
@@ -392,13 +433,21 @@ class BatchedEnv:
             counters = _Counters(t, episode_return, a)
             task_state = outcome.task_state
             obs, priv = final_obs, final_state
-            if autoreset:
+            if row_reset:
+                finished = done.nonzero().squeeze(1)  # host sync: rows-reset tasks, CPU only
+                rows = torch.cat((finished, spare_row))  # [k + 1], a dynamic size
+                state, params, task_state, counters, obs, priv = reset_finished_rows(
+                    done, rows, keyed_noise(key, rows), state, params, task_state, counters,
+                    final_obs, final_state,
+                )  # fmt: skip
+            elif autoreset:
+                task_noise, param_noise = keyed_noise(key)
                 state, params, task_state, counters, obs, priv = masked_reset(
                     done, task_noise, param_noise, state, params, task_state, counters
                 )
-                if randomizes:
-                    lo, hi = model.action_bounds(params)
-                    bounds = (lo, 0.5 * (hi - lo))
+            if autoreset and randomizes:
+                lo, hi = model.action_bounds(params)
+                bounds = (lo, 0.5 * (hi - lo))
             step = _StepResult(
                 outcome, final_obs, final_state, obs, priv, done, team_reward, episode_return, t,
                 -outcome.loss, -outcome.loss.sum(-1) if multi_agent else None,
@@ -419,6 +468,14 @@ class BatchedEnv:
             cpp_wrapper = self.task.compile_cpp_wrapper
             self._fused_step = PrivateCompiled(fused_step, cpp_wrapper)
             self._masked_reset = PrivateCompiled(masked_reset, cpp_wrapper)
+
+    def _compiled_resets_rows(self) -> bool:
+        """Whether compiled steps reset the finished rows only (:attr:`compiled_reset`)."""
+        if self.compiled_reset not in ("auto", "rows", "masked"):
+            raise ValueError(f"compiled_reset: auto, rows or masked, not {self.compiled_reset!r}")
+        if self.compiled_reset == "auto":
+            return self.device.type == "cpu" and self.task.compiled_reset_rows
+        return self.compiled_reset == "rows"
 
     def _advance(
         self, action: Tensor, normalized: bool
@@ -598,51 +655,30 @@ class BatchedEnv:
         first images wait for :meth:`Task.render_images`. Returns the k rows' dynamics state
         and task state (``None`` where the task completes its rows in ``after_reset``).
         """
-        k = rows.shape[0]
-        task_noise, param_noise = self._draw_reset_noise(force_params=False, rows=k)
-        start, new_task_state = self.task.episodes_from_noise(task_noise)
-        if self.model.randomizes:
-            new_params = self.model.params_from_noise(param_noise)
-            self.params = tree_put(self.params, rows, new_params)
-        else:  # not randomized: every row holds the same (default) values, row 0 serves all
-            new_params = tree_map(lambda x: x[:1].expand(k, *x.shape[1:]), self.params)
-        new_state = self.model.initial_state(start, new_params)
-        self.state = tree_put(self.state, rows, new_state)
-        task_state = tree_put(self.task_state, rows, new_task_state)
+        noise = self._draw_reset_noise(force_params=False, rows=rows.shape[0])
+        self.state, self.params, task_state, new_rows = start_rows(
+            self.task, self.model, rows, noise, self.state, self.params, self.task_state
+        )
         if self._task_builds_rows:  # e.g. obstacles and the first image of the new rows
             if render:
                 task_state = self.task.after_reset(self.state, task_state, mask)
             else:
                 task_state = self.task.after_reset(self.state, task_state, mask, render=False)
-            new_task_state = None  # completed in the batch: gathered back when observed
+            new_rows = (new_rows[0], None)  # completed in the batch: gathered when observed
         self.task_state = task_state
         self.counters = self.counters.zeroed_where(mask)
         if self.model.randomizes:
             self._update_action_bounds()
-        return new_state, new_task_state
+        return new_rows
 
     def _first_observation(
         self, rows: Tensor, new_rows: tuple[Any, Any | None], final_obs: Obs, final_state: Tensor
     ) -> tuple[Obs, Tensor]:
-        """The step's observation and privileged state.
-
-        The new episodes' first ones in the rows ``rows`` (``new_rows`` from
-        :meth:`_start_episodes`), the pre-reset ``final_obs`` / ``final_state`` (reused, not
-        recomputed) elsewhere.
-        """
-        k = rows.shape[0]
-        new_state, new_task_state = new_rows
-        if new_task_state is None:
-            new_task_state = tree_take(self.task_state, rows)
-        last = self.counters.last_action
-        last = None if last is None else last.new_zeros(k, *last.shape[1:])
-        obs_k = self.task.observe(new_state, new_task_state, last)
-        if isinstance(final_obs, dict):
-            obs = {key: v.index_copy(0, rows, obs_k[key]) for key, v in final_obs.items()}
-        else:
-            obs = final_obs.index_copy(0, rows, obs_k)
-        priv_k = self.task.privileged_state(new_state, new_task_state)
-        return obs, final_state.index_copy(0, rows, priv_k)
+        """The step's observation and privileged state (:func:`first_observation`)."""
+        return first_observation(
+            self.task, rows, new_rows, self.task_state, self.counters.last_action,
+            final_obs, final_state,
+        )  # fmt: skip
 
     def snapshot(self) -> dict[str, Any]:
         """Detached copies of everything a step may change (for tests and debugging)."""
@@ -702,6 +738,94 @@ class _PublicStep(NamedTuple):
     diff_reward_terms: dict[str, Tensor]  # name -> [N(, A)], detached
     final_obs: Obs  # pre-reset observation, graph-carrying
     state: Tensor  # [N, S] next privileged state, detached
+
+
+Put = Callable[[Any, Tensor, Any], Any]  # (batch tree, rows [k], k-row tree) -> merged tree
+
+
+def index_put_rows(tree: Any, rows: Tensor, new: Any) -> Any:
+    """The k rows ``new`` written into ``tree`` at ``rows`` (``index_copy``, out of place)."""
+    if isinstance(tree, Tensor):
+        return tree.index_copy(0, rows, new)
+    return tree_put(tree, rows, new)
+
+
+def gathered_put(done: Tensor, slot: Tensor) -> Put:
+    """A merge for compiled steps: ``where(done, new[slot], tree)``, row-wise.
+
+    ``slot`` ``[N]`` is each finished row's index into the k-row tree. A select keeps the
+    layout of ``tree`` (a compiled ``index_copy`` returns contiguous tensors: the state's
+    strides would change and the step recompile) and fuses into the step's kernel.
+    """
+    keep = ~done
+
+    def put(tree: Any, rows: Tensor, new: Any) -> Any:
+        # `tree` first: the result takes its strides (eager stride rules, kept by inductor)
+        if isinstance(tree, Tensor):
+            mask = keep.view(-1, *([1] * (tree.dim() - 1)))
+            return torch.where(mask, tree, new.index_select(0, slot))
+        return tree_where(keep, tree, tree_take(new, slot))
+
+    return put
+
+
+def start_rows(
+    task: Task,
+    model: Any,
+    rows: Tensor,
+    noise: tuple,
+    state: Any,
+    params: Any,
+    task_state: Any,
+    put: Put = index_put_rows,
+) -> tuple[Any, Any, Any, tuple[Any, Any]]:
+    """New episodes in the rows ``rows`` ``[k]`` from their reset draws ``noise`` (pure).
+
+    Returns the merged ``(state, params, task_state)`` and the k rows' ``(state, task_state)``;
+    ``put`` merges the k rows into the batch, out of place (differentiable).
+    """
+    task_noise, param_noise = noise
+    start, new_task_state = task.episodes_from_noise(task_noise)
+    if model.randomizes:
+        new_params = model.params_from_noise(param_noise)
+        params = put(params, rows, new_params)
+    else:  # not randomized: every row holds the same (default) values, row 0 serves all
+        k = rows.shape[0]
+        new_params = tree_map(lambda x: x[:1].expand(k, *x.shape[1:]), params)
+    new_state = model.initial_state(start, new_params)
+    state = put(state, rows, new_state)
+    task_state = put(task_state, rows, new_task_state)
+    return state, params, task_state, (new_state, new_task_state)
+
+
+def first_observation(
+    task: Task,
+    rows: Tensor,
+    new_rows: tuple[Any, Any | None],
+    task_state: Any,
+    last_action: Tensor | None,
+    final_obs: Obs,
+    final_state: Tensor,
+    put: Put = index_put_rows,
+) -> tuple[Obs, Tensor]:
+    """The step's observation and privileged state after the rows ``rows`` reset (pure).
+
+    The new episodes' first ones in ``rows`` (``new_rows`` from :func:`start_rows`; a ``None``
+    task state is gathered from the merged ``task_state``), the pre-reset ``final_obs`` /
+    ``final_state`` (reused, not recomputed) elsewhere.
+    """
+    k = rows.shape[0]
+    new_state, new_task_state = new_rows
+    if new_task_state is None:
+        new_task_state = tree_take(task_state, rows)
+    last = None if last_action is None else last_action.new_zeros(k, *last_action.shape[1:])
+    obs_k = task.observe(new_state, new_task_state, last)
+    if isinstance(final_obs, dict):
+        obs = {key: put(v, rows, obs_k[key]) for key, v in final_obs.items()}
+    else:
+        obs = put(final_obs, rows, obs_k)
+    priv_k = task.privileged_state(new_state, new_task_state)
+    return obs, put(final_state, rows, priv_k)
 
 
 def public_step(step: _StepResult, multi_agent: bool, obs_with_grad: bool) -> _PublicStep:

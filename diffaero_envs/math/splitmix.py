@@ -64,7 +64,8 @@ class NoiseSpec(NamedTuple):
 
     shape: tuple[int, ...]
     dtype: torch.dtype
-    offsets: Tensor  # [numel] int64 stream increments, a constant
+    offsets: Tensor  # [*shape] int64 stream increments, a constant
+    row_axis: int | None  # the env axis (for draws of some rows only), if known
 
 
 class KeyedNoise:
@@ -74,18 +75,22 @@ class KeyedNoise:
     become uniforms in (0, 1), int64 tensors uniform 62-bit keys, as the eager draws are; every
     value has its own position in one splitmix64 stream of the key, so the draws of one key are
     independent, and equal keys give equal draws.
+
+    ``row_axes`` (a tree like ``like`` of ints, see :func:`row_axes`) names the env axis of
+    every draw: a call with ``rows`` then returns just those rows of the full draw.
     """
 
-    def __init__(self, like: object, device: torch.device) -> None:
+    def __init__(self, like: object, device: torch.device, row_axes: object = None) -> None:
         self._next = 0
         self._device = device
-        self._specs = self._spec_tree(like)
+        self._specs = self._spec_tree(like, row_axes)
 
-    def _spec_tree(self, like: object) -> object:
+    def _spec_tree(self, like: object, axes: object) -> object:
         if like is None:
             return None
         if isinstance(like, tuple):
-            return tuple(self._spec_tree(x) for x in like)
+            axes = (None,) * len(like) if axes is None else axes
+            return tuple(self._spec_tree(x, a) for x, a in zip(like, axes, strict=True))
         if not isinstance(like, Tensor) or like.dtype not in (
             torch.float32,
             torch.float64,
@@ -93,22 +98,44 @@ class KeyedNoise:
         ):
             raise TypeError(f"keyed draws are float32/float64/int64 tensors, got {like!r}")
         count = math.prod(like.shape)
-        spec = NoiseSpec(
-            tuple(like.shape), like.dtype, stream_offsets(self._next, count, self._device)
-        )
+        offsets = stream_offsets(self._next, count, self._device).view(like.shape)
+        spec = NoiseSpec(tuple(like.shape), like.dtype, offsets, axes)
         self._next += count
         return spec
 
-    def __call__(self, key: Tensor) -> object:
-        """The draws of ``key`` ``[1]`` (int64): same structure, shapes and dtypes as ``like``."""
-        return self._expand(key, self._specs)
+    def __call__(self, key: Tensor, rows: Tensor | None = None) -> object:
+        """The draws of ``key`` ``[1]`` (int64): same structure, shapes and dtypes as ``like``.
 
-    def _expand(self, key: Tensor, spec: object) -> object:
+        With ``rows`` ``[k]`` (env indices; needs ``row_axes``): those rows of the full draws.
+        """
+        return self._expand(key, self._specs, rows)
+
+    def _expand(self, key: Tensor, spec: object, rows: Tensor | None) -> object:
         if spec is None:
             return None
         if isinstance(spec, tuple) and not isinstance(spec, NoiseSpec):
-            return tuple(self._expand(key, s) for s in spec)
-        z = mix(key + spec.offsets).view(spec.shape)
+            return tuple(self._expand(key, s, rows) for s in spec)
+        offsets = spec.offsets
+        if rows is not None:
+            if spec.row_axis is None:
+                raise ValueError("KeyedNoise: draws of some rows need row_axes")
+            offsets = offsets.index_select(spec.row_axis, rows)
+        z = mix(key + offsets)
         if spec.dtype == torch.int64:
             return z & ((1 << KEY_BITS) - 1)
         return bits_to_uniform(z, spec.dtype)
+
+
+def row_axes(two: object, three: object) -> object:
+    """The env axis of every draw, from example draws of 2 and of 3 rows (trees alike).
+
+    For :class:`KeyedNoise`: the one axis whose size differs (``None`` for ``None`` draws).
+    """
+    if two is None:
+        return None
+    if isinstance(two, tuple):
+        return tuple(row_axes(a, b) for a, b in zip(two, three, strict=True))
+    differ = [i for i, (a, b) in enumerate(zip(two.shape, three.shape, strict=True)) if a != b]
+    if len(differ) != 1:
+        raise ValueError(f"no single env axis between draws {tuple(two.shape)} and {three.shape}")
+    return differ[0]

@@ -61,6 +61,11 @@ class Task:
     # for the sensor tasks' large graphs (~190 buffers per step: 11 % faster at 9x16, 1024 envs);
     # about even for Position Control's, whose compile it slows.
     compile_cpp_wrapper: bool = False
+    # ``compile=True`` on the CPU: reset only the finished rows in the graph (a ``nonzero``)
+    # instead of every row under a mask. Pays off where a new episode is costly to build (the
+    # multi-agent start cells: 3.7 ms of a 5.6 ms step at 1024 worlds of 8); single-agent
+    # Position Control's masked reset measured faster.
+    compiled_reset_rows: bool = False
 
     def __init__(
         self, config: EnvConfig, model: DynamicsModel, device: torch.device, dtype: torch.dtype

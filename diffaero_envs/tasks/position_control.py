@@ -16,9 +16,9 @@ from diffaero_envs.math.rotations import (
     stack_last,
 )
 from diffaero_envs.tasks.base import (
-    cat_last,
     StepOutcome,
     Task,
+    cat_last,
     own_state_observation,
     safe_norm,
     smooth_l1_of_norm,
@@ -373,6 +373,36 @@ def observation_gather_index(n: int) -> tuple[list[int], list[int]]:
     return a, b
 
 
+def pairwise_observation(
+    tvel: Tensor, quat: Tensor, velocity: Tensor, position: Tensor, target: Tensor
+) -> Tensor:
+    """The per-agent observations of SPEC.md 7.5 from broadcast differences, ``[N, n, 12n + 1]``.
+
+    Equal to the gathers of :meth:`MultiAgentPositionControl.observe` (tested); compiled steps
+    use this form: inductor turns the gathers into scalar loads (3x slower than eager at
+    1024 worlds of 8), and these differences into affine, vectorized indexing.
+    """
+    num_envs, n = position.shape[:2]
+    everyone = tvel.reshape(num_envs, 1, 3 * n).expand(num_envs, n, 3 * n)
+    others_pos = off_diagonal(position.unsqueeze(1) - position.unsqueeze(2))  # p_j − p_i
+    others_vel = off_diagonal(velocity.unsqueeze(1) - velocity.unsqueeze(2))
+    targets = (target.unsqueeze(1) - position.unsqueeze(2)).reshape(num_envs, n, 3 * n)
+    parts = (everyone, quat, velocity, others_pos, others_vel, targets)
+    return torch.cat(parts, dim=-1)
+
+
+def off_diagonal(x: Tensor) -> Tensor:
+    """``x[:, i, j]`` for every ``j != i`` in order, ``[N, n, n, D]`` -> ``[N, n, (n − 1) D]``.
+
+    The diagonal of the flattened ``n x n`` block sits every ``n + 1`` entries: drop the first
+    entry, view the rest as ``[n − 1, n + 1]`` and drop the last column.
+    """
+    num_envs, n, _, d = x.shape
+    flat = x.reshape(num_envs, n * n, d)[:, 1:]
+    kept = flat.reshape(num_envs, n - 1, n + 1, d)[:, :, :n]
+    return kept.reshape(num_envs, n, (n - 1) * d)
+
+
 def distinct_cells(u: Tensor, n_cells: int) -> Tensor:
     """Distinct cells ``[N, n]``, uniform over the ordered n-subsets of ``range(n_cells)``.
 
@@ -466,6 +496,7 @@ class MultiAgentPositionControl(PositionControl):
     config_cls = MultiAgentPositionControlConfig
     multi_agent = True
     pettingzoo_name = "position_control_v0"
+    compiled_reset_rows = True  # new episodes' distinct start cells are costly (see Task)
 
     def __init__(self, config: MultiAgentPositionControlConfig, model, device, dtype) -> None:
         super().__init__(config, model, device, dtype)
@@ -541,6 +572,11 @@ class MultiAgentPositionControl(PositionControl):
         else:
             tvel = cache["target_vel"]
         quat = state.quat.detach() if self.point_mass else state.quat
+        if torch.compiler.is_compiling():  # indirect gathers compile to scalar loads
+            obs = pairwise_observation(tvel, quat, state.velocity, p, task_state.target)
+            if self.config.last_action_in_obs:
+                obs = torch.cat([obs, last_action], dim=-1)
+            return obs
         blocks = (tvel, quat, state.velocity, p, task_state.target)
         # one copy of the (component-major) state into agent-major rows
         features = torch.cat(blocks, dim=-1).reshape(num_envs, -1)  # [N, 16 n], a view

@@ -63,6 +63,7 @@ class WithImu(Task):
         self.finite_diff_acc = inner.model.name == "pmd"  # SPEC.md 3.3: pmd's a_total is off
         self.defers_render = inner.defers_render
         self.compile_cpp_wrapper = inner.compile_cpp_wrapper
+        self.compiled_reset_rows = inner.compiled_reset_rows
 
     def __getattr__(self, name: str) -> Any:
         if name.startswith("__") or name == "inner":

@@ -205,3 +205,36 @@ def test_the_finiteness_check_moves_into_the_graph_only_without_per_step_draws(
     core = env.unwrapped.core
     assert core._check_in_graph is in_graph
     assert core._checks_eagerly is (not in_graph and core.config.check_actions)
+
+
+@pytest.mark.slow
+def test_compiled_row_reset_equals_the_masked_reset(monkeypatch):
+    """Both compiled reset strategies expand the same keyed draws: the same trajectories.
+
+    Multi-agent Position Control resets its finished rows only (a nonzero in the graph,
+    ``Task.compiled_reset_rows``); the masked reset of every row is the accelerator default.
+    """
+    from diffaero_envs.core.batched_env import BatchedEnv
+
+    runs = []
+    for strategy in ("rows", "masked"):
+        monkeypatch.setattr(BatchedEnv, "compiled_reset", strategy)
+        env = gym.make_vec(
+            "DiffAero/MultiAgentPositionControl-v0",
+            num_envs=6, n_agents=2, seed=4, compile=True, dtype="float64",
+        )  # fmt: skip
+        assert env.unwrapped.core._compiled_resets_rows() == (strategy == "rows")
+        env.reset(seed=4)
+        gen = torch.Generator().manual_seed(2)
+        steps = []
+        with torch.no_grad():
+            for _ in range(45):  # pushed down and sideways: worlds leave the box and reset
+                u = torch.rand(env.action_space.shape, generator=gen, dtype=torch.float64)
+                obs, reward, term, trunc, info = env.step(2.0 * u - 1.5)
+                steps.append((obs, reward, term | trunc, info["final_obs"], info["state"]))
+        runs.append(steps)
+    done = torch.stack([s[2] for s in runs[0]])
+    assert done.sum() >= 3 and not done.all(-1).all()  # some worlds reset, not all at once
+    for rows_step, masked_step in zip(*runs, strict=True):
+        for x, y in zip(rows_step, masked_step, strict=True):
+            torch.testing.assert_close(x, y, rtol=1e-9, atol=1e-9)

@@ -11,6 +11,7 @@ from diffaero_envs.math.splitmix import (
     KeyedNoise,
     bits_to_uniform,
     mix,
+    row_axes,
     stream_offsets,
 )
 
@@ -74,3 +75,24 @@ def test_keyed_uniforms_are_uniform_and_uncorrelated():
     assert chi2 < 30.0  # 9 degrees of freedom: p < 5e-4 by chance
     corr = torch.corrcoef(torch.stack((u[0], u[1], u[0].roll(1))))
     assert float(corr[0, 1].abs()) < 0.01 and float(corr[0, 2].abs()) < 0.01
+
+
+def test_keyed_noise_of_some_rows_equals_those_rows_of_the_full_draw():
+    like = (torch.rand(4, 6, 2), (torch.rand(6, 2, 3), None), torch.randint(0, 9, (6,)))
+    two = (torch.rand(4, 2, 2), (torch.rand(2, 2, 3), None), torch.randint(0, 9, (2,)))
+    three = (torch.rand(4, 3, 2), (torch.rand(3, 2, 3), None), torch.randint(0, 9, (3,)))
+    axes = row_axes(two, three)
+    assert axes == (1, (0, None), 0)
+    noise = KeyedNoise(like, torch.device("cpu"), axes)
+    key = torch.tensor([12345], dtype=torch.int64)
+    full = noise(key)
+    rows = torch.tensor([4, 0, 4])
+    part = noise(key, rows)
+    torch.testing.assert_close(part[0], full[0][:, rows], rtol=0, atol=0)
+    torch.testing.assert_close(part[1][0], full[1][0][rows], rtol=0, atol=0)
+    assert part[1][1] is None
+    assert torch.equal(part[2], full[2][rows])
+    with pytest.raises(ValueError, match="row_axes"):
+        KeyedNoise(like, torch.device("cpu"))(key, rows)
+    with pytest.raises(ValueError, match="env axis"):
+        row_axes(torch.rand(2, 2), torch.rand(3, 3))
