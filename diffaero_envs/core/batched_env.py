@@ -376,6 +376,7 @@ class BatchedEnv:
         spare_row = torch.zeros(1, dtype=torch.long, device=self.device)
 
         def put_but_spare(tree: Tensor, rows: Tensor, new: Tensor) -> Tensor:
+            # the finished rows of an observation-like tensor, without the spare row
             return tree.index_copy(0, rows[:-1], new[:-1])
 
         def reset_finished_rows(
@@ -577,9 +578,10 @@ class BatchedEnv:
         inside the compiled graph fails its guards and forces recompiles (quad ran 15x slower).
         """
         hover = self.model.hover_action(self.params)
+        last = self.counters.last_action  # zeros if observed (tasks concatenate it), else None
         with torch.no_grad():
             self._transition(
-                self.state, self.params, self.task_state, self.counters.step_count, hover, None
+                self.state, self.params, self.task_state, self.counters.step_count, hover, last
             )
 
     def _draw_reset_noise(

@@ -238,3 +238,18 @@ def test_compiled_row_reset_equals_the_masked_reset(monkeypatch):
     for rows_step, masked_step in zip(*runs, strict=True):
         for x, y in zip(rows_step, masked_step, strict=True):
             torch.testing.assert_close(x, y, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("env_id", "kw"),
+    [
+        ("DiffAero/MultiAgentPositionControl-v0", {"n_agents": 2}),
+        ("DiffAero/Racing-v0", {}),
+        ("DiffAero/PositionControl-v0", {}),
+    ],
+)
+def test_compiled_envs_with_the_last_action_observed_construct(env_id, kw):
+    """The pre-trace warm-up transition observes a zero last action, as a reset env does."""
+    env = gym.make_vec(env_id, num_envs=2, compile=True, last_action_in_obs=True, **kw)
+    obs, _ = env.reset(seed=0)
+    assert torch.all(obs[..., -env.single_action_space.shape[-1] :] == 0)
