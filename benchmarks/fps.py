@@ -28,6 +28,7 @@ Usage::
     python benchmarks/fps.py --quick              # small grid, for a smoke run
     python benchmarks/fps.py --multi-agent        # agent-steps/s of the multi-agent task
     python benchmarks/fps.py --multi-agent --ma-task oa --quick   # multi-agent obstacle avoidance
+    python benchmarks/fps.py --multi-agent --ma-compile --threads 1  # every env compile=True
 """
 
 from __future__ import annotations
@@ -182,11 +183,13 @@ def measure_multi_agent(
     threads: int | None = None,
     cpu_time: bool = False,
     task: str = "pc",
+    compile_: bool = False,
 ) -> dict:
     """Multi-agent PC vs single-agent PC with N and N·n envs, timed in interleaved rounds.
 
     ``task="oa"`` compares multi-agent and single-agent Obstacle Avoidance instead (the
-    ``pc_*`` keys then name the single-agent OA baseline).
+    ``pc_*`` keys then name the single-agent OA baseline). ``compile_``: all three envs with
+    ``compile=True``.
 
     The three envs live in this process; every round resets each (seed 0) and times ``steps``
     steps of each in turn, so load changes on a shared machine hit all three alike. The best
@@ -195,10 +198,13 @@ def measure_multi_agent(
     torch.set_num_threads(threads or max(1, os.cpu_count() or 1))
     clock = _clock(cpu_time)
     ma_id, single_id = MA_TASKS[task]
+    kw = {"compile": compile_}
     cases = {
-        "ma": make_stepper(ma_id, num_envs, mode, device, dynamics, n_agents=n_agents),
-        "pc_same_worlds": make_stepper(single_id, num_envs, mode, device, dynamics),
-        "pc_same_drones": make_stepper(single_id, num_envs * n_agents, mode, device, dynamics),
+        "ma": make_stepper(ma_id, num_envs, mode, device, dynamics, n_agents=n_agents, **kw),
+        "pc_same_worlds": make_stepper(single_id, num_envs, mode, device, dynamics, **kw),
+        "pc_same_drones": make_stepper(
+            single_id, num_envs * n_agents, mode, device, dynamics, **kw
+        ),
     }
     agents = {"ma": num_envs * n_agents, "pc_same_worlds": num_envs}
     agents["pc_same_drones"] = num_envs * n_agents
@@ -227,6 +233,7 @@ def measure_multi_agent(
         "num_envs": num_envs,
         "n_agents": n_agents,
         "mode": mode,
+        "compile": compile_,
         "device": device,
         "steps": steps,
         "rounds": rounds,
@@ -369,6 +376,11 @@ def main() -> None:
         help="--multi-agent: position control (pc) or obstacle avoidance (oa)",
     )
     parser.add_argument(
+        "--ma-compile",
+        action="store_true",
+        help="--multi-agent: every env (multi-agent and baselines) with compile=True",
+    )
+    parser.add_argument(
         "--threads",
         type=int,
         nargs="+",
@@ -409,6 +421,7 @@ def main() -> None:
         r = measure_multi_agent(
             dyn, int(n), int(agents), mode, args.device, int(steps),
             threads=args.threads, cpu_time=args.cpu_time, task=args.ma_task,
+            compile_=args.ma_compile,
         )  # fmt: skip
         print(json.dumps(r))
         return
@@ -503,6 +516,7 @@ def run_multi_agent(args: argparse.Namespace) -> None:
                     r = _run_subprocess(
                         [*_thread_args(args), "--device", args.device, "--ma-task", args.ma_task]
                         + ["--ma-point", dyn, str(n), str(agents), mode, str(steps)]
+                        + (["--ma-compile"] if args.ma_compile else [])
                     )
                     results.append(r)
                     print(
@@ -515,7 +529,7 @@ def run_multi_agent(args: argparse.Namespace) -> None:
                         flush=True,
                     )
     RESULTS.mkdir(parents=True, exist_ok=True)
-    kind = "ma" if args.ma_task == "pc" else "ma_oa"
+    kind = ("ma" if args.ma_task == "pc" else "ma_oa") + ("_compiled" if args.ma_compile else "")
     stem = Path(args.out) if args.out else RESULTS / f"fps_{kind}_{args.device.split(':')[0]}"
     ma_id, single_id = MA_TASKS[args.ma_task]
     payload = {
@@ -526,6 +540,7 @@ def run_multi_agent(args: argparse.Namespace) -> None:
         "dtype": "float32",
         "threads": args.threads or os.cpu_count(),
         "clock": "process" if args.cpu_time else "wall",
+        "compile": args.ma_compile,
         "date": time.strftime("%Y-%m-%d"),
         "command": "python benchmarks/fps.py " + " ".join(sys.argv[1:]),
         "results": results,
