@@ -338,7 +338,9 @@ class BatchedEnv:
             # the structure of one full-batch reset draw, from draws that leave no trace
             saved = self.generator.get_state()
             like = self._draw_reset_noise(force_params=False)
-            axes = row_axes(*(self._draw_reset_noise(False, rows=k) for k in (2, 3)))
+            axes = None  # the env axis of every draw: row resets draw some rows only
+            if row_reset:
+                axes = row_axes(*(self._draw_reset_noise(False, rows=k) for k in (2, 3)))
             self.generator.set_state(saved)
             self._keyed_noise = KeyedNoise(like, self.device, axes)
 
@@ -376,8 +378,7 @@ class BatchedEnv:
         spare_row = torch.zeros(1, dtype=torch.long, device=self.device)
 
         def put_but_spare(tree: Tensor, rows: Tensor, new: Tensor) -> Tensor:
-            # the finished rows of an observation-like tensor, without the spare row
-            return tree.index_copy(0, rows[:-1], new[:-1])
+            return index_put_rows(tree, rows[:-1], new[:-1])  # the finished rows, not the spare
 
         def reset_finished_rows(
             done, rows, noise, state, params, task_state, counters, final_obs, final_state

@@ -566,7 +566,7 @@ class MultiAgentPositionControl(PositionControl):
         self, state, task_state: PositionControlState, last_action: Tensor | None, cache=None
     ) -> Tensor:
         """The per-agent observation of SPEC.md 7.5, ``[N, n, 12 n + 1]``."""
-        p, num_envs, n = state.position, state.position.shape[0], self.n_agents
+        p = state.position
         if cache is None:
             tvel = target_velocity(p, task_state.target, task_state.v_max)
         else:
@@ -574,18 +574,24 @@ class MultiAgentPositionControl(PositionControl):
         quat = state.quat.detach() if self.point_mass else state.quat
         if torch.compiler.is_compiling():  # indirect gathers compile to scalar loads
             obs = pairwise_observation(tvel, quat, state.velocity, p, task_state.target)
-            if self.config.last_action_in_obs:
-                obs = torch.cat([obs, last_action], dim=-1)
-            return obs
-        blocks = (tvel, quat, state.velocity, p, task_state.target)
+        else:
+            obs = self._gathered_observation(tvel, quat, state.velocity, p, task_state.target)
+        if self.config.last_action_in_obs:
+            obs = torch.cat([obs, last_action], dim=-1)
+        return obs
+
+    def _gathered_observation(
+        self, tvel: Tensor, quat: Tensor, velocity: Tensor, position: Tensor, target: Tensor
+    ) -> Tensor:
+        """:func:`pairwise_observation` by two gathers of the per-world feature rows (eager)."""
+        num_envs, n = position.shape[:2]
+        blocks = (tvel, quat, velocity, position, target)
         # one copy of the (component-major) state into agent-major rows
         features = torch.cat(blocks, dim=-1).reshape(num_envs, -1)  # [N, 16 n], a view
         obs = features.index_select(1, self._gather_a).view(num_envs, n, -1)
         # the relative blocks, in place (no third obs-sized buffer)
         relative = features.index_select(1, self._gather_b).view(num_envs, n, -1)
         obs[..., 3 * n + 7 :].sub_(relative)
-        if self.config.last_action_in_obs:
-            obs = torch.cat([obs, last_action], dim=-1)
         return obs
 
     def privileged_state(self, state, task_state: PositionControlState) -> Tensor:
