@@ -373,34 +373,53 @@ def observation_gather_index(n: int) -> tuple[list[int], list[int]]:
     return a, b
 
 
-def pairwise_observation(
-    tvel: Tensor, quat: Tensor, velocity: Tensor, position: Tensor, target: Tensor
-) -> Tensor:
-    """The per-agent observations of SPEC.md 7.5 from broadcast differences, ``[N, n, 12n + 1]``.
+def _relative_gather(features: Tensor, a: Tensor, b: Tensor, n: int, start: int) -> Tensor:
+    """``features[:, a]`` as ``[R, n, K]``, ``features[:, b]`` subtracted from entries ``start:``.
 
-    Equal to the gathers of :meth:`MultiAgentPositionControl.observe` (tested); compiled steps
-    use this form: inductor turns the gathers into scalar loads (3x slower than eager at
-    1024 worlds of 8), and these differences into affine, vectorized indexing.
+    The observation gathers of :meth:`MultiAgentPositionControl.observe`: ``features``
+    ``[R, C]`` are the per-world feature rows, ``a`` ``[n K]`` and ``b`` ``[n (K − start)]``
+    the column indices of :func:`observation_gather_index`.
     """
-    num_envs, n = position.shape[:2]
-    everyone = tvel.reshape(num_envs, 1, 3 * n).expand(num_envs, n, 3 * n)
-    others_pos = off_diagonal(position.unsqueeze(1) - position.unsqueeze(2))  # p_j − p_i
-    others_vel = off_diagonal(velocity.unsqueeze(1) - velocity.unsqueeze(2))
-    targets = (target.unsqueeze(1) - position.unsqueeze(2)).reshape(num_envs, n, 3 * n)
-    parts = (everyone, quat, velocity, others_pos, others_vel, targets)
-    return torch.cat(parts, dim=-1)
+    rows = features.shape[0]
+    out = features.index_select(1, a).view(rows, n, -1)
+    # the relative blocks, in place (no third obs-sized buffer)
+    out[..., start:].sub_(features.index_select(1, b).view(rows, n, -1))
+    return out
 
 
-def off_diagonal(x: Tensor) -> Tensor:
-    """``x[:, i, j]`` for every ``j != i`` in order, ``[N, n, n, D]`` -> ``[N, n, (n − 1) D]``.
+@torch.library.custom_op("diffaero_envs::relative_gather", mutates_args=())
+def relative_gather(features: Tensor, a: Tensor, b: Tensor, n: int, start: int) -> Tensor:
+    """:func:`_relative_gather` as an operator that compiled graphs call as it is.
 
-    The diagonal of the flattened ``n x n`` block sits every ``n + 1`` entries: drop the first
-    entry, view the rest as ``[n − 1, n + 1]`` and drop the last column.
+    Inductor lowers ``index_select`` with constant indices to scalar indirect loads with bounds
+    checks inside its fused loops, and a broadcast-difference form to strided loops with
+    integer division per element; both ran slower than ATen's gathers (1.8x at 4096 worlds of
+    8 on the 2-core CPU). An opaque operator keeps ATen's kernels; its backward scatters the
+    gradient back with ``index_add``.
     """
-    num_envs, n, _, d = x.shape
-    flat = x.reshape(num_envs, n * n, d)[:, 1:]
-    kept = flat.reshape(num_envs, n - 1, n + 1, d)[:, :, :n]
-    return kept.reshape(num_envs, n, (n - 1) * d)
+    return _relative_gather(features, a, b, n, start)
+
+
+@relative_gather.register_fake
+def _(features: Tensor, a: Tensor, b: Tensor, n: int, start: int) -> Tensor:
+    return features.new_empty(features.shape[0], n, a.shape[0] // n)
+
+
+def _relative_gather_setup(ctx, inputs, output) -> None:
+    features, a, b, _, start = inputs
+    ctx.save_for_backward(a, b)
+    ctx.start, ctx.columns = start, features.shape[1]
+
+
+def _relative_gather_backward(ctx, grad: Tensor):
+    a, b = ctx.saved_tensors
+    rows = grad.shape[0]
+    g = grad.new_zeros(rows, ctx.columns).index_add_(1, a, grad.reshape(rows, -1))
+    g.index_add_(1, b, grad[..., ctx.start :].reshape(rows, -1), alpha=-1.0)
+    return g, None, None, None, None
+
+
+relative_gather.register_autograd(_relative_gather_backward, setup_context=_relative_gather_setup)
 
 
 def distinct_cells(u: Tensor, n_cells: int) -> Tensor:
@@ -572,10 +591,7 @@ class MultiAgentPositionControl(PositionControl):
         else:
             tvel = cache["target_vel"]
         quat = state.quat.detach() if self.point_mass else state.quat
-        if torch.compiler.is_compiling():  # indirect gathers compile to scalar loads
-            obs = pairwise_observation(tvel, quat, state.velocity, p, task_state.target)
-        else:
-            obs = self._gathered_observation(tvel, quat, state.velocity, p, task_state.target)
+        obs = self._gathered_observation(tvel, quat, state.velocity, p, task_state.target)
         if self.config.last_action_in_obs:
             obs = torch.cat([obs, last_action], dim=-1)
         return obs
@@ -583,16 +599,15 @@ class MultiAgentPositionControl(PositionControl):
     def _gathered_observation(
         self, tvel: Tensor, quat: Tensor, velocity: Tensor, position: Tensor, target: Tensor
     ) -> Tensor:
-        """:func:`pairwise_observation` by two gathers of the per-world feature rows (eager)."""
+        """The per-agent observations by two gathers of the per-world feature rows."""
         num_envs, n = position.shape[:2]
         blocks = (tvel, quat, velocity, position, target)
         # one copy of the (component-major) state into agent-major rows
         features = torch.cat(blocks, dim=-1).reshape(num_envs, -1)  # [N, 16 n], a view
-        obs = features.index_select(1, self._gather_a).view(num_envs, n, -1)
-        # the relative blocks, in place (no third obs-sized buffer)
-        relative = features.index_select(1, self._gather_b).view(num_envs, n, -1)
-        obs[..., 3 * n + 7 :].sub_(relative)
-        return obs
+        # compiled steps call the gathers as one opaque op: inductor would lower them to
+        # scalar indirect loads (3x slower than ATen's index_select)
+        gather = relative_gather if torch.compiler.is_compiling() else _relative_gather
+        return gather(features, self._gather_a, self._gather_b, n, 3 * n + 7)
 
     def privileged_state(self, state, task_state: PositionControlState) -> Tensor:
         """Global state ``[N, 13 n + 6]``: all ``[p, q, v]``, all targets, the box bounds."""

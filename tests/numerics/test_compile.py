@@ -208,6 +208,43 @@ def test_the_finiteness_check_moves_into_the_graph_only_without_per_step_draws(
 
 
 @pytest.mark.slow
+def test_compiled_multi_agent_steps_match_eager_values_and_gradients():
+    """The compiled multi-agent observation (one opaque gather operator, ``relative_gather``)
+    gives the eager observations, and the same gradients of the agents' differentiable
+    rewards with respect to the actions (its registered backward)."""
+    envs = [
+        gym.make_vec(
+            "DiffAero/MultiAgentPositionControl-v0",
+            num_envs=5,
+            n_agents=3,
+            dynamics="quad",
+            seed=2,
+            compile=c,
+            dtype="float64",
+        )  # fmt: skip
+        for c in (False, True)
+    ]
+    for env in envs:
+        env.reset(seed=2)
+    gen = torch.Generator().manual_seed(3)
+    for _ in range(4):  # starts are >= 0.5 m inside the box: no world finishes in 4 steps
+        u = torch.rand(envs[0].action_space.shape, generator=gen, dtype=torch.float64)
+        outs, grads = [], []
+        for env in envs:
+            action = (0.2 * u - 0.1).requires_grad_(True)
+            obs, _, term, trunc, info = env.step(action)
+            assert not (term | trunc).any()
+            (info["diff_reward"].sum() + info["final_obs"].sum()).backward()
+            outs.append((obs, info["final_obs"].detach(), info["diff_reward"].detach()))
+            grads.append(action.grad)
+            env.unwrapped.core.detach()
+        for x, y in zip(*outs, strict=True):
+            torch.testing.assert_close(x, y, rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(grads[0], grads[1], rtol=1e-9, atol=1e-9)
+        assert grads[0].abs().sum() > 0
+
+
+@pytest.mark.slow
 def test_compiled_row_reset_equals_the_masked_reset(monkeypatch):
     """Both compiled reset strategies expand the same keyed draws: the same trajectories.
 

@@ -19,8 +19,8 @@ from diffaero_envs.tasks.base import target_velocity
 from diffaero_envs.tasks.position_control import (
     MA_WEIGHTS,
     distinct_cells,
-    off_diagonal,
-    pairwise_observation,
+    observation_gather_index,
+    relative_gather,
 )
 from diffaero_envs.testing import check_vector_env
 
@@ -74,26 +74,21 @@ def test_observation_layout_against_a_loop(dynamics, n_agents):
         torch.testing.assert_close(state[w], torch.cat([*per_agent, tgt[w].reshape(-1), box]))
 
 
-@pytest.mark.parametrize("n_agents", [2, 3, 8])
-def test_pairwise_observation_equals_the_gathered_one(n_agents):
-    """The broadcast form compiled steps use, against the gathers of eager steps."""
-    env = make_ma(4, n_agents, "quad", dtype="float64", seed=5)
-    env.reset(seed=5)
-    gen = torch.Generator().manual_seed(1)
-    for _ in range(3):
-        env.step(torch.rand(env.action_space.shape, generator=gen, dtype=torch.float64))
-    core = env.core
-    st, ts = core.state, core.task_state
-    tvel = target_velocity(st.position, ts.target, ts.v_max)
-    gathered = core.task.observe(st, ts, None)
-    broadcast = pairwise_observation(tvel, st.quat, st.velocity, st.position, ts.target)
-    assert torch.equal(gathered, broadcast)
-    x = torch.arange(2 * n_agents * n_agents * 3.0).view(2, n_agents, n_agents, 3)
-    ref = torch.stack(
-        [torch.cat([x[:, i, j] for j in range(n_agents) if j != i], -1) for i in range(n_agents)],
-        1,
-    )
-    assert torch.equal(off_diagonal(x), ref)
+@pytest.mark.parametrize("n_agents", [2, 3])
+def test_relative_gather_operator_gradient_and_registration(n_agents):
+    """The operator compiled steps call: finite-difference gradients, fake (meta) shapes, and
+    the same values as the eager gathers (``torch.library.opcheck``)."""
+    a, b = (torch.tensor(i) for i in observation_gather_index(n_agents))
+    start = 3 * n_agents + 7
+    gen = torch.Generator().manual_seed(0)
+    features = torch.randn(3, 16 * n_agents, generator=gen, dtype=torch.float64)
+    args = (a, b, n_agents, start)
+    out = relative_gather(features, *args)
+    assert out.shape == (3, n_agents, 12 * n_agents + 1)
+    assert torch.equal(out.view(3, -1)[:, : 3 * n_agents], features[:, a[: 3 * n_agents]])
+    x = features.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda f: relative_gather(f, *args), (x,))
+    torch.library.opcheck(relative_gather, (features, *args))
 
 
 @pytest.mark.parametrize("dynamics", DYNAMICS)
