@@ -45,6 +45,8 @@ from pathlib import Path
 
 import torch
 
+from diffaero_envs import keep_freed_memory
+
 RESULTS = Path(__file__).resolve().parent / "results"
 DYNAMICS = ("pmc", "pmd", "quad", "simple_quad")
 PC_ID = "DiffAero/PositionControl-v0"
@@ -393,6 +395,11 @@ def main() -> None:
         action="store_true",
         help="CPU device: time with the process CPU clock (shared machines; use --threads 1)",
     )
+    parser.add_argument(
+        "--keep-freed-memory",
+        action="store_true",
+        help="call diffaero_envs.keep_freed_memory() first (glibc keeps freed large blocks)",
+    )
     parser.add_argument("--out", default=None, help="output stem (default results/fps_<device>)")
     parser.add_argument(
         "--point", nargs=5, metavar=("DYN", "N", "MODE", "COMPILE", "STEPS"), help=argparse.SUPPRESS
@@ -405,6 +412,8 @@ def main() -> None:
         help=argparse.SUPPRESS,
     )
     args = parser.parse_args()
+    if args.keep_freed_memory and not keep_freed_memory():
+        print("keep_freed_memory: not glibc, the default allocator is used", file=sys.stderr)
     thread_counts = args.threads or [None]
     args.threads = thread_counts[0]  # the per-point subprocesses and the multi-agent grid
 
@@ -478,6 +487,7 @@ def main() -> None:
         "torch": torch.__version__,
         "dtype": "float32",
         "date": time.strftime("%Y-%m-%d"),
+        "allocator": _allocator(args),
         "command": "python benchmarks/fps.py " + " ".join(sys.argv[1:]),
         "results": results,
         "rollout_memory": memory,
@@ -487,11 +497,17 @@ def main() -> None:
     print(f"wrote {stem.with_suffix('.json')} and {stem.with_suffix('.png')}")
 
 
+def _allocator(args: argparse.Namespace) -> str:
+    """How CPU memory was allocated (recorded with the figures)."""
+    return "glibc, keep_freed_memory()" if args.keep_freed_memory else "default"
+
+
 def _thread_args(args: argparse.Namespace, threads: int | None = None) -> list[str]:
     """Options forwarded to the per-point subprocesses (``threads``: else ``args.threads``)."""
     threads = args.threads if threads is None else threads
     out = [] if threads is None else ["--threads", str(threads)]
     out += ["--rounds", str(args.rounds)]
+    out += ["--keep-freed-memory"] if args.keep_freed_memory else []
     return out + (["--cpu-time"] if args.cpu_time else [])
 
 
@@ -542,6 +558,7 @@ def run_multi_agent(args: argparse.Namespace) -> None:
         "clock": "process" if args.cpu_time else "wall",
         "compile": args.ma_compile,
         "date": time.strftime("%Y-%m-%d"),
+        "allocator": _allocator(args),
         "command": "python benchmarks/fps.py " + " ".join(sys.argv[1:]),
         "results": results,
     }

@@ -13,6 +13,7 @@ Multi-agent tasks are PettingZoo ``ParallelEnv`` s::
     env = diffaero_envs.parallel_env("DiffAero/MultiAgentPositionControl-v0", n_agents=4)
 """
 
+from diffaero_envs.core.allocator import keep_freed_memory
 from diffaero_envs.core.batched_env import BatchedEnv
 from diffaero_envs.core.parallel_env import parallel_env
 from diffaero_envs.registration import ENV_TABLE, make_single, make_vector, register_all
@@ -25,6 +26,7 @@ __all__ = [
     "ENV_TABLE",
     "BatchedEnv",
     "__version__",
+    "keep_freed_memory",
     "make_single",
     "make_vector",
     "parallel_env",

@@ -373,23 +373,35 @@ def observation_gather_index(n: int) -> tuple[list[int], list[int]]:
     return a, b
 
 
+# Rows per block of the CPU gathers: one block's subtrahend (``rows x len(b)`` floats) stays
+# in the L2 cache instead of a batch-sized temporary (4096 worlds of 8: 8.6 MB; 28 % faster).
+GATHER_BLOCK_ELEMENTS = 1 << 17
+
+
 def _relative_gather(features: Tensor, a: Tensor, b: Tensor, n: int, start: int) -> Tensor:
     """``features[:, a]`` as ``[R, n, K]``, ``features[:, b]`` subtracted from entries ``start:``.
 
     The observation gathers of :meth:`MultiAgentPositionControl.observe`: ``features``
     ``[R, C]`` are the per-world feature rows, ``a`` ``[n K]`` and ``b`` ``[n (K − start)]``
-    the column indices of :func:`observation_gather_index`.
+    the column indices of :func:`observation_gather_index`. Runs below autograd
+    (:func:`relative_gather` carries the backward).
     """
-    rows = features.shape[0]
-    out = features.index_select(1, a).view(rows, n, -1)
-    # the relative blocks, in place (no third obs-sized buffer)
-    out[..., start:].sub_(features.index_select(1, b).view(rows, n, -1))
-    return out
+    rows, width = features.shape[0], a.shape[0] // n
+    out = features.new_empty(rows, a.shape[0])
+    block = rows
+    if features.device.type == "cpu":
+        block = max(64, GATHER_BLOCK_ELEMENTS // max(1, b.shape[0]))
+    for r0 in range(0, rows, block):  # blocks of rows (a few, like the ray caster's chunks)
+        f, o = features[r0 : r0 + block], out[r0 : r0 + block]
+        torch.index_select(f, 1, a, out=o)
+        relative = f.index_select(1, b).view(-1, n, width - start)
+        o.view(-1, n, width)[..., start:].sub_(relative)  # in place: no third obs-sized buffer
+    return out.view(rows, n, width)
 
 
 @torch.library.custom_op("diffaero_envs::relative_gather", mutates_args=())
 def relative_gather(features: Tensor, a: Tensor, b: Tensor, n: int, start: int) -> Tensor:
-    """:func:`_relative_gather` as an operator that compiled graphs call as it is.
+    """:func:`_relative_gather` as an operator (eager and compiled steps call it as it is).
 
     Inductor lowers ``index_select`` with constant indices to scalar indirect loads with bounds
     checks inside its fused loops, and a broadcast-difference form to strided loops with
@@ -604,10 +616,7 @@ class MultiAgentPositionControl(PositionControl):
         blocks = (tvel, quat, velocity, position, target)
         # one copy of the (component-major) state into agent-major rows
         features = torch.cat(blocks, dim=-1).reshape(num_envs, -1)  # [N, 16 n], a view
-        # compiled steps call the gathers as one opaque op: inductor would lower them to
-        # scalar indirect loads (3x slower than ATen's index_select)
-        gather = relative_gather if torch.compiler.is_compiling() else _relative_gather
-        return gather(features, self._gather_a, self._gather_b, n, 3 * n + 7)
+        return relative_gather(features, self._gather_a, self._gather_b, n, 3 * n + 7)
 
     def privileged_state(self, state, task_state: PositionControlState) -> Tensor:
         """Global state ``[N, 13 n + 6]``: all ``[p, q, v]``, all targets, the box bounds."""

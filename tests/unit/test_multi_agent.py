@@ -91,6 +91,20 @@ def test_relative_gather_operator_gradient_and_registration(n_agents):
     torch.library.opcheck(relative_gather, (features, *args))
 
 
+def test_relative_gather_in_row_blocks_equals_one_gather():
+    """The CPU gathers run in blocks of rows (cache-sized subtrahends): across block edges
+    they equal one whole-batch gather and subtraction."""
+    from diffaero_envs.tasks.position_control import GATHER_BLOCK_ELEMENTS
+
+    n = 8
+    a, b = (torch.tensor(i) for i in observation_gather_index(n))
+    rows = 2 * GATHER_BLOCK_ELEMENTS // b.numel() + 37  # three blocks, the last one partial
+    features = torch.randn(rows, 16 * n, generator=torch.Generator().manual_seed(1))
+    ref = features[:, a].view(rows, n, -1).clone()
+    ref[..., 3 * n + 7 :] -= features[:, b].view(rows, n, -1)
+    assert torch.equal(relative_gather(features, a, b, n, 3 * n + 7), ref)
+
+
 @pytest.mark.parametrize("dynamics", DYNAMICS)
 def test_observation_gradient_flags(dynamics):
     env = make_ma(3, 3, dynamics, obs_with_grad=True, seed=0)
