@@ -374,7 +374,8 @@ def observation_gather_index(n: int) -> tuple[list[int], list[int]]:
 
 
 # Rows per block of the CPU gathers: one block's subtrahend (``rows x len(b)`` floats) stays
-# in the L2 cache instead of a batch-sized temporary (4096 worlds of 8: 8.6 MB; 28 % faster).
+# in the L2 cache instead of a batch-sized temporary (4096 worlds of 8: 8.6 MB; the gathers
+# alone ran 28 % faster, the eager step the same within noise).
 GATHER_BLOCK_ELEMENTS = 1 << 17
 
 
@@ -405,9 +406,10 @@ def relative_gather(features: Tensor, a: Tensor, b: Tensor, n: int, start: int) 
 
     Inductor lowers ``index_select`` with constant indices to scalar indirect loads with bounds
     checks inside its fused loops, and a broadcast-difference form to strided loops with
-    integer division per element; both ran slower than ATen's gathers (1.8x at 4096 worlds of
-    8 on the 2-core CPU). An opaque operator keeps ATen's kernels; its backward scatters the
-    gradient back with ``index_add``.
+    integer division per element; with this operator the compiled multi-agent steps ran
+    10–40 % faster on the 2-core CPU (4096 worlds of 8: 1.72 → 2.40 M agent-steps/s). An
+    opaque operator keeps ATen's kernels; its backward scatters the gradient back with
+    ``index_add``.
     """
     return _relative_gather(features, a, b, n, start)
 
