@@ -367,7 +367,7 @@ class BatchedEnv:
             if randomizes:
                 params = tree_where(mask, new_params, params)
             state = tree_where(mask, new_state, state)
-            task_state = tree_where(mask, new_task_state, task_state)
+            task_state = task.merge_reset(mask, new_task_state, task_state)
             task_state = task.after_reset(state, task_state, mask)  # e.g. first images
             counters = counters.zeroed_where(mask)
             obs = task.observe(state, task_state, counters.last_action)

@@ -51,7 +51,7 @@ class Scene:
     # Culling capsules of the S + B + C finite primitives in storage order (derived).
     cull_center: Tensor  # [N, S + B + C, 3] m, world
     cull_axis: Tensor  # [N, S + B + C, 3] m: the capsule segment is center ± axis
-    cull_radius: Tensor  # [N, S + B + C] m (-inf for disabled primitives)
+    cull_radius: Tensor  # [N, S + B + C] m (-inf exactly for the disabled primitives)
 
     @property
     def counts(self) -> tuple[int, int, int]:
@@ -225,16 +225,19 @@ def nearest_offsets(scene: Scene, p: Tensor, include_ceiling: bool) -> tuple[Ten
             hh = scene.cyl_half_height.unsqueeze(1)
             z_off = torch.maximum(torch.minimum(pz, cz + hh), cz - hh) - pz
             parts.append((dx * k, dy * k, z_off))
-        enabled = [scene.sphere_enabled, scene.box_enabled, scene.cyl_enabled]
+        # Disabled primitives read -inf culling radii: a float compare, where a concatenation
+        # of the bool masks loads them through an out-of-line mask cast in compiled steps.
+        radius = [scene.cull_radius]
         if include_ceiling:  # the solid above z_c: (0, 0, max(z_c − p_z, 0))
             up = (scene.ceiling_z.view(-1, 1, 1) - pz).clamp_min(0.0)
             zero = torch.zeros_like(up)
             parts.append((zero, zero, up))
-            enabled.append(torch.isfinite(scene.ceiling_z).unsqueeze(1))
+            ceiling = scene.ceiling_z.unsqueeze(1)
+            radius.append(torch.where(torch.isfinite(ceiling), 0.0, -math.inf))
         if not parts:  # no obstacle at all: [N, A, 0]
             empty = px[..., :0]
             parts.append((empty, empty, empty))
-        off = ~torch.cat(enabled, dim=1).unsqueeze(1)  # [N, 1, M] disabled
+        off = (torch.cat(radius, dim=1) == -math.inf).unsqueeze(1)  # [N, 1, M] disabled
         comps = [torch.cat([q[k] for q in parts], dim=2).masked_fill_(off, 0.0) for k in range(3)]
         ox, oy, oz = comps
         dist = (ox * ox + oy * oy + oz * oz).sqrt_().masked_fill_(off, math.inf)

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from diffaero_envs.core.config import EnvConfig
-from diffaero_envs.dynamics.base import DynamicsModel
+from diffaero_envs.dynamics.base import DynamicsModel, tree_where
 from diffaero_envs.math.rotations import quat_body_z, rotate_z_cs
 
 NORM_EPS_SQ = 1e-12  # squared-norm floor: keeps d‖x‖/dx finite at x = 0
@@ -129,6 +129,14 @@ class Task:
         validated. The default draws nothing.
         """
         return task_state
+
+    def merge_reset(self, mask: Tensor, new: Any, old: Any) -> Any:
+        """The task state of a masked reset: rows ``mask`` ``[N]`` from ``new``, others ``old``.
+
+        Called by the compiled masked reset before :meth:`after_reset`. The default merges
+        every field (``tree_where``).
+        """
+        return tree_where(mask, new, old)
 
     def after_reset(self, state: Any, task_state: Any, mask: Tensor | None) -> Any:
         """Task state after the rows ``mask`` (all rows if ``None``) started new episodes.

@@ -38,7 +38,7 @@ import torch
 from torch import Tensor
 
 from diffaero_envs.core.config import EnvConfig, check_positive, check_range
-from diffaero_envs.dynamics.base import DynamicsModel, tree_cat, tree_map
+from diffaero_envs.dynamics.base import DynamicsModel, tree_cat, tree_map, tree_where
 from diffaero_envs.math.rotations import quat_to_rotmat, stack_last
 from diffaero_envs.math.splitmix import draw_keys
 from diffaero_envs.scene.obstacles import (
@@ -559,6 +559,20 @@ class ObstacleAvoidance(Task):
                              torch.rand(shape[:2] + shape[3:], **kw)), dim=2)  # fmt: skip
         return dataclasses.replace(task_state, noise=draws)
 
+    def merge_reset(
+        self, mask: Tensor, new: ObstacleAvoidanceState, old: ObstacleAvoidanceState
+    ) -> ObstacleAvoidanceState:
+        """Rows ``mask`` from ``new``, except the scene: :meth:`after_reset` writes its rows.
+
+        The old scene is kept and its reset rows are overwritten in place. A merge of the
+        scene (~600 floats per env outdoors) would copy all of it every compiled step for the
+        few rows that reset; the env's scene is its own (a full reset builds fresh tensors),
+        and nothing returned by a step holds it.
+        """
+        merged = tree_where(mask, dataclasses.replace(new, scene=None),
+                            dataclasses.replace(old, scene=None))  # fmt: skip
+        return dataclasses.replace(merged, scene=old.scene)
+
     def after_reset(
         self,
         state: Any,
@@ -849,7 +863,7 @@ def _refresh_rows(
 
         def put(old: Tensor, new: Tensor) -> Tensor:
             # In place: after a masked reset every field is a fresh output of the merge
-            # (tree_where), owned by this state alone, so no copy of the whole batch is needed.
+            # (tree_where) or the env's own scene (merge_reset), so no copy of the batch.
             return new.contiguous() if rows is None else old.index_copy_(0, rows, new)
 
         rendering = task.sensor is not None and render

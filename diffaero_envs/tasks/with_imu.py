@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from diffaero_envs.dynamics.base import tree_where
 from diffaero_envs.sensors.imu import ImuConfig, ImuState, imu_bounds, imu_step, initial_imu_state
 from diffaero_envs.tasks.base import StepOutcome, Task
 
@@ -112,6 +113,11 @@ class WithImu(Task):
             )
             imu = dataclasses.replace(imu, noise=noise)
         return WithImuState(inner, imu)
+
+    def merge_reset(self, mask: Tensor, new: WithImuState, old: WithImuState) -> WithImuState:
+        """The inner task's merge and the IMU's rows of ``mask`` from ``new``."""
+        imu = tree_where(mask, new.imu, old.imu)
+        return WithImuState(self.inner.merge_reset(mask, new.inner, old.inner), imu)
 
     def after_reset(
         self, state: Any, task_state: WithImuState, mask: Tensor | None, **kwargs: Any

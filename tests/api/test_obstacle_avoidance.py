@@ -17,6 +17,7 @@ from conftest import DYNAMICS
 from gymnasium.utils.env_checker import check_env
 
 import diffaero_envs  # noqa: F401
+from diffaero_envs.dynamics.base import tree_where
 from diffaero_envs.math.rotations import quat_to_rotmat
 from diffaero_envs.scene.obstacles import (
     PRESETS,
@@ -446,6 +447,36 @@ def test_every_returned_image_shows_the_current_state_across_resets(compile):
             fresh = core.task.render(ts.scene, state.position, state.quat, ts.mount, None)
             torch.testing.assert_close(obs["perception"][:, 0], fresh[:, 0], rtol=0, atol=1e-6)
     assert resets >= 8
+
+
+@pytest.mark.parametrize("env_id, imu", [(OA, False), (OA, True), (ROOM, False)])
+def test_the_masked_reset_writes_the_reset_rows_into_the_kept_scene(env_id, imu):
+    """``merge_reset`` keeps the env's scene (no merge of every row) and ``after_reset`` writes
+    the reset rows into it in place: equal to a full merge, the other rows untouched."""
+    env = make(env_id, n=6, seed=2, imu_in_obs=imu).unwrapped
+    env.reset(seed=2)
+    core, task = env.core, env.core.task
+    mask = torch.tensor([True, False, False, True, False, True])
+    with torch.no_grad():
+        keys = torch.randint(0, 1 << 62, (6,), generator=torch.Generator().manual_seed(5))
+        start, new = task.episodes_from_noise((keys, torch.rand(3, 6, 1)) if imu else keys)
+        fresh = core.model.initial_state(start, core.params)
+        state = tree_where(mask, fresh, core.state)
+        old = core.task_state
+        scene = (old.inner if imu else old).scene
+        before = {f.name: getattr(scene, f.name).clone() for f in dataclasses.fields(scene)}
+        full = task.after_reset(state, tree_where(mask, new, old), mask)  # copies every field
+        kept = task.after_reset(state, task.merge_reset(mask, new, old), mask)
+    kept, full = (kept.inner, full.inner) if imu else (kept, full)
+    assert kept.scene.box_rot.data_ptr() == scene.box_rot.data_ptr()  # written in place
+    for f in dataclasses.fields(scene):
+        got = getattr(kept.scene, f.name)
+        assert torch.equal(got, getattr(full.scene, f.name)), f.name
+        assert torch.equal(got[~mask], before[f.name][~mask]), f.name
+    assert not torch.equal(kept.scene.box_center[mask], before["box_center"][mask])
+    for f in dataclasses.fields(kept):
+        if f.name != "scene" and getattr(full, f.name) is not None:
+            assert torch.equal(getattr(kept, f.name), getattr(full, f.name)), f.name
 
 
 @pytest.mark.slow
