@@ -34,3 +34,21 @@ def test_render_benchmark_smoke(tmp_path: Path) -> None:
     assert payload["machine"] and len(payload["results"]) == 2
     assert all(r["images_per_s"] > 0 for r in payload["results"])
     assert stem.with_suffix(".png").stat().st_size > 1000
+
+
+def test_oa_failure_report_splits_every_episode(tmp_path: Path) -> None:
+    """benchmarks/oa_failures.py on an untrained SHA2C checkpoint: the outcomes add up."""
+    import gymnasium as gym
+
+    from diffaero_envs.learners import SHA2C
+
+    env = gym.make_vec("DiffAero/ObstacleAvoidance-v0", num_envs=8, seed=0, max_episode_steps=40)
+    path = SHA2C(env, hidden_sizes=(16,), progress=False).save(tmp_path / "ckpt.pt")
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "oa_failures.py"), str(path), "--episodes",
+           "8", "--env-set", "max_episode_steps=40"]  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    failures = sum(report["collisions"].values()) + report["other_failures"]
+    assert report["episodes"] == 8
+    assert round(report["success"] * 8) + failures == 8
