@@ -59,16 +59,9 @@ def rollout(env: gym.vector.VectorEnv, policy: torch.nn.Module, seed: int) -> di
 
 def only_obstacle(scene: Scene, index: torch.Tensor) -> Scene:
     """Each row's scene with only obstacle ``index`` (storage order) and no ground."""
-    s, b, _ = scene.counts
     keep = torch.nn.functional.one_hot(index, scene.cull_radius.shape[1]).bool()
-    return dataclasses.replace(
-        scene,
-        sphere_enabled=scene.sphere_enabled & keep[:, :s],
-        box_enabled=scene.box_enabled & keep[:, s : s + b],
-        cyl_enabled=scene.cyl_enabled & keep[:, s + b :],
-        ground_z=torch.full_like(scene.ground_z, -math.inf),
-        cull_radius=scene.cull_radius.masked_fill(~keep, -math.inf),
-    )
+    alone = scene.with_enabled(keep & (scene.cull_radius > -math.inf))
+    return dataclasses.replace(alone, ground_z=torch.full_like(scene.ground_z, -math.inf))
 
 
 def _mean(x: torch.Tensor) -> float | None:

@@ -72,6 +72,21 @@ class Scene:
             }
         )
 
+    def with_enabled(self, enabled: Tensor) -> Scene:
+        """The same scene with exactly the primitives of ``enabled`` ``[N, S + B + C]`` on.
+
+        ``enabled`` is in storage order; the others are disabled, culling radius ``-inf``
+        included (the distance query and the ray caster read it).
+        """
+        s_on, b_on, c_on = (_row_major(x) for x in enabled.split(self.counts, dim=1))
+        return dataclasses.replace(
+            self,
+            sphere_enabled=s_on,
+            box_enabled=b_on,
+            cyl_enabled=c_on,
+            cull_radius=torch.where(enabled, self.cull_radius, -math.inf),
+        )
+
     def put(self, rows: Tensor, sub: Scene, inplace: bool = False) -> Scene:
         """The scene with the env rows ``rows`` replaced by the rows of ``sub``.
 
@@ -624,14 +639,7 @@ def sample_episode(
     walls = spec.n_walls
     if walls:  # the walls stay (the start box keeps 0.45 m from them)
         free[:, S : S + walls] = True
-    s_on, b_on, c_on = (_row_major(x) for x in free.split((S, walls + B, C), dim=1))
-    scene = dataclasses.replace(  # the same scene with the masks (cheaper than a rebuild)
-        scene,
-        sphere_enabled=s_on,
-        box_enabled=b_on,
-        cyl_enabled=c_on,
-        cull_radius=torch.where(free, scene.cull_radius, -math.inf),
-    )
+    scene = scene.with_enabled(free)  # the same scene with the masks (cheaper than a rebuild)
     return start, target, L, scene
 
 

@@ -35,7 +35,6 @@ from diffaero_envs.scene.obstacles import (
     SceneSpec,
     _choices,
     _pick,
-    _row_major,
     _with_walls,
     build_scene,
     hash_uniform,
@@ -366,14 +365,7 @@ def formation_scene(
     walls = spec.n_walls
     if walls:  # the walls stay (the start box keeps 0.45 m from them)
         free[:, S : S + walls] = True
-    s_on, b_on, c_on = (_row_major(x) for x in free.split((S, walls + B, C), dim=1))
-    return dataclasses.replace(
-        scene,
-        sphere_enabled=s_on,
-        box_enabled=b_on,
-        cyl_enabled=c_on,
-        cull_radius=torch.where(free, scene.cull_radius, -math.inf),
-    )
+    return scene.with_enabled(free)
 
 
 # ----------------------------------------------------------------------------------------------
