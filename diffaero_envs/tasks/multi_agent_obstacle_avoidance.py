@@ -551,7 +551,7 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
         """Global state ``[N, 16 n + 3 M n]`` (SPEC.md 7.5; ``"sorted"`` layout: + n)."""
         num_envs = state.position.shape[0]
         last = state.acc_total if self.point_mass else state.body_rate
-        parts = (state.position.detach(), state.quat.detach(), state.velocity, last)
+        parts = (self.privileged_position(state), state.quat.detach(), state.velocity, last)
         agents = torch.cat((*parts, task_state.target), dim=-1).reshape(num_envs, -1)
         obstacles = self.privileged_obstacles(state, task_state).reshape(num_envs, -1)
         return torch.cat((agents, obstacles), dim=-1)

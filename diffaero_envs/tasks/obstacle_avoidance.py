@@ -128,6 +128,10 @@ class ObstacleAvoidanceConfig(EnvConfig):
     # Privileged state's obstacle block: "storage" (SPEC.md 7.3, the original's layout) or
     # "sorted" (offsets nearest first, disabled ones zero, then the height above the ground).
     privileged_layout: str = "storage"
+    # True: the privileged state's position entries (obstacle offsets with the nearest points
+    # held fixed, p* − p, the height) carry the gradient of p, so a critic's terminal value
+    # pulls positions too; False: detached, as in the original (SPEC.md 7.3).
+    privileged_grad: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -679,7 +683,7 @@ class ObstacleAvoidance(Task):
         height above the ground follows them.
         """
         perception = self.perception(state, task_state).detach().flatten(2)
-        rel = (task_state.target - state.position).detach()
+        rel = task_state.target - self.privileged_position(state)
         last = state.acc_total if self.point_mass else state.body_rate
         offsets = self.privileged_obstacles(state, task_state)
         parts = [perception, offsets, rel, state.quat.detach()]
@@ -692,12 +696,22 @@ class ObstacleAvoidance(Task):
         ``"storage"``: nearest point − p of every obstacle in storage order. ``"sorted"``: the
         same offsets nearest first (disabled obstacles last, as zeros), then ``p_z − z_g``.
         """
+        nearest, position = task_state.nearest, self.privileged_position(state)
+        if self.config.privileged_grad:  # the value of nearest − p, the gradient −I of p
+            shift = (position.detach() - position).unsqueeze(2)
+            nearest = nearest + torch.where(
+                torch.isfinite(task_state.dist).unsqueeze(-1), shift, 0.0
+            )
         if not self.sorted_privileged:
-            return task_state.nearest.flatten(2)
-        offsets = nearest_offsets_first(task_state.nearest, task_state.dist, self.n_obstacles)
+            return nearest.flatten(2)
+        offsets = nearest_offsets_first(nearest, task_state.dist, self.n_obstacles)
         ground = task_state.scene.ground_z.view(-1, 1, 1)
-        height = (state.position[..., 2:].detach() - ground).clamp_max(RELPOS_BOUND)
+        height = (position[..., 2:] - ground).clamp_max(RELPOS_BOUND)
         return torch.cat([offsets.flatten(2), height], dim=-1)
+
+    def privileged_position(self, state: Any) -> Tensor:
+        """``p`` ``[N, A, 3]`` for the privileged state (detached unless ``privileged_grad``)."""
+        return state.position if self.config.privileged_grad else state.position.detach()
 
     # -- rewards and events ---------------------------------------------------------------
     def terms(

@@ -139,6 +139,52 @@ def test_sorted_privileged_layout_is_the_storage_layout_nearest_first(env_id):
     torch.testing.assert_close(b[:, pix + 3 * m], height)
 
 
+@pytest.mark.parametrize("layout", ["storage", "sorted"])
+@pytest.mark.parametrize("env_id", [OA, ROOM])
+def test_privileged_grad_keeps_the_values_and_gives_the_offsets_the_gradient_of_p(env_id, layout):
+    kw = {"n_spheres": 2, "n_boxes": 3} if env_id == OA else {}
+    envs = [
+        make(env_id, n=3, dtype="float64", privileged_layout=layout, privileged_grad=g, **kw)
+        for g in (False, True)
+    ]
+    privs, grads = [], []
+    weights = None
+    for env in envs:
+        env.reset(seed=5)
+        core = env.unwrapped.core
+        position = core.state.position.clone().requires_grad_()
+        state = dataclasses.replace(core.state, position=position)
+        priv = core.task.privileged_state(state, core.task_state)
+        if weights is None:
+            weights = torch.randn(
+                priv.shape, dtype=priv.dtype, generator=torch.Generator().manual_seed(0)
+            )
+        privs.append(priv.detach())
+        if priv.requires_grad:  # detached entries leave nothing to differentiate at a reset
+            (grad,) = torch.autograd.grad((priv * weights).sum(), position, allow_unused=True)
+        else:
+            grad = None
+        grads.append(torch.zeros_like(position) if grad is None else grad)
+    torch.testing.assert_close(privs[1], privs[0], rtol=0, atol=0)  # the same values
+    assert torch.equal(grads[0], torch.zeros_like(grads[0]))  # detached: no position gradient
+    # With the gradient: d(nearest − p)/dp = −I per enabled obstacle (nearest points held fixed),
+    # d(p* − p)/dp = −I, d(height)/dp = e_z; disabled obstacles read zeros and pass nothing.
+    task, ts = envs[1].unwrapped.core.task, envs[1].unwrapped.core.task_state
+    m, pix = task.n_obstacles, math.prod(task.perception_shape)
+    w_off = weights[:, pix : pix + 3 * m].view(3, m, 3)
+    if layout == "sorted":
+        enabled = torch.isfinite(ts.dist[:, 0].sort(dim=-1).values)
+    else:
+        enabled = torch.isfinite(ts.dist[:, 0])
+    expected = -(w_off * enabled.unsqueeze(-1)).sum(1)
+    rest = pix + 3 * m
+    if layout == "sorted":
+        expected[:, 2] += weights[:, rest]  # the height above the ground (below its clamp here)
+        rest += 1
+    expected -= weights[:, rest : rest + 3]
+    torch.testing.assert_close(grads[1][:, 0], expected)
+
+
 # ----------------------------------------------------------------------------------------------
 # autoreset and the first image of an episode (SPEC.md 6 step 11, 12.12)
 # ----------------------------------------------------------------------------------------------

@@ -256,6 +256,24 @@ def test_sorted_global_state_orders_each_agents_obstacles_nearest_first():
             torch.testing.assert_close(block, torch.cat([*ref, ground.view(1)]))
 
 
+def test_privileged_grad_passes_each_agents_position_gradient_through_the_global_state():
+    n, a = 2, 3
+    env = make(n, a, "pmc", dtype="float64", sensor="relpos", seed=4, privileged_grad=True)
+    env.reset(seed=4)
+    core = env.core
+    m = core.task.n_obstacles
+    position = core.state.position.clone().requires_grad_()
+    state = dataclasses.replace(core.state, position=position)
+    glob = core.task.privileged_state(state, core.task_state)
+    torch.testing.assert_close(glob.detach(), env.get_state(), rtol=0, atol=0)
+    enabled = torch.isfinite(core.task_state.dist).sum(-1, keepdim=True)  # [N, n, 1]
+    agents = glob[:, : 16 * a].view(n, a, 16)
+    (grad,) = torch.autograd.grad(agents[..., :3].sum(), position, retain_graph=True)
+    torch.testing.assert_close(grad, torch.ones_like(grad))  # p itself
+    (grad,) = torch.autograd.grad(glob[:, 16 * a :].view(n, a, m, 3).sum(), position)
+    torch.testing.assert_close(grad, -enabled.double().expand(n, a, 3))  # nearest − p
+
+
 # ----------------------------------------------------------------------------------------------
 # events, rewards, gradients
 # ----------------------------------------------------------------------------------------------
