@@ -190,6 +190,7 @@ def plot(payload: dict, path: Path) -> None:
             label += f", {run['curve'][-1]['env_steps'] / 1e6:.1f} M steps"
         if len(overrides) > 1 and run.get("env_overrides"):
             label += ", " + ", ".join(f"{k}={v}" for k, v in run["env_overrides"].items())
+        label = run.get("label", label)  # merged ablation files name their runs
         steps = [p["env_steps"] for p in run["curve"]]
         times = [p["time_s"] for p in run["curve"]]
         success = [p["success_rate"] for p in run["curve"]]
