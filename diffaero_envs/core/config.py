@@ -14,6 +14,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
+import numpy as np
 import torch
 
 from diffaero_envs.dynamics.base import DynamicsConfig
@@ -73,6 +74,7 @@ class EnvConfig:
     imu_mount_error_deg: float = 2.0  # mounting roll, pitch, yaw ~ U[±this] per episode
 
     def __post_init__(self) -> None:
+        check_flags(self)
         _check_int(self, "num_envs", 1)
         _check_int(self, "n_substeps", 1)
         _check_choice(self, "dynamics", DYNAMICS_NAMES)
@@ -133,6 +135,22 @@ def build_config(cls: type[C], overrides: Mapping[str, Any], env_id: str = "") -
                 f"unknown config key {key!r}{where}.{hint} Valid keys: {', '.join(sorted(valid))}"
             )
     return cls(**overrides)
+
+
+FLAG_TYPES = {bool: False, "bool": False, bool | None: True, "bool | None": True}
+
+
+def check_flags(cfg: Any) -> None:
+    """Reject non-bool values of the ``bool`` fields (a string ``"false"`` would read as True)."""
+    for f in dataclasses.fields(cfg):
+        optional = FLAG_TYPES.get(f.type)
+        if optional is None:
+            continue
+        value = getattr(cfg, name := f.name)
+        if isinstance(value, (bool, np.bool_)) or (optional and value is None):
+            continue
+        allowed = "True, False or None" if optional else "True or False"
+        raise TypeError(f"{name} must be {allowed}, got {value!r}")
 
 
 def _check_int(cfg: Any, name: str, minimum: int) -> None:

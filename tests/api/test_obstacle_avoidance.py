@@ -448,6 +448,9 @@ def test_rgb_array_frames():
         ({"r_drone": -0.1}, ValueError, "r_drone"),
         ({"camera_heigth": 9}, TypeError, "camera_height"),
         ({"imu_acc_noise_std": -1.0}, ValueError, "imu_acc_noise_std"),
+        ({"privileged_grad": "false"}, TypeError, "privileged_grad must be True or False"),
+        ({"randomize": 0}, TypeError, "randomize must be True or False"),
+        ({"drag": "yes"}, TypeError, "drag must be True, False or None"),
     ],
 )
 def test_bad_configs_raise_clear_errors(kw, error, match):
