@@ -11,7 +11,8 @@ default), the LiDAR range image (``"lidar"``, 5 x 36) or the K nearest obstacle 
 
 Privileged state: ``[perception flattened, nearest point − p for every obstacle in storage
 order (3M, world), p* − p (3), q (4), v (3), a_total | ω (3)]``; only v and a_total / ω carry
-gradient.
+gradient. ``privileged_layout="sorted"``: the offsets nearest first, then the height above the
+ground; ``privileged_grad=True``: the position entries carry the gradient of p too.
 
 Loss terms (graph-carrying unless noted): ``vel``, ``z`` (point masses), ``oa`` (the avoidance
 shaping of SPEC.md 7.3, gradient through v only), ``jerk``, ``pos`` (``1 − exp(−d)``, quads
