@@ -47,6 +47,7 @@ class EnvConfig:
     alpha: float | None = None  # gradient decay rate [1/s]; None: model default
     randomize: bool = True  # per-episode domain randomization
     dynamics_params: Mapping[str, Any] | None = None  # name -> value or (min, max)
+    loss_weights: Mapping[str, float] | None = None  # loss term name -> weight (task defaults)
     action_frame: str | None = None  # point mass: "local" | "world"
     align_yaw: str | None = None  # point mass: "vel_ema" | "velocity" | "target"
     controller_params: str | None = None  # quad: "nominal" | "true"
@@ -92,6 +93,7 @@ class EnvConfig:
         if self.seed is not None and not isinstance(self.seed, int):
             raise TypeError(f"seed must be an int or None, got {type(self.seed).__name__}")
         ImuConfig.from_env(self)  # validates the imu_* values
+        _check_weights(self, "loss_weights")
         if self.dynamics_params is not None and not isinstance(self.dynamics_params, Mapping):
             raise TypeError("dynamics_params must be a dict: parameter name -> value or (min, max)")
         dtype = self.torch_dtype  # validates
@@ -151,6 +153,19 @@ def check_flags(cfg: Any) -> None:
             continue
         allowed = "True, False or None" if optional else "True or False"
         raise TypeError(f"{name} must be {allowed}, got {value!r}")
+
+
+def _check_weights(cfg: Any, name: str) -> None:
+    """A ``{term name: finite number}`` dict or ``None`` (names are checked by the task)."""
+    value = getattr(cfg, name)
+    if value is None:
+        return
+    if not isinstance(value, Mapping):
+        raise TypeError(f"{name} must be a dict of term name -> weight, got {value!r}")
+    for key, w in value.items():
+        number = isinstance(w, (int, float, np.integer, np.floating)) and not isinstance(w, bool)
+        if not isinstance(key, str) or not number or not math.isfinite(w):
+            raise ValueError(f"{name}[{key!r}] must be a finite number, got {w!r}")
 
 
 def _check_int(cfg: Any, name: str, minimum: int) -> None:

@@ -77,6 +77,22 @@ class Task:
         self.dt = float(config.dt)
         self.n_agents = 1
 
+    def overridden_loss_weights(self, defaults: dict[str, float]) -> dict[str, float]:
+        """The task's loss weights with the config's ``loss_weights`` entries replaced.
+
+        Raises ``ValueError`` for a name that is not one of this task's loss terms.
+        """
+        overrides = self.config.loss_weights
+        if not overrides:
+            return defaults
+        unknown = sorted(set(overrides) - set(defaults))
+        if unknown:
+            raise ValueError(
+                f"loss_weights: unknown term(s) {unknown}; the loss terms of this task and "
+                f"dynamics are {sorted(defaults)}"
+            )
+        return {**defaults, **{name: float(w) for name, w in overrides.items()}}
+
     @property
     def max_steps(self) -> int:
         """Episode step limit ``round(max_time / dt)`` unless ``max_episode_steps`` overrides it."""

@@ -375,6 +375,23 @@ def test_weighted_terms_give_both_channels(dynamics, preset):
         assert task.reward_weights["oa"] == 0.6 and task.reward_constant == 1.0
 
 
+def test_loss_weights_override_the_named_loss_terms_only():
+    action = torch.rand(4, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    out = {}
+    for weights in (None, {"oa": 10.0, "vel": 0.5}):
+        env = make(n=4, seed=2, loss_weights=weights)
+        env.reset(seed=2)
+        _, reward, _, _, info = env.step(action)
+        out[weights is None] = (reward, info)
+    (reward_0, info_0), (reward_1, info_1) = out[True], out[False]
+    torch.testing.assert_close(reward_1, reward_0)  # the reward channel keeps its weights
+    terms = info_1["diff_reward_terms"]
+    spec = {"vel": 0.5, "z": 1.0, "oa": 10.0, "jerk": 0.01, "pos": 5.0, "coll": 0.0}  # 7.3
+    want = -sum(w * terms[k] for k, w in spec.items())
+    torch.testing.assert_close(info_1["diff_reward"].detach(), want)
+    assert not torch.allclose(info_1["diff_reward"], info_0["diff_reward"])
+
+
 # ----------------------------------------------------------------------------------------------
 # gradients (SPEC.md 7.3: the shaping term's geometry is detached, gradient through v only)
 # ----------------------------------------------------------------------------------------------
@@ -451,6 +468,9 @@ def test_rgb_array_frames():
         ({"privileged_grad": "false"}, TypeError, "privileged_grad must be True or False"),
         ({"randomize": 0}, TypeError, "randomize must be True or False"),
         ({"drag": "yes"}, TypeError, "drag must be True, False or None"),
+        ({"loss_weights": {"collision": 1.0}}, ValueError, "unknown term.*'collision'.*'coll'"),
+        ({"loss_weights": {"oa": float("inf")}}, ValueError, r"loss_weights\['oa'\] must be"),
+        ({"loss_weights": 5.0}, TypeError, "loss_weights must be a dict"),
     ],
 )
 def test_bad_configs_raise_clear_errors(kw, error, match):

@@ -191,6 +191,14 @@ def test_non_physical_dynamics_params():
         make_vec("pmc", num_envs=2, dynamics_params={"mass": 1.0})  # not a point-mass parameter
 
 
+def test_loss_weights_of_another_task_or_model_are_rejected():
+    # "att" is a quadrotor term of PositionControl; the point mass has none
+    with pytest.raises(ValueError, match=r"unknown term\(s\) \['att'\].*'jerk', 'pos', 'vel'"):
+        make_vec("pmc", num_envs=2, loss_weights={"att": 1.0})
+    env = make_vec("quad", num_envs=2, loss_weights={"att": 1.0})
+    assert env.unwrapped.core.task.loss_weights["att"] == 1.0
+
+
 @pytest.mark.parametrize(("num_envs", "exc"), [(0, ValueError), (-3, ValueError), (2.5, TypeError)])
 def test_invalid_num_envs(num_envs, exc):
     with pytest.raises(exc, match="num_envs"):
