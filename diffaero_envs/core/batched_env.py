@@ -164,6 +164,8 @@ class BatchedEnv:
         self.num_envs = int(config.num_envs)
         self.model = make_dynamics(config.dynamics, config.dynamics_config())
         self.task = task_cls(config, self.model, self.device, self.dtype)
+        # after the whole constructor chain: a subclass may replace its parent's weight table
+        self.task.loss_weights = self.task.overridden_loss_weights(self.task.loss_weights)
         if config.imu_in_obs:  # the IMU is simulated only when observed (tasks/with_imu.py)
             self.task = WithImu(self.task)
         # tasks that override after_reset build part of a new episode there (OA: the scene)

@@ -80,7 +80,8 @@ class Task:
     def overridden_loss_weights(self, defaults: dict[str, float]) -> dict[str, float]:
         """The task's loss weights with the config's ``loss_weights`` entries replaced.
 
-        Raises ``ValueError`` for a name that is not one of this task's loss terms.
+        :class:`BatchedEnv` applies it once the task is built. Raises ``ValueError`` for a
+        name that is not one of this task's loss terms.
         """
         overrides = self.config.loss_weights
         if not overrides:

@@ -320,8 +320,7 @@ class ObstacleAvoidance(Task):
         loss_w, reward_w, constant = WEIGHTS[(model.family, self.room, "default")]
         if config.reward_preset == "rl" and self.point_mass:
             reward_w, constant = _PM_RL, 1.0
-        self.loss_weights = self.overridden_loss_weights(loss_w)
-        self.reward_weights, self.reward_constant = reward_w, constant
+        self.loss_weights, self.reward_weights, self.reward_constant = loss_w, reward_w, constant
         self.act_dim = model.action_dim
         self.sensor_kind = config.sensor
         self.sensor: DepthCamera | Lidar | None = None

@@ -110,7 +110,6 @@ class PositionControl(Task):
         self.point_mass = model.family == "point_mass"
         self.local = config.obs_frame == "local"
         self.loss_weights, self.reward_weights, self.reward_constant = WEIGHTS[model.family]
-        self.loss_weights = self.overridden_loss_weights(self.loss_weights)
         self.rl_reward = RL_REWARD[model.family] if config.reward_preset == "rl" else None
         base = 9 if (self.point_mass and self.local) else 10
         self.act_dim = model.action_dim
@@ -536,7 +535,6 @@ class MultiAgentPositionControl(PositionControl):
         super().__init__(config, model, device, dtype)
         n = self.n_agents = int(config.n_agents)
         self.loss_weights, self.reward_weights, self.reward_constant = MA_WEIGHTS[model.family]
-        self.loss_weights = self.overridden_loss_weights(self.loss_weights)
         self.obs_dim = 12 * n + 1 + (self.act_dim if config.last_action_in_obs else 0)
         self.state_dim = 13 * n + 6
         kw = {"device": device, "dtype": dtype}

@@ -224,7 +224,6 @@ class Racing(Task):
         self.max_time = config.max_time
         self.point_mass = model.family == "point_mass"
         self.loss_weights, self.reward_weights, self.reward_constant = WEIGHTS[model.family]
-        self.loss_weights = self.overridden_loss_weights(self.loss_weights)
         self.act_dim = model.action_dim
         self.base_course = torch.tensor(config.gates, device=device, dtype=dtype)  # [G, 4]
         self.perception = None

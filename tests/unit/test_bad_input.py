@@ -197,6 +197,16 @@ def test_loss_weights_of_another_task_or_model_are_rejected():
         make_vec("pmc", num_envs=2, loss_weights={"att": 1.0})
     env = make_vec("quad", num_envs=2, loss_weights={"att": 1.0})
     assert env.unwrapped.core.task.loss_weights["att"] == 1.0
+    # a multi-agent term, checked against the multi-agent table (not its parent's)
+    ma = gym.make_vec(
+        "DiffAero/MultiAgentPositionControl-v0", num_envs=2, n_agents=3, loss_weights={"coll": 1.0}
+    )
+    assert ma.unwrapped.core.task.loss_weights == {
+        "vel": 1.0,
+        "jerk": 1e-4,
+        "pos": 1.0,
+        "coll": 1.0,
+    }
 
 
 @pytest.mark.parametrize(("num_envs", "exc"), [(0, ValueError), (-3, ValueError), (2.5, TypeError)])
