@@ -133,6 +133,10 @@ class ObstacleAvoidanceConfig(EnvConfig):
     # held fixed, p* − p, the height) carry the gradient of p, so a critic's terminal value
     # pulls positions too; False: detached, as in the original (SPEC.md 7.3).
     privileged_grad: bool = False
+    # True: the `oa` shaping term also treats the ground plane as an obstacle (nearest point
+    # straight below), so the actor's loss penalizes descending fast near it; False: obstacles
+    # (and the room's ceiling) only, as in the original (SPEC.md 7.3).
+    oa_ground: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -274,6 +278,8 @@ def oa_shaping(nearest: Tensor, dist: Tensor, velocity: Tensor, radius: float) -
     (r + 0.2), 0))``, ``v_j = n_j·v``, ``P_j = [v_j > 0] v_j κ_j``, ``j* = argmax P_j``;
     ``oa = P_j* − 0.5 [v_j* > 0] ‖v − sg(v_j*) n_j*‖ κ_j*``. Written per component.
     """
+    if dist.shape[-1] == 0:  # nothing to avoid
+        return torch.zeros_like(velocity[..., 0])
     d = dist.detach()
     inv = torch.where(d < 1e-9, 0.0, d.clamp_min(1e-9).reciprocal())  # 0 inside; inf -> 0
     nx, ny, nz = (c.detach() * inv for c in nearest.unbind(-1))
@@ -291,6 +297,22 @@ def oa_shaping(nearest: Tensor, dist: Tensor, velocity: Tensor, radius: float) -
     tangential = velocity - stack_last(tuple(vj_best * c for c in n_best))
     side = (0.5 * safe_norm(tangential) * k_best).masked_fill(vj_best <= 0, 0.0)
     return p_best - side
+
+
+def with_ground(
+    nearest: Tensor, dist: Tensor, position: Tensor, ground: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Append the ground plane ``z = z_g`` as one more obstacle of ``(nearest − p, distance)``.
+
+    Its nearest point lies straight below: offset ``(0, 0, z_g − p_z)``, distance ``p_z − z_g``
+    (0 at or below the ground). Geometry only: the result is detached like ``nearest``.
+    ``nearest`` ``[N, A, M, 3]``, ``dist`` ``[N, A, M]``, ``position`` ``[N, A, 3]``, ``ground``
+    ``[N, 1]``; returns ``[N, A, M + 1, 3]`` and ``[N, A, M + 1]``.
+    """
+    below = (ground - position[..., 2].detach()).clamp_max(0.0)  # z_g − p_z, ≤ 0 above it
+    zero = torch.zeros_like(below)
+    offset = torch.stack((zero, zero, below), dim=-1).unsqueeze(2)
+    return torch.cat((nearest, offset), dim=2), torch.cat((dist, (-below).unsqueeze(-1)), dim=-1)
 
 
 class ObstacleAvoidance(Task):
@@ -723,8 +745,14 @@ class ObstacleAvoidance(Task):
         nearest: Tensor,
         dist: Tensor,
         target: Tensor,
+        ground: Tensor,
     ) -> dict[str, Tensor]:
-        """Unweighted loss terms ``[N, A]`` (SPEC.md 7.1, 7.3); ``coll``/``arrive`` added later."""
+        """Unweighted loss terms ``[N, A]`` (SPEC.md 7.1, 7.3); ``coll``/``arrive`` added later.
+
+        ``ground`` is the ground height ``z_g`` ``[N, 1]``, read when ``oa_ground`` is on.
+        """
+        if self.config.oa_ground:
+            nearest, dist = with_ground(nearest, dist, state.position, ground)
         ebar = state.vel_ema if self.point_mass else state.velocity
         terms = {
             "vel": smooth_l1_of_norm(ebar - tvel),
@@ -800,11 +828,13 @@ class ObstacleAvoidance(Task):
         nearest, dist = self.geometry(ts.scene, state.position)
         p = state.position.detach()
         ground = ts.scene.ground_z.unsqueeze(1)
-        hit = (dist.amin(-1) < self.r_drone) | (p[..., 2] - self.r_drone < ground)  # [N, A]
+        hit = p[..., 2] - self.r_drone < ground  # [N, A]
+        if self.n_obstacles:  # a scene may have no obstacles at all
+            hit = hit | (dist.amin(-1) < self.r_drone)
         terminated, truncated, success, arrived, arrive_time = self.episode_end(
             ts, p, dist_t, hit, step_count
         )
-        terms = self.terms(state, dist_g, tvel, nearest, dist, ts.target)
+        terms = self.terms(state, dist_g, tvel, nearest, dist, ts.target, ground)
         loss, reward, detached = self.channels(terms, hit, arrived)
         return self.outcome(
             state, ts, (loss, reward, terms, detached), (terminated, truncated, success),

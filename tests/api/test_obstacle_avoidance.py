@@ -392,6 +392,32 @@ def test_loss_weights_override_the_named_loss_terms_only():
     assert not torch.allclose(info_1["diff_reward"], info_0["diff_reward"])
 
 
+@pytest.mark.parametrize("oa_ground", [False, True])
+def test_oa_ground_adds_the_ground_plane_to_the_avoidance_term(oa_ground):
+    """No obstacles: the drone descends 1 m above the ground; ``oa`` sees the ground iff asked."""
+    env = make(n=2, seed=4, n_spheres=0, n_boxes=0, oa_ground=oa_ground, dtype="float64")
+    env.reset(seed=4)
+    core = env.unwrapped.core
+    ground = core.task_state.scene.ground_z
+    zero = torch.zeros_like(ground)
+    place(env, torch.stack([zero, zero, ground + 1.0], -1))
+    v0 = torch.tensor([0.5, 0.0, -2.0], dtype=ground.dtype).expand(2, 1, 3).clone()
+    core.state = dataclasses.replace(core.state, velocity=v0.requires_grad_(True))
+    _, _, term, _, info = env.step(torch.zeros(2, 3))
+    assert not term.any()
+    oa = info["diff_reward_terms"]["oa"]
+    if not oa_ground:
+        assert torch.all(oa == 0)
+        return
+    height = core.state.position[:, 0, 2].detach() - ground  # post-step, no reset happened
+    vx, vy, vz = core.state.velocity[:, 0].detach().unbind(-1)
+    kappa = torch.exp(-(height - (0.2 + 0.2)).clamp_min(0.0))  # r_drone 0.2 outdoors
+    want = -vz * kappa - 0.5 * torch.hypot(vx, vy) * kappa
+    torch.testing.assert_close(oa, want)
+    (grad,) = torch.autograd.grad(-info["diff_reward"].sum(), v0)
+    assert torch.all(grad[:, 0, 2] < 0)  # slowing the descent lowers the loss
+
+
 # ----------------------------------------------------------------------------------------------
 # gradients (SPEC.md 7.3: the shaping term's geometry is detached, gradient through v only)
 # ----------------------------------------------------------------------------------------------

@@ -161,6 +161,26 @@ def test_relpos_and_oa_shaping_see_the_other_drones():
     assert float(out.reward_terms["oa"][0, 0]) > float(still.reward_terms["oa"][0, 0]) + 0.1
 
 
+def test_oa_ground_makes_the_ground_count_in_the_avoidance_term():
+    """Drones far apart descending at 1 m and 5 m above the ground: ``oa`` = v_z·κ(height)."""
+    out = {}
+    for flag in (False, True):
+        env = make(1, 3, "pmc", dtype="float64", sensor="relpos", oa_ground=flag, **EMPTY)
+        env.reset(seed=0)
+        z = float(env.core.task_state.scene.ground_z[0]) + 1.0
+        p = torch.tensor([[[0.0, 0.0, z], [8.0, 0.0, z + 4], [0.0, -8.0, z + 4]]]).double()
+        state, _ = evaluate_at(env, p)
+        v = torch.zeros(1, 3, 3, dtype=torch.float64)
+        v[0, :, 2] = -2.0
+        moving = dataclasses.replace(state, velocity=v, vel_ema=v)
+        count = torch.ones(1, dtype=torch.long)
+        oa = env.core.task.evaluate(env.core.state, moving, env.core.task_state, count)
+        out[flag] = oa.reward_terms["oa"][0]
+    kappa = [math.exp(-(h - (0.2 + 0.2))) for h in (1.0, 5.0, 5.0)]  # r_drone 0.2 outdoors
+    torch.testing.assert_close(out[True], 2.0 * torch.tensor(kappa).double(), rtol=1e-6, atol=0)
+    assert float(out[False].abs().max()) < 1e-9  # the other drones are far away
+
+
 # ----------------------------------------------------------------------------------------------
 # episodes
 # ----------------------------------------------------------------------------------------------
