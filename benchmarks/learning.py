@@ -23,8 +23,9 @@ equal env steps; the best learner compared over the four dynamics models.
 ``--budget-steps`` with ``--no-early-stop`` gives several learners the same env-step budget;
 ``--set KEY=VALUE`` overrides any learner-config field (values read as JSON).
 Each run records the 1-minute load average (the CPU is shared), and with ``--save-dir`` its
-final checkpoint. The ``default`` quad preset keeps the original's K = 1/s rate loop, which a
-memoryless policy does not learn to fly within these budgets (see ``--quad-preset``).
+checkpoint (rewritten after every evaluation). The ``default`` quad preset keeps the original's
+K = 1/s rate loop, which a memoryless policy does not learn to fly within these budgets (see
+``--quad-preset``).
 """
 
 from __future__ import annotations
@@ -142,10 +143,10 @@ def run_one(args: argparse.Namespace, algo: str, dynamics: str) -> dict:
             f"success {stats['success_rate']:.3f}  return {stats['return']:8.1f}",
             flush=True,
         )
+        if args.save_dir:  # after every evaluation: a stopped run keeps its latest policy
+            learner.save(Path(args.save_dir) / f"{algo}_{dynamics}.pt")
         if hits >= 2 and not args.no_early_stop:
             break
-    if args.save_dir:
-        learner.save(Path(args.save_dir) / f"{algo}_{dynamics}.pt")
     return {
         "algorithm": algo,
         "env": args.env,
@@ -249,7 +250,7 @@ def main() -> None:
     p.add_argument("--eval-every", type=int, default=10, help="iterations between evals")
     p.add_argument("--eval-episodes", type=int, default=128)
     p.add_argument("--target", type=float, default=0.99)
-    p.add_argument("--save-dir", default=None, help="write each run's final checkpoint here")
+    p.add_argument("--save-dir", default=None, help="each run's checkpoint, after every evaluation")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--out", default=str(RESULTS / "learning"), help="output path stem")
     args = p.parse_args()

@@ -299,4 +299,7 @@ def test_learning_benchmark_step_budget_and_run_metadata(tmp_path: Path) -> None
     config = run["learner_config"]  # --set overrides, values read as JSON
     assert config["normalize_obs"] is True and config["hidden_sizes"] == [16, 8]
     assert config["lr_schedule"] == "linear" and config["lr_schedule_steps"] == 512
-    assert (tmp_path / "bptt_pmc.pt").stat().st_size > 1000
+    from diffaero_envs.learners.checkpoint import load_checkpoint
+
+    saved = load_checkpoint(tmp_path / "bptt_pmc.pt")  # rewritten after every evaluation
+    assert saved["counters"]["env_steps"] == 512
