@@ -1,8 +1,10 @@
 """Why a trained ObstacleAvoidance policy fails: the collisions, and were their obstacles seen.
 
 Runs the deterministic policy of a saved learner checkpoint (``--save-dir`` of learning.py)
-for one episode in each of ``--episodes`` fresh envs and reports success, collisions (ground,
-spheres, boxes, cylinders) and, for every obstacle collision, whether the obstacle it hit was
+for one episode in each of ``--episodes`` fresh envs and reports every episode's outcome
+(success, ground or obstacle collision, out of bounds, time-out near or far from the target),
+overall and per height of the target above the ground; the collisions by kind (ground,
+spheres, boxes, cylinders); and, for every obstacle collision, whether the obstacle it hit was
 visible to the camera before the hit: the obstacle is rendered alone (the other obstacles and
 the ground removed) at the poses of the last steps. Also the speed and the angle between the
 camera axis and the velocity at the hit. Camera sensor only.
@@ -27,6 +29,8 @@ from diffaero_envs.math.rotations import quat_to_rotmat
 from diffaero_envs.scene.obstacles import Scene, nearest_offsets
 
 WINDOWS = (1, 5, 15, 30, 60, 90)  # steps before the hit (30 steps = 1 s)
+TIMEOUT_NEAR_M = 3.0  # a time-out this close to the target counts as "near"
+OUTCOMES = ("success", "ground", "obstacle", "out_of_bounds", "timeout_near", "timeout_far")
 
 
 def rollout(env: gym.vector.VectorEnv, policy: torch.nn.Module, seed: int) -> dict:
@@ -40,6 +44,7 @@ def rollout(env: gym.vector.VectorEnv, policy: torch.nn.Module, seed: int) -> di
     ts = core.task_state
     scene = Scene(**{f.name: getattr(ts.scene, f.name).clone() for f in dataclasses.fields(Scene)})
     mount = ts.mount.clone()
+    target = ts.target[:, 0].clone()
     for t in range(steps):
         pos[t], quat[t], vel[t] = (
             core.state.position[:, 0],
@@ -54,7 +59,7 @@ def rollout(env: gym.vector.VectorEnv, policy: torch.nn.Module, seed: int) -> di
         if bool(done.all()):
             break
     return {"pos": pos, "quat": quat, "vel": vel, "end": end, "term": term, "succ": succ,
-            "scene": scene, "mount": mount}  # fmt: skip
+            "scene": scene, "mount": mount, "target": target}  # fmt: skip
 
 
 def only_obstacle(scene: Scene, index: torch.Tensor) -> Scene:
@@ -67,6 +72,37 @@ def only_obstacle(scene: Scene, index: torch.Tensor) -> Scene:
 def _mean(x: torch.Tensor) -> float | None:
     """The mean of ``x`` as a float, ``None`` if it is empty."""
     return x.float().mean().item() if x.numel() else None
+
+
+def outcomes(core: object, run: dict, ground: torch.Tensor) -> list[str]:
+    """Each episode's end: success, ground or obstacle hit, out of bounds, time-out near/far."""
+    last = run["end"].clamp_min(0)
+    rows = torch.arange(len(last))
+    near = (run["pos"][last, rows] - run["target"]).norm(dim=-1) < TIMEOUT_NEAR_M
+    timeout = run["end"] + 1 >= core.max_steps
+    kinds = []
+    for i in range(len(last)):
+        if run["succ"][i]:
+            kinds.append("success")
+        elif run["term"][i]:
+            kinds.append("ground" if bool(ground[i]) else "obstacle")
+        elif timeout[i]:
+            kinds.append("timeout_near" if bool(near[i]) else "timeout_far")
+        else:
+            kinds.append("out_of_bounds")
+    return kinds
+
+
+def by_target_height(run: dict, kinds: list[str]) -> list[dict]:
+    """Outcome shares per layer of the target lattice (SPEC.md 7.3: 10 heights)."""
+    height = run["target"][:, 2] - run["scene"].ground_z
+    layers = torch.unique(torch.round(height, decimals=3))
+    table = []
+    for h in layers.tolist():
+        rows = [i for i in range(len(kinds)) if abs(float(height[i]) - h) < 1e-2]
+        shares = {k: sum(kinds[i] == k for i in rows) / len(rows) for k in OUTCOMES}
+        table.append({"target_height_m": round(h, 2), "episodes": len(rows), **shares})
+    return table
 
 
 def analyse(core: object, run: dict) -> dict:
@@ -97,6 +133,9 @@ def analyse(core: object, run: dict) -> dict:
         torch.acos(((axis * v).sum(-1) / v.norm(dim=-1).clamp_min(1e-9)).clamp(-1, 1))
     )
     n = run["succ"].shape[0]
+    ground_rows = torch.zeros(n, dtype=torch.bool)
+    ground_rows[rows] = ground
+    kinds = outcomes(core, run, ground_rows)
     return {
         "episodes": n,
         "success": run["succ"].float().mean().item(),
@@ -107,6 +146,8 @@ def analyse(core: object, run: dict) -> dict:
             "cylinders": int((obstacle & (hit >= s + b)).sum()),
         },  # fmt: skip
         "other_failures": int((~run["succ"] & ~run["term"]).sum()),
+        "outcomes": {k: sum(x == k for x in kinds) / n for k in OUTCOMES},
+        "by_target_height": by_target_height(run, kinds),
         "hit_obstacle_visible_within_last_steps": {
             str(w): _mean(seen[obstacle, :w].any(1)) for w in WINDOWS
         },

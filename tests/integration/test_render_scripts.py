@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -52,3 +54,13 @@ def test_oa_failure_report_splits_every_episode(tmp_path: Path) -> None:
     failures = sum(report["collisions"].values()) + report["other_failures"]
     assert report["episodes"] == 8
     assert round(report["success"] * 8) + failures == 8
+    outcomes = report["outcomes"]
+    assert outcomes["success"] == report["success"]
+    assert round((outcomes["ground"] + outcomes["obstacle"]) * 8) == sum(
+        report["collisions"].values()
+    )
+    assert sum(outcomes.values()) == pytest.approx(1.0)
+    layers = report["by_target_height"]  # the target lattice's heights above the ground
+    assert sum(row["episodes"] for row in layers) == 8
+    heights = [row["target_height_m"] for row in layers]
+    assert heights == sorted(heights) and heights[0] > 0.0 and heights[-1] <= 12.0 + 1e-6
