@@ -587,7 +587,7 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
         )
         all_near = torch.cat((nearest, d_near), dim=2)  # the other drones count in `oa`
         all_dist = torch.cat((dist, d_dist), dim=2)
-        terms = self.terms(state, dist_g, tvel, all_near, all_dist, ts.target, ground)
+        terms = self.terms(state, dist_g, tvel, all_near, all_dist, ts)
         loss, reward, detached = self.channels(terms, hit, arrived)
         return self.outcome(
             state, ts, (loss, reward, terms, detached), (terminated, truncated, success),

@@ -137,6 +137,9 @@ class ObstacleAvoidanceConfig(EnvConfig):
     # straight below), so the actor's loss penalizes descending fast near it; False: obstacles
     # (and the room's ceiling) only, as in the original (SPEC.md 7.3).
     oa_ground: bool = False
+    # True: the `oa` term also treats the top of the outdoor flight volume (z = +H, above which
+    # an episode is truncated) as an obstacle, as the room's ceiling is; False: as the original.
+    oa_top: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -299,20 +302,22 @@ def oa_shaping(nearest: Tensor, dist: Tensor, velocity: Tensor, radius: float) -
     return p_best - side
 
 
-def with_ground(
-    nearest: Tensor, dist: Tensor, position: Tensor, ground: Tensor
+def with_plane(
+    nearest: Tensor, dist: Tensor, position: Tensor, z: Tensor, below: bool
 ) -> tuple[Tensor, Tensor]:
-    """Append the ground plane ``z = z_g`` as one more obstacle of ``(nearest − p, distance)``.
+    """Append the horizontal plane at height ``z`` as one more obstacle of ``(nearest − p, d)``.
 
-    Its nearest point lies straight below: offset ``(0, 0, z_g − p_z)``, distance ``p_z − z_g``
-    (0 at or below the ground). Geometry only: the result is detached like ``nearest``.
-    ``nearest`` ``[N, A, M, 3]``, ``dist`` ``[N, A, M]``, ``position`` ``[N, A, 3]``, ``ground``
+    The solid is the half-space below ``z`` (``below``: the ground) or above it (the top of the
+    flight volume). Its nearest point lies straight below or above: offset ``(0, 0, z − p_z)``,
+    distance ``|z − p_z|`` (0 inside the solid). Geometry only: detached like ``nearest``.
+    ``nearest`` ``[N, A, M, 3]``, ``dist`` ``[N, A, M]``, ``position`` ``[N, A, 3]``, ``z``
     ``[N, 1]``; returns ``[N, A, M + 1, 3]`` and ``[N, A, M + 1]``.
     """
-    below = (ground - position[..., 2].detach()).clamp_max(0.0)  # z_g − p_z, ≤ 0 above it
-    zero = torch.zeros_like(below)
-    offset = torch.stack((zero, zero, below), dim=-1).unsqueeze(2)
-    return torch.cat((nearest, offset), dim=2), torch.cat((dist, (-below).unsqueeze(-1)), dim=-1)
+    gap = z - position[..., 2].detach()
+    gap = gap.clamp_max(0.0) if below else gap.clamp_min(0.0)
+    zero = torch.zeros_like(gap)
+    offset = torch.stack((zero, zero, gap), dim=-1).unsqueeze(2)
+    return torch.cat((nearest, offset), dim=2), torch.cat((dist, gap.abs().unsqueeze(-1)), dim=-1)
 
 
 class ObstacleAvoidance(Task):
@@ -744,15 +749,20 @@ class ObstacleAvoidance(Task):
         tvel: Tensor,
         nearest: Tensor,
         dist: Tensor,
-        target: Tensor,
-        ground: Tensor,
+        ts: ObstacleAvoidanceState,
     ) -> dict[str, Tensor]:
         """Unweighted loss terms ``[N, A]`` (SPEC.md 7.1, 7.3); ``coll``/``arrive`` added later.
 
-        ``ground`` is the ground height ``z_g`` ``[N, 1]``, read when ``oa_ground`` is on.
+        ``nearest``/``dist`` are the obstacles the ``oa`` term avoids; ``oa_ground`` and
+        ``oa_top`` add the ground and (outdoors) the top of the flight volume to them.
         """
         if self.config.oa_ground:
-            nearest, dist = with_ground(nearest, dist, state.position, ground)
+            ground = ts.scene.ground_z.unsqueeze(1)
+            nearest, dist = with_plane(nearest, dist, state.position, ground, below=True)
+        if self.config.oa_top and not self.room:  # the room's ceiling is an obstacle already
+            top = (self.spec.height_scale * ts.half_size).unsqueeze(1)
+            nearest, dist = with_plane(nearest, dist, state.position, top, below=False)
+        target = ts.target
         ebar = state.vel_ema if self.point_mass else state.velocity
         terms = {
             "vel": smooth_l1_of_norm(ebar - tvel),
@@ -834,7 +844,7 @@ class ObstacleAvoidance(Task):
         terminated, truncated, success, arrived, arrive_time = self.episode_end(
             ts, p, dist_t, hit, step_count
         )
-        terms = self.terms(state, dist_g, tvel, nearest, dist, ts.target, ground)
+        terms = self.terms(state, dist_g, tvel, nearest, dist, ts)
         loss, reward, detached = self.channels(terms, hit, arrived)
         return self.outcome(
             state, ts, (loss, reward, terms, detached), (terminated, truncated, success),

@@ -392,30 +392,35 @@ def test_loss_weights_override_the_named_loss_terms_only():
     assert not torch.allclose(info_1["diff_reward"], info_0["diff_reward"])
 
 
-@pytest.mark.parametrize("oa_ground", [False, True])
-def test_oa_ground_adds_the_ground_plane_to_the_avoidance_term(oa_ground):
-    """No obstacles: the drone descends 1 m above the ground; ``oa`` sees the ground iff asked."""
-    env = make(n=2, seed=4, n_spheres=0, n_boxes=0, oa_ground=oa_ground, dtype="float64")
+@pytest.mark.parametrize("plane", ["ground", "top"])
+@pytest.mark.parametrize("enabled", [False, True])
+def test_oa_ground_and_top_add_the_planes_to_the_avoidance_term(plane, enabled):
+    """No obstacles: the drone flies toward the ground (or the top of the flight volume, z = +H)
+    from 1 m away; ``oa`` sees that plane iff ``oa_ground`` (``oa_top``) is on."""
+    flags = {"oa_ground": enabled and plane == "ground", "oa_top": enabled and plane == "top"}
+    env = make(n=2, seed=4, n_spheres=0, n_boxes=0, dtype="float64", **flags)
     env.reset(seed=4)
     core = env.unwrapped.core
-    ground = core.task_state.scene.ground_z
-    zero = torch.zeros_like(ground)
-    place(env, torch.stack([zero, zero, ground + 1.0], -1))
-    v0 = torch.tensor([0.5, 0.0, -2.0], dtype=ground.dtype).expand(2, 1, 3).clone()
+    ts = core.task_state
+    sign = -1.0 if plane == "ground" else 1.0  # toward the plane
+    z = ts.scene.ground_z if plane == "ground" else core.task.spec.height_scale * ts.half_size
+    zero = torch.zeros_like(z)
+    place(env, torch.stack([zero, zero, z - sign * 1.0], -1))
+    v0 = torch.tensor([0.5, 0.0, 2.0 * sign], dtype=z.dtype).expand(2, 1, 3).clone()
     core.state = dataclasses.replace(core.state, velocity=v0.requires_grad_(True))
-    _, _, term, _, info = env.step(torch.zeros(2, 3))
-    assert not term.any()
+    _, _, term, trunc, info = env.step(torch.zeros(2, 3))
+    assert not (term | trunc).any()
     oa = info["diff_reward_terms"]["oa"]
-    if not oa_ground:
+    if not enabled:
         assert torch.all(oa == 0)
         return
-    height = core.state.position[:, 0, 2].detach() - ground  # post-step, no reset happened
+    gap = sign * (z - core.state.position[:, 0, 2].detach())  # post-step, no reset happened
     vx, vy, vz = core.state.velocity[:, 0].detach().unbind(-1)
-    kappa = torch.exp(-(height - (0.2 + 0.2)).clamp_min(0.0))  # r_drone 0.2 outdoors
-    want = -vz * kappa - 0.5 * torch.hypot(vx, vy) * kappa
+    kappa = torch.exp(-(gap - (0.2 + 0.2)).clamp_min(0.0))  # r_drone 0.2 outdoors
+    want = sign * vz * kappa - 0.5 * torch.hypot(vx, vy) * kappa
     torch.testing.assert_close(oa, want)
     (grad,) = torch.autograd.grad(-info["diff_reward"].sum(), v0)
-    assert torch.all(grad[:, 0, 2] < 0)  # slowing the descent lowers the loss
+    assert torch.all(sign * grad[:, 0, 2] > 0)  # slowing the approach lowers the loss
 
 
 # ----------------------------------------------------------------------------------------------
