@@ -134,11 +134,11 @@ class ObstacleAvoidanceConfig(EnvConfig):
     # pulls positions too; False: detached, as in the original (SPEC.md 7.3).
     privileged_grad: bool = False
     # True: the `oa` shaping term also treats the ground plane as an obstacle (nearest point
-    # straight below), so the actor's loss penalizes descending fast near it; False: obstacles
-    # (and the room's ceiling) only, as in the original (SPEC.md 7.3).
+    # straight below), penalizing descent faster than the target velocity's near it; False:
+    # obstacles (and the room's ceiling) only, as in the original (SPEC.md 7.3).
     oa_ground: bool = False
-    # True: the `oa` term also treats the top of the outdoor flight volume (z = +H, above which
-    # an episode is truncated) as an obstacle, as the room's ceiling is; False: as the original.
+    # True: the same for the top of the outdoor flight volume (z = +H, above which an episode
+    # is truncated; the room's ceiling is an obstacle already); False: as the original.
     oa_top: bool = False
 
     def __post_init__(self) -> None:
@@ -274,12 +274,16 @@ WEIGHTS = {
 }
 
 
-def oa_shaping(nearest: Tensor, dist: Tensor, velocity: Tensor, radius: float) -> Tensor:
+def oa_shaping(
+    nearest: Tensor, dist: Tensor, velocity: Tensor, radius: float, allowance: Tensor | None = None
+) -> Tensor:
     """The avoidance term of SPEC.md 7.3, ``[N, A]``; geometry detached, gradient through v.
 
     ``n_j`` = unit vector to obstacle j's nearest point (0 inside), ``κ_j = exp(−max(d_j −
     (r + 0.2), 0))``, ``v_j = n_j·v``, ``P_j = [v_j > 0] v_j κ_j``, ``j* = argmax P_j``;
     ``oa = P_j* − 0.5 [v_j* > 0] ‖v − sg(v_j*) n_j*‖ κ_j*``. Written per component.
+    ``allowance`` ``[N, A, M]`` (detached, ≥ 0): approach speed toward obstacle j that goes
+    unpenalized, ``v_j`` replaced by ``v_j − allowance_j`` in ``P_j`` and the indicators.
     """
     if dist.shape[-1] == 0:  # nothing to avoid
         return torch.zeros_like(velocity[..., 0])
@@ -289,7 +293,8 @@ def oa_shaping(nearest: Tensor, dist: Tensor, velocity: Tensor, radius: float) -
     kappa = torch.exp((radius + 0.2) - d).clamp_max(1.0)  # exp(−max(d − (r + 0.2), 0))
     vx, vy, vz = velocity.unbind(-1)
     vj = nx * vx.unsqueeze(-1) + ny * vy.unsqueeze(-1) + nz * vz.unsqueeze(-1)  # grad via v
-    p = (vj * kappa).masked_fill(vj <= 0, 0.0)
+    excess = vj if allowance is None else vj - allowance
+    p = (excess * kappa).masked_fill(excess <= 0, 0.0)
     best = p.detach().argmax(-1, keepdim=True)  # [N, A, 1]
 
     def at(x: Tensor) -> Tensor:
@@ -298,7 +303,7 @@ def oa_shaping(nearest: Tensor, dist: Tensor, velocity: Tensor, radius: float) -
     p_best, vj_best, k_best = at(p), at(vj).detach(), at(kappa)
     n_best = (at(nx), at(ny), at(nz))
     tangential = velocity - stack_last(tuple(vj_best * c for c in n_best))
-    side = (0.5 * safe_norm(tangential) * k_best).masked_fill(vj_best <= 0, 0.0)
+    side = (0.5 * safe_norm(tangential) * k_best).masked_fill(at(excess).detach() <= 0, 0.0)
     return p_best - side
 
 
@@ -318,6 +323,16 @@ def with_plane(
     zero = torch.zeros_like(gap)
     offset = torch.stack((zero, zero, gap), dim=-1).unsqueeze(2)
     return torch.cat((nearest, offset), dim=2), torch.cat((dist, gap.abs().unsqueeze(-1)), dim=-1)
+
+
+def plane_allowance(tvel: Tensor, below: bool) -> Tensor:
+    """The speed toward a horizontal plane that the target velocity asks for, ``[N, A, 1]``.
+
+    A target near the ground (or the top) is reached by flying toward that plane: approaching
+    it no faster than ``tvel`` does goes unpenalized in ``oa`` (``tvel`` is detached).
+    """
+    toward = -tvel[..., 2] if below else tvel[..., 2]
+    return toward.clamp_min(0.0).unsqueeze(-1)
 
 
 class ObstacleAvoidance(Task):
@@ -756,17 +771,23 @@ class ObstacleAvoidance(Task):
         ``nearest``/``dist`` are the obstacles the ``oa`` term avoids; ``oa_ground`` and
         ``oa_top`` add the ground and (outdoors) the top of the flight volume to them.
         """
+        planes = []
         if self.config.oa_ground:
-            ground = ts.scene.ground_z.unsqueeze(1)
-            nearest, dist = with_plane(nearest, dist, state.position, ground, below=True)
+            planes.append((ts.scene.ground_z.unsqueeze(1), True))
         if self.config.oa_top and not self.room:  # the room's ceiling is an obstacle already
-            top = (self.spec.height_scale * ts.half_size).unsqueeze(1)
-            nearest, dist = with_plane(nearest, dist, state.position, top, below=False)
+            planes.append(((self.spec.height_scale * ts.half_size).unsqueeze(1), False))
+        allowance = None
+        if planes:  # obstacles: no allowance (SPEC.md 7.3); planes: the target's approach speed
+            parts = [torch.zeros_like(dist)]
+            for z, below in planes:
+                nearest, dist = with_plane(nearest, dist, state.position, z, below)
+                parts.append(plane_allowance(tvel, below))
+            allowance = torch.cat(parts, dim=-1)
         target = ts.target
         ebar = state.vel_ema if self.point_mass else state.velocity
         terms = {
             "vel": smooth_l1_of_norm(ebar - tvel),
-            "oa": oa_shaping(nearest, dist, state.velocity, self.r_drone),
+            "oa": oa_shaping(nearest, dist, state.velocity, self.r_drone, allowance),
         }
         if self.point_mass:
             terms["z"] = 1.0 - torch.exp(-(state.position[..., 2] - target[..., 2]).abs())

@@ -396,7 +396,8 @@ def test_loss_weights_override_the_named_loss_terms_only():
 @pytest.mark.parametrize("enabled", [False, True])
 def test_oa_ground_and_top_add_the_planes_to_the_avoidance_term(plane, enabled):
     """No obstacles: the drone flies toward the ground (or the top of the flight volume, z = +H)
-    from 1 m away; ``oa`` sees that plane iff ``oa_ground`` (``oa_top``) is on."""
+    from 1 m away; ``oa`` sees that plane iff ``oa_ground`` (``oa_top``) is on, penalizing the
+    approach speed beyond the target velocity's."""
     flags = {"oa_ground": enabled and plane == "ground", "oa_top": enabled and plane == "top"}
     env = make(n=2, seed=4, n_spheres=0, n_boxes=0, dtype="float64", **flags)
     env.reset(seed=4)
@@ -414,10 +415,15 @@ def test_oa_ground_and_top_add_the_planes_to_the_avoidance_term(plane, enabled):
     if not enabled:
         assert torch.all(oa == 0)
         return
-    gap = sign * (z - core.state.position[:, 0, 2].detach())  # post-step, no reset happened
+    p = core.state.position[:, 0].detach()  # post-step, no reset happened
+    gap = sign * (z - p[:, 2])
     vx, vy, vz = core.state.velocity[:, 0].detach().unbind(-1)
     kappa = torch.exp(-(gap - (0.2 + 0.2)).clamp_min(0.0))  # r_drone 0.2 outdoors
-    want = sign * vz * kappa - 0.5 * torch.hypot(vx, vy) * kappa
+    delta = ts.target[:, 0] - p  # the target velocity's speed toward the plane goes unpenalized
+    tvel = delta / (delta.norm(dim=-1) / ts.v_max[:, 0]).clamp_min(1.0).unsqueeze(-1)
+    excess = sign * vz - (sign * tvel[:, 2]).clamp_min(0.0)
+    assert bool((excess > 0).all())
+    want = excess * kappa - 0.5 * torch.hypot(vx, vy) * kappa
     torch.testing.assert_close(oa, want)
     (grad,) = torch.autograd.grad(-info["diff_reward"].sum(), v0)
     assert torch.all(sign * grad[:, 0, 2] > 0)  # slowing the approach lowers the loss
@@ -444,6 +450,17 @@ def test_oa_shaping_gradient_flows_through_velocity_only():
     torch.testing.assert_close(g_v[0, 0], want.double())
     assert g_n is None or torch.all(g_n == 0)
     assert torch.autograd.gradcheck(lambda x: oa_shaping(nearest, dist, x, 0.2), (v,))
+
+
+def test_oa_shaping_allowance_spares_the_allowed_approach_speed():
+    nearest = torch.tensor([[[[0.0, 0.0, -0.8]]]], dtype=torch.float64)  # a plane 0.8 m below
+    dist = nearest.norm(dim=-1)
+    v = torch.tensor([[[0.3, 0.0, -2.0]]], dtype=torch.float64)
+    kappa = math.exp(-(0.8 - 0.4))
+    for allowed, excess in [(0.0, 2.0), (1.5, 0.5), (2.5, 0.0)]:
+        oa = oa_shaping(nearest, dist, v, 0.2, torch.full((1, 1, 1), allowed).double())
+        want = excess * kappa - (0.5 * 0.3 * kappa if excess > 0 else 0.0)
+        assert oa.item() == pytest.approx(want)
 
 
 @pytest.mark.parametrize("dynamics", ["pmc", "quad"])
