@@ -16,10 +16,12 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-MAX_TRAIN_S = 60.0
+# Training seconds per library: TorchRL's PPO collects ~13 k env-steps/s on the 2-core CI CPU,
+# so 60 s stopped it at ~0.77 M of its 1.2 M steps, right at the success threshold.
+MAX_TRAIN_S = {"sb3": 60.0, "rsl_rl": 60.0, "torchrl": 100.0}
 MIN_SUCCESS_GAIN = 0.5  # required success-rate improvement (the untrained policy: 0)
 
-# Fixed step budgets (about 20-40 s of training on an idle 2-core CPU), stopped early once the
+# Fixed step budgets (about 20-90 s of training on an idle 2-core CPU), stopped early once the
 # success rate reaches 0.9 in an evaluation.
 RUNS = {
     "sb3": ["--total-steps", "800000", "--eval-every", "200000"],
@@ -52,14 +54,14 @@ def test_short_training_improves_success(library, tmp_path, one_thread):
     module = _example(library)
     argv = [
         *RUNS[library],
-        "--time-budget", str(MAX_TRAIN_S), "--threads", "1", "--eval-envs", "128",
+        "--time-budget", str(MAX_TRAIN_S[library]), "--threads", "1", "--eval-envs", "128",
         "--logdir", str(tmp_path), "--no-progress", "--target-success", "0.9",
         "--target-streak", "1",
     ]  # fmt: skip
     result = module.train(module.parse_args(argv))
     before, after = result["before"], result["after"]
     print(library, result["env_steps"], f"{result['train_s']:.1f}s", before, after)
-    assert result["train_s"] <= MAX_TRAIN_S + 15.0  # the budget is checked between updates
+    assert result["train_s"] <= MAX_TRAIN_S[library] + 15.0  # checked between updates
     assert result["env_steps"] > 0 and Path(result["checkpoint"]).exists()
     assert after["success_rate"] >= before["success_rate"] + MIN_SUCCESS_GAIN, (before, after)
     assert after["return"] > before["return"], (before, after)
