@@ -580,8 +580,7 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
         p = state.position.detach()
         ground = ts.scene.ground_z.unsqueeze(1)
         hit = (p[..., 2] - self.r_drone < ground) | self.collisions(p)  # [N, n]
-        if self.n_obstacles:  # a scene may have no obstacles at all
-            hit = hit | (dist.amin(-1) < self.r_drone)
+        hit = hit | (dist < self.r_drone).any(-1)  # False without obstacles (`amin` would raise)
         terminated, truncated, success, arrived, arrive_time = self.episode_end(
             ts, p, dist_t, hit, step_count
         )

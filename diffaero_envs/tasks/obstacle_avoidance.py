@@ -859,9 +859,8 @@ class ObstacleAvoidance(Task):
         nearest, dist = self.geometry(ts.scene, state.position)
         p = state.position.detach()
         ground = ts.scene.ground_z.unsqueeze(1)
-        hit = p[..., 2] - self.r_drone < ground  # [N, A]
-        if self.n_obstacles:  # a scene may have no obstacles at all
-            hit = hit | (dist.amin(-1) < self.r_drone)
+        # `any` over the obstacles is False for a scene without any (`amin` would raise)
+        hit = (dist < self.r_drone).any(-1) | (p[..., 2] - self.r_drone < ground)  # [N, A]
         terminated, truncated, success, arrived, arrive_time = self.episode_end(
             ts, p, dist_t, hit, step_count
         )
