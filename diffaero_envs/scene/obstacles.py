@@ -272,12 +272,6 @@ def rotate(rot: list[Tensor], v: list[Tensor] | tuple[Tensor, ...], transpose: b
     return [r00 * x + r01 * y + r02 * z, r10 * x + r11 * y + r12 * z, r20 * x + r21 * y + r22 * z]
 
 
-def plane_clearance(scene: Scene, p: Tensor) -> tuple[Tensor, Tensor]:
-    """Height above the ground and below the ceiling of points ``p`` ``[N, A, 3]`` (m)."""
-    z = p[..., 2].detach()
-    return z - scene.ground_z.unsqueeze(1), scene.ceiling_z.unsqueeze(1) - z
-
-
 # ----------------------------------------------------------------------------------------------
 # samplers (SPEC.md 7.3)
 # ----------------------------------------------------------------------------------------------
