@@ -21,9 +21,11 @@ agent, or summed to the team loss ``[N]`` when the critic is centralized.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +35,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from diffaero_envs.learners.checkpoint import load_checkpoint, save_checkpoint
+from diffaero_envs.learners.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from diffaero_envs.learners.distributed import DistContext
 from diffaero_envs.learners.evaluation import evaluate_policy
 from diffaero_envs.learners.logger import MetricAccumulator, TrainLogger
@@ -54,12 +56,26 @@ from diffaero_envs.learners.rollout import (
     obs_state,
     stack_obs,
 )
+from diffaero_envs.learners.signals import StopRequest, active_stop, interrupt_guard
 
-__all__ = ["Learner", "LearnerConfig", "Rollout", "evaluate_policy", "map_obs", "stack_obs"]
+__all__ = [
+    "Learner",
+    "LearnerConfig",
+    "NonFiniteGradientError",
+    "Rollout",
+    "evaluate_policy",
+    "map_obs",
+    "stack_obs",
+]
 
 LR_SCHEDULES = ("constant", "linear", "cosine")
 
 Callback = Callable[["Learner", "dict[str, float] | None"], "bool | None"]
+_PARTS = {"actor": 1, "critic": 2}  # bit of each optimizer in the per-update non-finite flags
+
+
+class NonFiniteGradientError(RuntimeError):
+    """Gradients were non-finite for ``nonfinite_patience`` updates in a row."""
 
 
 @dataclass(frozen=True)
@@ -87,6 +103,10 @@ class LearnerConfig:
         log_dir: TensorBoard directory (``None``: no TensorBoard).
         log_interval: iterations between log lines (one host synchronisation each).
         progress: show a progress bar (tqdm if installed) or print log lines.
+        nonfinite_patience: K; an update whose gradient norm or loss is non-finite is
+            applied as a zero gradient (and counted in the log as ``nonfinite_updates``);
+            K such updates in a row raise :class:`NonFiniteGradientError`. Checked every
+            K iterations and at log lines (one small host read each).
 
     """
 
@@ -108,9 +128,10 @@ class LearnerConfig:
     log_dir: str | None = None
     log_interval: int = 10
     progress: bool = True
+    nonfinite_patience: int = 5
 
     def __post_init__(self) -> None:
-        for name in ("rollout_steps", "rnn_hidden", "log_interval"):
+        for name in ("rollout_steps", "rnn_hidden", "log_interval", "nonfinite_patience"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
@@ -203,6 +224,8 @@ class Learner:
         self._obs: Obs | None = None
         self._critic_state: Tensor | None = None
         self._acc = MetricAccumulator()
+        self._consistent = True  # False from an update's start until its counters are counted
+        self._reset_nonfinite()
 
     # -- construction helpers ---------------------------------------------------------------
     def _network(
@@ -298,30 +321,104 @@ class Learner:
             iterations, self.config.log_dir, self.config.progress, self.dist.is_main
         )
         start, steps0 = time.perf_counter(), self.env_steps
-        try:
-            for i in range(iterations):
-                self._apply_lr_schedule()
-                self._acc.add(self.update())
-                self.iteration += 1
-                self.env_steps += self.steps_per_iteration
-                logger.step()
-                log = None
-                if self.iteration % self.config.log_interval == 0 or i == iterations - 1:
-                    log = self._acc.flush()
-                    elapsed = time.perf_counter() - start
-                    log.update(
-                        fps=(self.env_steps - steps0) / max(elapsed, 1e-9),
-                        env_steps=float(self.env_steps),
-                        iteration=float(self.iteration),
-                        time=elapsed,
-                    )
-                    self.history.append(log)
-                    logger.log(log, self.env_steps)
-                if callback is not None and callback(self, log) is False:
-                    break
-        finally:
-            logger.close()
+        outer = active_stop()  # a caller's StopRequest, else Ctrl-C deferred to a boundary
+        guard = contextlib.nullcontext(outer) if outer is not None else interrupt_guard()
+        with guard as stop:
+            try:
+                for i in range(iterations):
+                    self._apply_lr_schedule()
+                    self._counted_update()
+                    logger.step()
+                    log = None
+                    if self.iteration % self.config.log_interval == 0 or i == iterations - 1:
+                        log = self._acc.flush()
+                        elapsed = time.perf_counter() - start
+                        log.update(
+                            fps=(self.env_steps - steps0) / max(elapsed, 1e-9),
+                            env_steps=float(self.env_steps),
+                            iteration=float(self.iteration),
+                            time=elapsed,
+                        )
+                    self._check_nonfinite(log)
+                    if log is not None:
+                        self.history.append(log)
+                        logger.log(log, self.env_steps)
+                    if callback is not None and callback(self, log) is False:
+                        break
+                    if self._stop_requested(stop):
+                        if stop is not outer:
+                            raise KeyboardInterrupt  # deferred from inside the update
+                        break
+            finally:
+                logger.close()
         return self
+
+    def _counted_update(self) -> None:
+        """One :meth:`update` and its counters, as one step for :meth:`save`."""
+        self._consistent = False
+        self._update_flags.zero_()
+        self._acc.add(self.update())
+        self.iteration += 1
+        self.env_steps += self.steps_per_iteration
+        self._count_nonfinite()
+        self._consistent = True
+
+    def _stop_requested(self, stop: StopRequest) -> bool:
+        """Whether to stop at this boundary; all ranks agree (a rank alone would deadlock)."""
+        if not self.dist.enabled:
+            return stop.requested
+        flag = torch.tensor(float(stop.requested), device=self.device)
+        return bool(self.dist.all_reduce_sum(flag).item() > 0)  # host sync: distributed only
+
+    # -- non-finite updates -----------------------------------------------------------------
+    def _reset_nonfinite(self) -> None:
+        # streak, non-finite updates since the last log, parts seen (bits), iteration hitting K
+        self._nonfinite = torch.tensor([0, 0, 0, -1], dtype=torch.long, device=self.device)
+        self._update_flags = torch.zeros((), dtype=torch.long, device=self.device)
+
+    def _count_nonfinite(self) -> None:
+        """Fold this update's flags into the streak, kept on the device (no host sync)."""
+        bad = (self._update_flags != 0).long()
+        streak, count, parts, hit = self._nonfinite.unbind()
+        streak = (streak + 1) * bad
+        reached = (streak >= self.config.nonfinite_patience) & (hit < 0)
+        hit = torch.where(reached, torch.full_like(hit, self.iteration), hit)
+        self._nonfinite = torch.stack([streak, count + bad, parts | self._update_flags, hit])
+
+    def _check_nonfinite(self, log: dict[str, float] | None) -> None:
+        """Raise after K non-finite updates in a row; report skipped ones in ``log``."""
+        patience = self.config.nonfinite_patience
+        if log is None and self.iteration % patience != 0:
+            return
+        streak, count, parts, hit = self._nonfinite.tolist()  # host sync: every K iterations
+        names = [name for name, bit in _PARTS.items() if parts & bit] or ["actor"]
+        if hit >= 0:
+            raise NonFiniteGradientError(self._nonfinite_message(hit, names))
+        if log is None or count == 0:
+            return
+        log["nonfinite_updates"] = float(count)
+        self._nonfinite[1:3] = torch.tensor([0, 0], device=self.device)
+        warnings.warn(
+            f"{type(self).__name__}: {count} update(s) before iteration {self.iteration} had a "
+            f"non-finite {'/'.join(names)} gradient or loss and were applied as zero "
+            f"gradients; {patience} in a row raise NonFiniteGradientError",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+
+    def _nonfinite_message(self, hit: int, names: list[str]) -> str:
+        k = self.config.nonfinite_patience
+        return (
+            f"{type(self).__name__}: the {'/'.join(names)} gradient or loss was non-finite "
+            f"(NaN or inf) for {k} updates in a row (iterations {hit - k + 1} to {hit}, "
+            f"detected at iteration {self.iteration}); they were applied as zero gradients, so "
+            "training had stopped. This usually means the rollout itself became non-finite: "
+            "unstable dynamics or task parameters (e.g. a near-zero mass or inertia, an EMA "
+            "factor above 2, drag or lag rates too stiff for dt, n_substeps and the "
+            "integrator), or a learning rate too high. Check the env's parameters and the "
+            f"logged 'loss' and 'reward', lower the learning rates, or raise "
+            f"nonfinite_patience (now {k})."
+        )
 
     def update(self) -> dict[str, Tensor]:
         """One iteration: rollout and updates; returns scalar metric tensors."""
@@ -425,16 +522,25 @@ class Learner:
         optim: torch.optim.Optimizer,
         params: list[nn.Parameter],
         clip: float | None,
+        part: str = "actor",
     ) -> Tensor:
+        """Backward, all-reduce, clip and step; a non-finite gradient or loss is zeroed.
+
+        The zeroed step is flagged on the device under ``part`` (``"actor"`` / ``"critic"``)
+        for the non-finite streak of :meth:`learn`; nothing is read on the host here.
+        """
         optim.zero_grad(set_to_none=True)
         loss.backward()
         self.dist.average_gradients(params)
         with_grad = [p for p in params if p.grad is not None]
         norm = nn.utils.clip_grad_norm_(with_grad, clip if clip is not None else math.inf)
-        finite = torch.isfinite(norm)
-        for p in with_grad:  # a non-finite gradient is dropped, not applied (no host sync)
+        loss_bad = (~torch.isfinite(loss.detach())).any().float()
+        loss_bad = self.dist.all_reduce_sum(loss_bad)  # every rank zeroes the same steps
+        finite = torch.isfinite(norm) & (loss_bad == 0)
+        for p in with_grad:
             p.grad = torch.where(finite, p.grad, torch.zeros_like(p.grad))
         optim.step()
+        self._update_flags |= torch.where(finite, 0, _PARTS[part])
         return norm
 
     def _update_normalizers(self, rollout: Rollout) -> None:
@@ -470,7 +576,14 @@ class Learner:
         }
 
     def load_state_dict(self, payload: dict[str, Any]) -> None:
-        """Restore what :meth:`state_dict` saved (the env itself is not part of it)."""
+        """Restore what :meth:`state_dict` saved (the env itself is not part of it).
+
+        Raises:
+            ValueError: the payload was trained on other spaces.
+            CheckpointError: the payload lacks networks or optimizers of this learner, or
+                their tensors do not fit.
+
+        """
         saved_obs = payload["spaces"]["observation"]
         if saved_obs != str(self.obs_space) or payload["spaces"]["action_dim"] != self.act_dim:
             raise ValueError(
@@ -478,6 +591,24 @@ class Learner:
                 f"{payload['spaces']['action_dim']} actions; this env has {self.obs_space} "
                 f"with {self.act_dim}"
             )
+        for key, wanted in (("modules", self.modules()), ("optimizers", self.optimizers())):
+            missing = sorted(set(wanted) - set(payload[key]))
+            if missing:
+                raise CheckpointError(
+                    f"the checkpoint's {key!r} lack {missing} (this {type(self).__name__} "
+                    f"has {sorted(wanted)})"
+                )
+        try:
+            self._restore(payload)
+        except (RuntimeError, ValueError, KeyError, TypeError) as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise CheckpointError(
+                f"the checkpoint does not fit this {type(self).__name__} ({first}); were "
+                "architecture options (hidden_sizes, encoder, ...) overridden?"
+            ) from exc
+        self._consistent = True
+
+    def _restore(self, payload: dict[str, Any]) -> None:
         for k, m in self.modules().items():
             m.load_state_dict(payload["modules"][k])
         for k, o in self.optimizers().items():
@@ -490,7 +621,21 @@ class Learner:
         self.env_steps = int(payload["counters"]["env_steps"])
 
     def save(self, path: str | Path) -> Path | None:
-        """Write a checkpoint (rank 0 only; other ranks return ``None``)."""
+        """Write a checkpoint (rank 0 only; other ranks return ``None``).
+
+        Raises:
+            CheckpointError: the learner is inside an update, or an exception (e.g. a second
+                Ctrl-C) escaped one: its networks may be an optimizer step ahead of its
+                counters. ``learn`` defers the first Ctrl-C to the end of the update.
+
+        """
+        if not self._consistent:
+            raise CheckpointError(
+                f"cannot save {type(self).__name__} to {path}: update {self.iteration + 1} did "
+                "not finish (it is running, or an exception escaped it), so the networks may "
+                "be an optimizer step ahead of the counters; save between iterations, e.g. "
+                "from a learn() callback or after learn() returns"
+            )
         if not self.dist.is_main:
             return None
         return save_checkpoint(path, self.state_dict())
@@ -500,17 +645,28 @@ class Learner:
         """Rebuild a learner on ``env`` from a checkpoint; ``overrides`` replace config fields.
 
         ``Learner.load`` picks the saved algorithm; ``SHAC.load`` insists on SHAC.
+
+        Raises:
+            FileNotFoundError: no file at ``path``.
+            CheckpointError: the file is not an intact, complete checkpoint of a known learner
+                (see :func:`~diffaero_envs.learners.checkpoint.load_checkpoint`).
+            ValueError: it holds another algorithm than ``cls`` or was trained on other spaces.
+
         """
         payload = load_checkpoint(path, map_location=getattr(env, "device", "cpu"))
         algo = payload["algorithm"]
         target = Learner.registry.get(algo)
         if target is None:
-            raise ValueError(f"checkpoint algorithm {algo!r} is unknown")
+            known = sorted(Learner.registry)
+            raise CheckpointError(f"{path}: checkpoint algorithm {algo!r} is unknown ({known})")
         if cls is not Learner and target is not cls:
             raise ValueError(f"{path} holds a {algo} checkpoint, not {cls.__name__}")
         config = target.config_cls.from_dict(payload["config"], **overrides)
         learner = target(env, config)
-        learner.load_state_dict(payload)
+        try:
+            learner.load_state_dict(payload)
+        except CheckpointError as exc:
+            raise CheckpointError(f"{path}: {exc}") from exc.__cause__
         return learner
 
 

@@ -280,7 +280,9 @@ class SHAC(Learner):
                 value = self.critic.step(batch, h)[0]
                 loss = ((value - flat_targets[idx]) ** 2).mean()
                 norms.append(
-                    self._optimizer_step(loss, self.critic_optim, params, c.critic_grad_clip)
+                    self._optimizer_step(
+                        loss, self.critic_optim, params, c.critic_grad_clip, part="critic"
+                    )
                 )
                 losses.append(loss.detach())
         return torch.stack(losses).mean(), torch.stack(norms).mean()
