@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import math
+import types
+import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -17,7 +20,7 @@ from typing import Any, TypeVar
 import numpy as np
 import torch
 
-from diffaero_envs.dynamics.base import DynamicsConfig
+from diffaero_envs.dynamics.base import DynamicsConfig, is_number
 from diffaero_envs.sensors.imu import ImuConfig
 
 C = TypeVar("C", bound="EnvConfig")
@@ -75,6 +78,7 @@ class EnvConfig:
     imu_mount_error_deg: float = 2.0  # mounting roll, pitch, yaw ~ U[±this] per episode
 
     def __post_init__(self) -> None:
+        check_field_types(self)
         check_flags(self)
         _check_int(self, "num_envs", 1)
         _check_int(self, "n_substeps", 1)
@@ -139,6 +143,97 @@ def build_config(cls: type[C], overrides: Mapping[str, Any], env_id: str = "") -
     return cls(**overrides)
 
 
+# Keys whose type has its own rule with a key-naming message (the seed rule, torch.device's
+# parser, validate_gate_poses, which also takes arrays and names the bad gate).
+OWN_TYPE_RULES = frozenset({"seed", "device", "gates"})
+
+
+def check_field_types(cfg: Any) -> None:
+    """Raise ``TypeError`` naming the key, the expected type and the value for a mistyped field.
+
+    Types are read from the dataclass annotations: a float key takes any real number (not a
+    bool), an int key an integer, a tuple key a tuple or list of the right length and element
+    types, a ``Mapping`` key a dict (its entries are checked by the key's own rule).
+    """
+    hints = _type_hints(type(cfg))
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if f.name in OWN_TYPE_RULES or _matches(value, hint := hints[f.name]):
+            continue
+        raise TypeError(
+            f"{f.name} must be {describe_type(hint)} ({_type_text(hint)}), got {value!r} of "
+            f"type {type(value).__name__}"
+        )
+
+
+@functools.cache
+def _type_hints(cls: type) -> dict[str, Any]:
+    """The resolved annotations of a config class (cached: configs are built often)."""
+    return typing.get_type_hints(cls)
+
+
+def _is_union(tp: Any) -> bool:
+    return typing.get_origin(tp) in (typing.Union, types.UnionType)
+
+
+def _matches(value: Any, tp: Any) -> bool:
+    """Whether ``value`` is an instance of the annotation ``tp`` (see :func:`check_field_types`)."""
+    if tp is Any:
+        return True
+    if tp is type(None):
+        return value is None
+    if _is_union(tp):
+        return any(_matches(value, arg) for arg in typing.get_args(tp))
+    if tp is bool:
+        return isinstance(value, (bool, np.bool_))
+    if tp is int:
+        return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    if tp is float:
+        return is_number(value)
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is tuple:
+        if not isinstance(value, (tuple, list, np.ndarray)):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_matches(v, args[0]) for v in value)
+        if len(value) != len(args):
+            return False
+        return all(_matches(v, a) for v, a in zip(value, args, strict=True))
+    return isinstance(value, origin if isinstance(origin, type) else tp)
+
+
+TYPE_WORDS = {bool: "True or False", int: "an integer", float: "a number", str: "a string"}
+SHORT_WORDS = {int: "int", float: "number", str: "str", bool: "bool"}
+
+
+def describe_type(tp: Any) -> str:
+    """Plain words for an annotation: ``float | None`` -> ``a number or None``."""
+    if _is_union(tp):
+        parts: list[str] = []
+        for arg in typing.get_args(tp):
+            parts += ["True", "False"] if arg is bool else [describe_type(arg)]
+        return ", ".join(parts[:-1]) + " or " + parts[-1]
+    if tp is type(None):
+        return "None"
+    if tp in TYPE_WORDS:
+        return TYPE_WORDS[tp]
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a sequence of {_type_text(args[0])}"
+        return "a (" + ", ".join(SHORT_WORDS.get(a, _type_text(a)) for a in args) + ") tuple"
+    if isinstance(origin, type) and issubclass(origin, Mapping):
+        return "a dict"
+    return f"a {_type_text(tp)}"
+
+
+def _type_text(tp: Any) -> str:
+    """The annotation as written (``float | None``, ``tuple[float, float]``)."""
+    if isinstance(tp, type) and not typing.get_args(tp):
+        return tp.__name__
+    return str(tp).replace("collections.abc.", "").replace("typing.", "")
+
+
 FLAG_TYPES = {bool: False, "bool": False, bool | None: True, "bool | None": True}
 
 
@@ -163,8 +258,13 @@ def _check_weights(cfg: Any, name: str) -> None:
     if not isinstance(value, Mapping):
         raise TypeError(f"{name} must be a dict of term name -> weight, got {value!r}")
     for key, w in value.items():
-        number = isinstance(w, (int, float, np.integer, np.floating)) and not isinstance(w, bool)
-        if not isinstance(key, str) or not number or not math.isfinite(w):
+        if not isinstance(key, str):
+            raise TypeError(f"{name} keys must be term names (str), got {key!r}")
+        if not is_number(w):
+            raise TypeError(
+                f"{name}[{key!r}] must be a finite number, got {w!r} of type {type(w).__name__}"
+            )
+        if not math.isfinite(w):
             raise ValueError(f"{name}[{key!r}] must be a finite number, got {w!r}")
 
 

@@ -13,8 +13,11 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
+import numpy as np
 import torch
 from torch import Tensor
+
+from diffaero_envs.dynamics.stability import StiffMode, check_stiffness
 
 GRAVITY = 9.81  # m/s^2, world z-up: gravity vector (0, 0, -GRAVITY)
 
@@ -25,8 +28,9 @@ T = TypeVar("T")
 class ParamSpec:
     """One physical parameter: its default, its per-episode randomization range and its limits.
 
-    ``minimum`` is the smallest physical value (``positive=True`` makes it exclusive), used to
-    reject non-physical overrides such as a negative mass.
+    Values must lie in the interval from ``minimum`` (exclusive if ``positive``) to ``maximum``
+    (exclusive if ``below``): the range where the model is physical and stable (SPEC.md 3.7);
+    ``why`` says what the limits mean. Both ends of the randomization range are checked.
     """
 
     default: float
@@ -36,49 +40,97 @@ class ParamSpec:
     doc: str = ""
     minimum: float = 0.0
     positive: bool = True
+    maximum: float = math.inf
+    below: bool = True
+    why: str = ""
+
+    def allowed(self, name: str) -> str:
+        """The allowed interval as text, e.g. ``0 < ema_factor < 2`` or ``mass >= 0.001 kg``."""
+        if math.isinf(self.maximum):
+            text = f"{name} {'>' if self.positive else '>='} {self.minimum:g}"
+        else:
+            low = f"{self.minimum:g} {'<' if self.positive else '<='} "
+            text = f"{low}{name} {'<' if self.below else '<='} {self.maximum:g}"
+        return f"{text} {self.unit}".rstrip()
+
+    def admits(self, value: float) -> bool:
+        """Whether ``value`` lies in the allowed interval."""
+        above = value > self.minimum if self.positive else value >= self.minimum
+        under = value < self.maximum if self.below else value <= self.maximum
+        return math.isfinite(value) and above and under
+
+    def check(self, name: str, given: Any = None) -> None:
+        """Raise ``ValueError`` unless both range ends (and the default) are allowed.
+
+        ``given`` is the user's override, quoted in the message (``None``: a preset table).
+        """
+        where = f"dynamics_params[{name!r}] = {given!r}" if given is not None else f"{name}"
+        if not self.low <= self.default <= self.high:
+            raise ValueError(
+                f"{where}: default {self.default} lies outside its range ({self.low}, {self.high})"
+            )
+        for end, v in (("min", self.low), ("max", self.high)):
+            if self.admits(v):
+                continue
+            part = f" ({end} end of the range)" if self.low != self.high else ""
+            reason = f": {self.why}" if self.why else ""
+            raise ValueError(
+                f"{where}: {v!r}{part} is outside the allowed range {self.allowed(name)}"
+                f"{reason} (SPEC.md 3.7)"
+            )
 
     def with_override(self, name: str, value: float | tuple[float, float]) -> ParamSpec:
         """Return a spec fixed at ``value`` (a number) or randomized in ``value = (min, max)``."""
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if is_number(value):
             low = high = default = float(value)
-        elif isinstance(value, (tuple, list)) and len(value) == 2:
+        elif (
+            isinstance(value, (tuple, list))
+            and len(value) == 2
+            and all(is_number(v) for v in value)
+        ):
             low, high = float(value[0]), float(value[1])
             if low > high:
                 raise ValueError(f"dynamics_params[{name!r}] = {value}: min must be <= max")
             default = min(max(self.default, low), high)
         else:
             raise TypeError(
-                f"dynamics_params[{name!r}] must be a number or a (min, max) pair, got {value!r}"
+                f"dynamics_params[{name!r}] must be a number or a (min, max) pair of numbers, "
+                f"got {value!r} ({type(value).__name__})"
             )
-        for v in (low, high):
-            if not math.isfinite(v):
-                raise ValueError(f"dynamics_params[{name!r}] = {value}: values must be finite")
-            bad = v <= self.minimum if self.positive else v < self.minimum
-            if bad:
-                relation = ">" if self.positive else ">="
-                raise ValueError(
-                    f"dynamics_params[{name!r}] = {value} is not physical: {name} must be "
-                    f"{relation} {self.minimum} {self.unit}".rstrip()
-                )
-        return dataclasses.replace(self, default=default, low=low, high=high)
+        spec = dataclasses.replace(self, default=default, low=low, high=high)
+        spec.check(name, value)
+        return spec
+
+
+def is_number(value: Any) -> bool:
+    """A real number (Python or NumPy), not a bool."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+        value, (bool, np.bool_)
+    )
 
 
 def apply_param_overrides(
     specs: Mapping[str, ParamSpec], overrides: Mapping[str, Any] | None, model: str
 ) -> dict[str, ParamSpec]:
-    """Merge user overrides into a model's parameter table, rejecting unknown names."""
+    """Merge user overrides into a model's parameter table, rejecting unknown names.
+
+    Every entry of the merged table is checked against its allowed range (presets too).
+    """
     merged = dict(specs)
     for name, value in (overrides or {}).items():
         if name not in merged:
             import difflib
 
-            close = difflib.get_close_matches(name, list(merged), n=1)
+            close = difflib.get_close_matches(str(name), list(merged), n=1)
             hint = f" Did you mean {close[0]!r}?" if close else ""
             raise KeyError(
                 f"unknown dynamics parameter {name!r} for dynamics={model!r}.{hint} "
                 f"Valid names: {sorted(merged)}"
             )
         merged[name] = merged[name].with_override(name, value)
+    for name, spec in merged.items():
+        if name not in (overrides or {}):
+            spec.check(name)
     return merged
 
 
@@ -290,6 +342,11 @@ class DynamicsConfig:
     drag: bool | None = None  # simple_quad: linear drag on/off (default off)
     rate_tau: float | None = None  # simple_quad: body-rate lag [s], 0 = off
 
+    def __post_init__(self) -> None:
+        from diffaero_envs.core.config import check_field_types  # config imports this module
+
+        check_field_types(self)
+
 
 class DynamicsModel:
     """Base class of the dynamics models.
@@ -324,6 +381,31 @@ class DynamicsModel:
         self.alpha = self.default_alpha if config.alpha is None else float(config.alpha)
         self.integrate_fn = INTEGRATORS[config.integrator]
         self.param_specs = apply_param_overrides(specs, config.dynamics_params, self.name)
+
+    def stiff_modes(self) -> tuple[StiffMode, ...]:
+        """The model's linear(ized) modes whose stability depends on the sub-step (SPEC.md 3.7)."""
+        return ()
+
+    def stiffness_options(self) -> dict[str, float]:
+        """Values of the non-table options that :meth:`stiff_modes` read (e.g. ``motor_tau``)."""
+        return {}
+
+    def check_physics(self) -> None:
+        """Reject parameters whose modes the integrator cannot step stably (once, at build).
+
+        Subclasses call it at the end of ``__init__``; the parameter table itself was checked
+        against its allowed ranges by :func:`apply_param_overrides`.
+        """
+        cfg = self.config
+        check_stiffness(
+            self.name,
+            cfg.integrator,
+            self.dt,
+            self.n_substeps,
+            self.stiff_modes(),
+            self.param_specs,
+            self.stiffness_options(),
+        )
 
     def sample_params(
         self,

@@ -8,12 +8,15 @@ heading vector (SPEC.md 3.4).
 
 from __future__ import annotations
 
+import cmath
+import math
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
 from diffaero_envs.dynamics.base import GRAVITY, DynamicsConfig, DynamicsModel, ParamSpec
+from diffaero_envs.dynamics.stability import INTEGRATOR_ORDER, StiffMode, Values, ode_growth
 from diffaero_envs.math.rotations import (
     quat_yaw_cos_sin,
     rotate_z_cs,
@@ -57,15 +60,27 @@ class PointMassParams:
     max_acc_z: Tensor  # a_z [m/s^2], vertical command bound
 
 
+EMA_WHY = "the EMA v̄ ← v̄ + f (v − v̄) converges iff |1 − f| < 1"
+HOVER_WHY = f"the vertical bound must exceed g = {GRAVITY} m/s^2, or the drone cannot hover"
+
+
 def point_mass_specs(randomize_lag: bool) -> dict[str, ParamSpec]:
-    """The parameter table of SPEC.md 3.2 (pmd keeps λ fixed at 2.6, SPEC.md 3.3)."""
+    """The parameter table of SPEC.md 3.2 (pmd keeps λ fixed at 2.6, SPEC.md 3.3).
+
+    Allowed ranges (SPEC.md 3.7): D >= 0, λ > 0, 0 < f_ema < 2, a_xy > 0, a_z > g; the drag's
+    upper limit depends on the integrator and step (:meth:`PointMassBase.stiff_modes`).
+    """
     lag_low, lag_high = (2.5, 2.7) if randomize_lag else (2.6, 2.6)
     return {
         "drag": ParamSpec(0.375, 0.30, 0.45, "1/s", "linear drag per unit mass", positive=False),
         "lag_rate": ParamSpec(2.6, lag_low, lag_high, "1/s", "thrust lag rate λ"),
-        "ema_factor": ParamSpec(0.1, 0.08, 0.12, "", "velocity EMA factor"),
+        "ema_factor": ParamSpec(
+            0.1, 0.08, 0.12, "", "velocity EMA factor", maximum=2.0, why=EMA_WHY
+        ),
         "max_acc_xy": ParamSpec(20.0, 10.0, 20.0, "m/s^2", "horizontal thrust-acceleration bound"),
-        "max_acc_z": ParamSpec(40.0, 25.0, 40.0, "m/s^2", "vertical thrust-acceleration bound"),
+        "max_acc_z": ParamSpec(
+            40.0, 25.0, 40.0, "m/s^2", "vertical thrust-acceleration bound", GRAVITY, why=HOVER_WHY
+        ),
     }
 
 
@@ -179,6 +194,25 @@ class ContinuousPointMass(PointMassBase):
         super().__init__(config, randomize_lag=True)
         self.order = INTEGRATOR_ORDER[config.integrator]
         self._coefficient_cache: tuple | None = None
+        self.check_physics()
+
+    def stiff_modes(self) -> tuple[StiffMode, ...]:
+        """Eigenvalues of ``M`` (SPEC.md 3.2): ``0`` (position), ``−D`` and ``−k``.
+
+        ``k h = (1 − e^{−λ dt}) / n_substeps < 1`` is always stable; ``D h`` is bounded.
+        """
+        integ, dt = self.config.integrator, self.dt
+
+        def drag(values: Values, h: float) -> float:
+            return ode_growth(integ, [-values["drag"]], h)
+
+        def lag(values: Values, h: float) -> float:
+            return ode_growth(integ, [-(1.0 - math.exp(-values["lag_rate"] * dt)) / dt], h)
+
+        return (
+            StiffMode("velocity drag decay (rate D)", ("drag",), drag, "drag", unit="1/s"),
+            StiffMode("thrust lag (rate k)", ("lag_rate",), lag, "lag_rate", unit="1/s"),
+        )
 
     def step(
         self,
@@ -230,6 +264,23 @@ class DiscretePointMass(PointMassBase):
 
     def __init__(self, config: DynamicsConfig) -> None:
         super().__init__(config, randomize_lag=False)
+        self.check_physics()
+
+    def stiff_modes(self) -> tuple[StiffMode, ...]:
+        """The (v, a) update per axis: ``x' = A x``, ``A = [[1 − hD/2, h(2 − w)/2], [−D, 1 − w]]``.
+
+        Stable iff ``D h < 2 w`` (``w = 1 − e^{−λh}``, SPEC.md 3.7); D = 0 leaves the neutral
+        velocity mode (eigenvalue 1, free flight) and the lag mode ``1 − w``.
+        """
+        return (
+            StiffMode(
+                "velocity/thrust update (drag folded into the thrust state)",
+                ("drag", "lag_rate"),
+                pmd_growth,
+                "drag",
+                unit="1/s",
+            ),
+        )
 
     def step(
         self,
@@ -290,9 +341,19 @@ def point_mass_attitude(thrust_acc: Tensor, heading: Tensor) -> Tensor:
     return stack_last((qw * inv, qx * inv, qy * inv, qz * inv))
 
 
-# Order of each integrator: for a linear ODE with constant input every explicit Runge-Kutta
-# method of s = p <= 4 stages and order p has the truncated exponential as its step map.
-INTEGRATOR_ORDER = {"rk4": 4, "euler": 1}
+def pmd_growth(values: Values, h: float) -> float:
+    """Spectral radius of the ``pmd`` (v, a) sub-step map (the neutral D = 0 mode left out)."""
+    drag, w = values["drag"], 1.0 - math.exp(-values["lag_rate"] * h)
+    if drag == 0.0:
+        return 1.0 - w
+    trace = 2.0 - 0.5 * h * drag - w
+    det = 1.0 - w + 0.5 * h * drag
+    root = cmath.sqrt(0.25 * trace * trace - det)
+    return max(abs(0.5 * trace + root), abs(0.5 * trace - root))
+
+
+# INTEGRATOR_ORDER (stability.py): for a linear ODE with constant input every explicit
+# Runge-Kutta method of s = p <= 4 stages and order p has the truncated exponential as its map.
 
 
 @dataclass(frozen=True)

@@ -40,6 +40,15 @@ CF2X_DRAG_XY = CF2X_DRAG_COEF_XY * CF2X_HOVER_ROTOR_SPEED_SUM  # 5.5626e-3 N s/m
 CF2X_DRAG_Z = CF2X_DRAG_COEF_Z * CF2X_HOVER_ROTOR_SPEED_SUM  # 6.2490e-3 N s/m
 
 
+# Physical floors of the quadrotor parameters (SPEC.md 3.7): far below any flying quadrotor (the
+# lightest weigh a few grams, with arms of centimetres and inertias of ~1e-6 kg m^2), and far
+# above the values where 1/m and 1/J turn float32 step sizes into inf (mass=1e-6 did).
+MASS_FLOOR = 1e-3  # kg
+LENGTH_FLOOR = 1e-3  # m
+INERTIA_FLOOR = 1e-9  # kg m^2: 1 g at 1 mm
+FLOOR_WHY = "below this floor no quadrotor flies, and 1/m, 1/J overflow the step"
+
+
 def rotor_speed(thrust: float, kf: float = CF2X_KF) -> float:
     """Rotor speed ``sqrt(thrust / k_f)`` (rad/s for the default ``k_f`` in N/(rad/s)^2)."""
     return math.sqrt(thrust / kf)
@@ -54,13 +63,23 @@ def _quad_specs(
     drag_xy: tuple[float, float, float],
     drag_z: tuple[float, float, float],
 ) -> dict[str, ParamSpec]:
-    """Build a quadrotor parameter table from ``(default, low, high)`` triples."""
+    """Build a quadrotor parameter table from ``(default, low, high)`` triples.
+
+    Mass, arm and inertias have physical floors (SPEC.md 3.7); the drag's upper limit (through
+    ``D/m``) and the rate loop's depend on the integrator and step (``Quadrotor.stiff_modes``).
+    """
     return {
-        "mass": ParamSpec(*mass, "kg", "vehicle mass m"),
-        "arm_length": ParamSpec(*arm, "m", "arm length L_arm, centre to rotor"),
+        "mass": ParamSpec(*mass, "kg", "vehicle mass m", MASS_FLOOR, False, why=FLOOR_WHY),
+        "arm_length": ParamSpec(
+            *arm, "m", "arm length L_arm, centre to rotor", LENGTH_FLOOR, False, why=FLOOR_WHY
+        ),
         "yaw_torque_coef": ParamSpec(*yaw_coef, "m", "yaw torque per unit thrust c_τ"),
-        "inertia_xy": ParamSpec(*ixy, "kg m^2", "roll/pitch inertia J_xy"),
-        "inertia_z": ParamSpec(*iz, "kg m^2", "yaw inertia J_z"),
+        "inertia_xy": ParamSpec(
+            *ixy, "kg m^2", "roll/pitch inertia J_xy", INERTIA_FLOOR, False, why=FLOOR_WHY
+        ),
+        "inertia_z": ParamSpec(
+            *iz, "kg m^2", "yaw inertia J_z", INERTIA_FLOOR, False, why=FLOOR_WHY
+        ),
         "drag_xy": ParamSpec(*drag_xy, "N s/m", "linear drag D_xy (body x, y)", positive=False),
         "drag_z": ParamSpec(*drag_z, "N s/m", "linear drag D_z (body z)", positive=False),
     }

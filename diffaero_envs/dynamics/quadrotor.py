@@ -18,6 +18,7 @@ identities are exact and avoid rotating v into the body frame.
 
 from __future__ import annotations
 
+import cmath
 import math
 from dataclasses import dataclass
 
@@ -26,6 +27,7 @@ from torch import Tensor
 
 from diffaero_envs.dynamics.base import GRAVITY, DynamicsConfig, DynamicsModel
 from diffaero_envs.dynamics.presets import QuadrotorPreset, get_preset
+from diffaero_envs.dynamics.stability import StiffMode, Values, ode_growth
 from diffaero_envs.math.rotations import quat_yaw_cos_sin, soa_zeros, stack_last
 
 CONTROLLER_PARAMS = ("nominal", "true")
@@ -141,6 +143,80 @@ class Quadrotor(DynamicsModel):
         spec = self.param_specs
         self.nominal = {name: spec[name].default for name in spec}
         self._scalar_cache: dict[tuple, dict[str, Tensor]] = {}
+        self.check_hover()
+        self.check_physics()
+
+    # ----------------------------------------------------------------------------------------
+    # parameter checks (SPEC.md 3.7), once at construction
+    # ----------------------------------------------------------------------------------------
+
+    def check_hover(self) -> None:
+        """The heaviest vehicle of the mass range must be able to hover (thrust >= weight)."""
+        m_max = self.param_specs["mass"].high
+        m_hat = None if self.true_controller else self.nominal["mass"]
+        thrust = self.max_collective * GRAVITY * (m_max if m_hat is None else m_hat)
+        limit = "the collective bound c_max m̂ g"
+        if self.rotor_limits and 4.0 * self.rotor_max_thrust < thrust:
+            thrust, limit = 4.0 * self.rotor_max_thrust, "the rotor limits 4 T_max"
+        if thrust <= m_max * GRAVITY:
+            raise ValueError(
+                f"dynamics_params['mass']: a {m_max:g} kg vehicle cannot hover: {limit} = "
+                f"{thrust:.4g} N is not above its weight {m_max * GRAVITY:.4g} N; allowed: "
+                f"mass < {thrust / GRAVITY:.4g} kg (SPEC.md 3.7)"
+            )
+
+    def stiffness_options(self) -> dict[str, float]:
+        """The motor time constant (0 without motor lag)."""
+        return {"motor_tau": self.motor_tau}
+
+    def stiff_modes(self) -> tuple[StiffMode, ...]:
+        """Drag ``−D/m`` per body axis and the linearized body-rate loop per axis (SPEC.md 3.7).
+
+        Rate loop: ``ω̇ = −g ω`` with ``g = K Ĵ/J · r`` (``r = ℓ/ℓ̂`` or ``c_τ/ĉ_τ`` through the
+        mixer with rotor limits); with motor lag ``τ`` it becomes ``s² + s/τ + g/τ = 0``, plus
+        the thrust lag ``−1/τ``. The gyroscopic term (state-dependent, capped) is left out.
+        """
+        integ = self.config.integrator
+
+        def drag(axis: str) -> StiffMode:
+            name = f"drag_{axis}"
+
+            def growth(values: Values, h: float) -> float:
+                return ode_growth(integ, [-values[name] / values["mass"]], h)
+
+            label = f"velocity drag decay (rate {name} / mass)"
+            return StiffMode(label, (name, "mass"), growth, name, unit="N s/m")
+
+        modes = [drag("xy"), drag("z")]
+        for i, (inertia, lever) in enumerate(
+            (
+                ("inertia_xy", "arm_length"),
+                ("inertia_xy", "arm_length"),
+                ("inertia_z", "yaw_torque_coef"),
+            )
+        ):
+            modes.append(self._rate_mode("xyz"[i], self.rate_gain[i], inertia, lever))
+        return tuple(modes)
+
+    def _rate_mode(self, axis: str, gain: float, inertia: str, lever: str) -> StiffMode:
+        """The body-rate loop of one axis (``lever``: the mixer's arm or yaw coefficient)."""
+        integ, nominal = self.config.integrator, self.nominal
+        true, limits = self.true_controller, self.rotor_limits
+
+        def growth(values: Values, h: float) -> float:
+            j_hat = values[inertia] if true else nominal[inertia]
+            ratio = values[lever] / nominal[lever] if limits and not true else 1.0
+            g = gain * j_hat / values[inertia] * ratio
+            tau = values["motor_tau"]
+            if tau <= 0.0:
+                return ode_growth(integ, [-g], h)
+            root = cmath.sqrt(0.25 / tau**2 - g / tau)
+            return ode_growth(integ, [-0.5 / tau + root, -0.5 / tau - root, -1.0 / tau], h)
+
+        lag = self.motor_lag
+        label = f"body-rate loop about {axis}" + (" with motor lag" if lag else "")
+        blame, unit = ("motor_tau", "s") if lag else (inertia, "kg m^2")
+        return StiffMode(label, (inertia, lever, "motor_tau"), growth, blame, "lower", unit)
 
     # ----------------------------------------------------------------------------------------
     # public interface

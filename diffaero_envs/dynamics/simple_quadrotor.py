@@ -25,6 +25,7 @@ from diffaero_envs.dynamics.quadrotor import (
     identity_quat,
     renormalize_quat,
 )
+from diffaero_envs.dynamics.stability import StiffMode, Values, ode_growth
 from diffaero_envs.math.rotations import quat_body_z, quat_exp, quat_mul, soa_zeros, stack_last
 
 # Stage times of each integrator as indices into the attitudes at s = (0, h/2, h).
@@ -47,8 +48,12 @@ def simple_quadrotor_specs(drag: bool, rate_tau: float) -> dict[str, ParamSpec]:
     Disabled features get a parameter fixed at 0.
     """
     off = ParamSpec(0.0, 0.0, 0.0, positive=False)
+    hover = 1.0 / DEFAULT_PRESET.max_collective  # κ_T c_max > 1, or the drone cannot hover
+    why = f"below {hover:g} = 1/c_max the largest thrust κ_T c_max g cannot hover"
     return {
-        "thrust_gain": ParamSpec(1.0, 0.833, 1.25, "", "thrust gain κ_T (mirrors quad m̂/m)"),
+        "thrust_gain": ParamSpec(
+            1.0, 0.833, 1.25, "", "thrust gain κ_T (mirrors quad m̂/m)", hover, why=why
+        ),
         "drag": (
             ParamSpec(0.6, 0.5, 0.7, "1/s", "linear drag per unit mass D_s", positive=False)
             if drag
@@ -118,6 +123,18 @@ class SimpleQuadrotor(DynamicsModel):
         self.max_collective = DEFAULT_PRESET.max_collective
         self.max_body_rate = DEFAULT_PRESET.max_body_rate
         self.nominal_thrust_gain = self.param_specs["thrust_gain"].default
+        self.check_physics()
+
+    def stiff_modes(self) -> tuple[StiffMode, ...]:
+        """The drag decay ``−D_s`` of the translation (if drag is on); the rate lag is exact."""
+        if not self.drag:
+            return ()
+        integ = self.config.integrator
+
+        def growth(values: Values, h: float) -> float:
+            return ode_growth(integ, [-values["drag"]], h)
+
+        return (StiffMode("velocity drag decay (rate D_s)", ("drag",), growth, "drag", unit="1/s"),)
 
     def action_bounds(self, params: SimpleQuadrotorParams) -> tuple[Tensor, Tensor]:
         """Physical bounds ``lo = (0, −r, −r, −r)``, ``hi = (c_max, r, r, r)``, ``[N, A, 4]``.
