@@ -1,14 +1,18 @@
 """Quickstart: train a Position Control policy with SHAC on the CPU in a couple of minutes.
 
-Trains ``DiffAero/PositionControl-v0`` (point-mass ``pmc`` dynamics) with SHAC, evaluating the
-deterministic policy on separate envs as it goes; then prints the success rate and writes
+Trains ``DiffAero/PositionControl-v0`` (point-mass ``pmc`` dynamics) with SHAC for a fixed
+number of env steps (``--steps``), evaluating the deterministic policy on 128 separate episodes
+after every 10 iterations; then prints the success rate and writes
 
 * ``learning_curve.png``: evaluation success rate against env steps and wall-clock time;
 * ``policy.gif``: a top view of eight trained drones flying to the target at the origin;
 * ``shac.pt``: the checkpoint (``SHAC.load("shac.pt", env)``).
 
-    python examples/quickstart.py         # about 2 minutes on a CPU, writes runs/quickstart/
-    python examples/quickstart.py --seconds 30 --out /tmp/qs
+The budget is counted in env steps, not seconds, so with the same seed the printed success rate
+is the same on a fast or a busy machine; only the printed times differ.
+
+    python examples/quickstart.py              # writes runs/quickstart/
+    python examples/quickstart.py --steps 327680 --out /tmp/qs
 """
 
 from __future__ import annotations
@@ -25,18 +29,27 @@ import diffaero_envs  # noqa: F401  (registers the ids)
 from diffaero_envs.learners import SHAC
 
 ENV_ID = "DiffAero/PositionControl-v0"
+STEPS = 1_310_720  # default budget: 160 SHAC iterations of 256 envs x 32 steps
+EVAL_EVERY_ITERATIONS = 10
 
 
-def train(seconds: float, num_envs: int, seed: int) -> tuple[SHAC, list[dict[str, float]]]:
-    """SHAC for about ``seconds`` of training time; returns the learner and the eval curve."""
+def train(
+    steps: int, num_envs: int, seed: int, max_seconds: float | None = None
+) -> tuple[SHAC, list[dict[str, float]]]:
+    """SHAC for ``steps`` env steps (whole iterations); returns the learner and the eval curve.
+
+    ``max_seconds`` (smoke tests only) also stops after that much training time, which makes
+    the result depend on the host's speed.
+    """
     env = gym.make_vec(ENV_ID, num_envs=num_envs, seed=seed)
     eval_env = gym.make_vec(ENV_ID, num_envs=128, seed=seed + 1)
     learner = SHAC(env, seed=seed, progress=False, log_interval=10)
+    chunk = learner.steps_per_iteration * EVAL_EVERY_ITERATIONS
     curve = [{"env_steps": 0, "time": 0.0, **learner.evaluate(eval_env, 128, seed=7)}]
     elapsed = 0.0
-    while elapsed < seconds:
+    while learner.env_steps < steps and (max_seconds is None or elapsed < max_seconds):
         start = time.perf_counter()
-        learner.learn(num_envs * learner.config.rollout_steps * 10)
+        learner.learn(min(chunk, steps - learner.env_steps))
         elapsed += time.perf_counter() - start
         stats = learner.evaluate(eval_env, 128, seed=7)
         curve.append({"env_steps": learner.env_steps, "time": elapsed, **stats})
@@ -118,17 +131,27 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--seconds", type=float, default=90.0, help="training time budget")
+    parser.add_argument(
+        "--steps", type=int, default=STEPS, help="training budget in env steps (whole iterations)"
+    )
+    parser.add_argument(
+        "--seconds",
+        type=float,
+        default=None,
+        help="also stop after this much training time (smoke tests; host-dependent result)",
+    )
     parser.add_argument("--num-envs", type=int, default=256)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch CPU threads (1 is fastest on small CPUs)"
+    )
     parser.add_argument("--gif-steps", type=int, default=300, help="steps shown in the GIF")
     parser.add_argument("--out", default="runs/quickstart", help="output directory")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    learner, curve = train(args.seconds, args.num_envs, args.seed)
+    learner, curve = train(args.steps, args.num_envs, args.seed, args.seconds)
     final = curve[-1]
     print(
         f"success rate {curve[0]['success_rate']:.3f} (untrained) -> "
