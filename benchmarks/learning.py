@@ -26,11 +26,17 @@ Each run records the 1-minute load average (the CPU is shared), and with ``--sav
 checkpoint (rewritten after every evaluation). The ``default`` quad preset keeps the original's
 K = 1/s rate loop, which a memoryless policy does not learn to fly within these budgets (see
 ``--quad-preset``).
+
+SIGINT (Ctrl-C) or SIGTERM ends the current run at the next iteration boundary and skips the
+remaining ones; the JSON (with ``"interrupted": "SIGINT"``), the PNG and, with ``--save-dir``,
+the checkpoint of the stopped run are still written, then the process exits with code
+``128 + signal``. A second signal ends it at once.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import platform
@@ -39,6 +45,8 @@ import time
 from pathlib import Path
 
 import torch
+
+from diffaero_envs.learners.signals import StopRequest
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DYNAMICS = ("pmc", "pmd", "quad", "simple_quad")
@@ -90,8 +98,11 @@ def parse_overrides(items: list[str]) -> dict:
     return out
 
 
-def run_one(args: argparse.Namespace, algo: str, dynamics: str) -> dict:
-    """Train one learner and return its curve."""
+def run_one(
+    args: argparse.Namespace, algo: str, dynamics: str, stop: StopRequest | None = None
+) -> dict:
+    """Train one learner and return its curve (up to the stop, once ``stop`` is requested)."""
+    stop = StopRequest(signals=()) if stop is None else stop
     import gymnasium as gym
 
     import diffaero_envs  # noqa: F401  (registers the ids)
@@ -122,11 +133,15 @@ def run_one(args: argparse.Namespace, algo: str, dynamics: str) -> dict:
     reached, first = None, None
     load = [os.getloadavg()[0]]
     while elapsed < args.budget_s and learner.env_steps < (args.budget_steps or float("inf")):
+        if stop.requested:
+            break
         start = time.perf_counter()
-        learner.learn(per_chunk)
+        learner.learn(per_chunk)  # returns at an iteration boundary once a signal arrived
         if args.device.startswith("cuda"):
             torch.cuda.synchronize()
         elapsed += time.perf_counter() - start
+        if stop.requested:
+            break
         stats = learner.evaluate(eval_env, args.eval_episodes, seed=7)
         point = {"env_steps": learner.env_steps, "time_s": round(elapsed, 2), **stats}
         load.append(os.getloadavg()[0])
@@ -147,6 +162,9 @@ def run_one(args: argparse.Namespace, algo: str, dynamics: str) -> dict:
             learner.save(Path(args.save_dir) / f"{algo}_{dynamics}.pt")
         if hits >= 2 and not args.no_early_stop:
             break
+    if stop.requested and args.save_dir:  # the updates since the last evaluation too
+        print(f"{stop.signal_name}: saving {algo} / {dynamics} at {learner.env_steps} steps")
+        learner.save(Path(args.save_dir) / f"{algo}_{dynamics}.pt")
     return {
         "algorithm": algo,
         "env": args.env,
@@ -160,6 +178,8 @@ def run_one(args: argparse.Namespace, algo: str, dynamics: str) -> dict:
         "final_success": curve[-1]["success_rate"],
         "best_success": max(p["success_rate"] for p in curve),
         "reached_target": first,
+        "interrupted": stop.requested,
+        "env_steps_trained": learner.env_steps,
     }
 
 
@@ -255,7 +275,19 @@ def main() -> None:
     p.add_argument("--out", default=str(RESULTS / "learning"), help="output path stem")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    runs = [run_one(args, a, d) for d in args.dynamics for a in args.algos]
+    with StopRequest() as stop:  # held until the files are written
+        runs = []
+        for d, a in itertools.product(args.dynamics, args.algos):
+            runs.append(run_one(args, a, d, stop))
+            if stop.requested:
+                break
+        write_results(args, runs, stop.signal_name)
+    if stop.requested:
+        raise SystemExit(stop.exit_code)
+
+
+def write_results(args: argparse.Namespace, runs: list[dict], interrupted: str | None) -> None:
+    """Write ``<out>.json`` and ``<out>.png`` and print each run's time to target."""
     payload = {
         "benchmark": "learning",
         "machine": machine_name(args.device),
@@ -264,11 +296,14 @@ def main() -> None:
         "threads": args.threads,
         "git_sha": git_sha(),
         "config": vars(args),
+        "interrupted": interrupted,
         "runs": runs,
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(payload, indent=1))
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(payload, indent=1))
+    os.replace(tmp, out.with_suffix(".json"))  # never a half-written JSON
     plot(payload, out.with_suffix(".png"))
     for run in runs:
         r = run["reached_target"]

@@ -5,12 +5,17 @@ from their own folder. Every example trains on ``reward_preset="rl"`` by default
 positive, bounded per-step reward with an arrival bonus; the default preset is negative far from
 the target, and PPO then learns to leave the box early) and reports the **success rate** of the
 deterministic policy on the first episode of ``--eval-envs`` fresh envs (SPEC.md 7.1).
+
+SIGINT (Ctrl-C) and SIGTERM stop training at the next check of :meth:`TrainClock.should_stop`;
+the example then evaluates, saves its checkpoint as after a full run, and exits with code
+``128 + signal`` (:func:`exit_code`). A second signal ends the process at once.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import time
 from collections.abc import Callable
 from typing import Any
@@ -19,6 +24,7 @@ import gymnasium as gym
 import torch
 
 import diffaero_envs
+from diffaero_envs.learners.signals import StopRequest
 
 SINGLE_AGENT_ID = "DiffAero/PositionControl-v0"
 MULTI_AGENT_ID = "DiffAero/MultiAgentPositionControl-v0"
@@ -126,7 +132,8 @@ class TrainClock:
     Construction evaluates the untrained policy (``before``). Call :meth:`start` before
     training, :meth:`evaluate` at evaluation points (the clock pauses meanwhile; every point
     also records the 1-minute load average of the machine), :meth:`should_stop` to apply the
-    time budget and the ``--target-success`` rule, and :meth:`finish` for the result dict.
+    time budget, the ``--target-success`` rule and SIGINT / SIGTERM (caught from the first
+    :meth:`start` to :meth:`finish`), and :meth:`finish` for the result dict.
     """
 
     def __init__(self, args: argparse.Namespace, run_eval: Callable[[], dict[str, float]]):
@@ -136,9 +143,12 @@ class TrainClock:
         self.curve: list[dict[str, float]] = []
         self.train_s = 0.0
         self._since: float | None = None
+        self.stop: StopRequest | None = None
 
     def start(self) -> None:
-        """(Re)start the training clock."""
+        """(Re)start the training clock; the first call starts catching SIGINT and SIGTERM."""
+        if self.stop is None:
+            self.stop = StopRequest().__enter__()
         self._since = time.perf_counter()
 
     def elapsed(self) -> float:
@@ -168,6 +178,8 @@ class TrainClock:
 
     def should_stop(self) -> bool:
         """Time budget spent, or the success target met in the last ``target_streak`` points."""
+        if self.stop is not None and self.stop.requested:
+            return True
         budget = self.args.time_budget
         if budget is not None and self.elapsed() >= budget:
             return True
@@ -183,6 +195,10 @@ class TrainClock:
             self.evaluate(env_steps)
             self._pause()
         after = {k: self.curve[-1][k] for k in self.before}
+        interrupted = None
+        if self.stop is not None:
+            self.stop.__exit__(None, None, None)
+            interrupted = self.stop.signal_name
         return {
             "library": library,
             "before": self.before,
@@ -191,6 +207,7 @@ class TrainClock:
             "train_s": self.train_s,
             "curve": self.curve,
             "checkpoint": checkpoint,
+            "interrupted": interrupted,
         }
 
 
@@ -268,6 +285,14 @@ def report(result: dict[str, Any], unit: str = "env") -> None:
     print(f"mean return:  untrained {b['return']:.1f} -> trained {a['return']:.1f}")
     print(f"mean length:  untrained {b['length']:.1f} -> trained {a['length']:.1f} steps")
     print(f"checkpoint: {result['checkpoint']}")
+    if result.get("interrupted"):
+        print(f"stopped early by {result['interrupted']}")
+
+
+def exit_code(result: dict[str, Any]) -> int:
+    """The process exit code of a run: ``128 + signal`` when a signal stopped it, else 0."""
+    name = result.get("interrupted")
+    return 0 if not name else 128 + int(getattr(signal, name))
 
 
 if __name__ == "__main__":  # ``python examples/_common.py --help`` lists the shared options

@@ -31,6 +31,7 @@ from _common import (  # noqa: E402  (examples/_common.py, next to this script)
     base_parser,
     env_kwargs,
     evaluate,
+    exit_code,
     report,
     setup,
 )
@@ -102,8 +103,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
 
     clock = TrainClock(args, run_eval)
     # runner.learn(n) continues from the last iteration; chunks allow evaluations in between
-    # and the stop rule checked between chunks.
-    chunk = args.eval_every or (10 if args.time_budget is not None else args.iterations)
+    # and the stop rule (time budget, SIGINT / SIGTERM) checked between chunks.
+    chunk = args.eval_every or 10
     done_it, per_iter = 0, args.num_envs * args.steps_per_env
     clock.start()
     with tqdm(total=args.iterations, disable=args.no_progress, unit="it", mininterval=2.0) as bar:
@@ -130,4 +131,4 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(exit_code(main()))

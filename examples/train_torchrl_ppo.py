@@ -30,6 +30,7 @@ from _common import (  # noqa: E402  (examples/_common.py, next to this script)
     base_parser,
     env_kwargs,
     evaluate,
+    exit_code,
     report,
     setup,
     torchrl_ppo_parts,
@@ -193,4 +194,4 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(exit_code(main()))

@@ -5,6 +5,10 @@
 
 Under ``torchrun`` every rank builds its own env on its own device with seed ``seed + rank``;
 rank 0 logs, evaluates and writes the checkpoint.
+
+SIGINT (Ctrl-C) or SIGTERM stops training at the next iteration boundary; rank 0 then writes
+the ``--save`` checkpoint (the evaluation is skipped) and the process exits with code
+``128 + signal`` (130, 143). A second signal ends the process at once, without saving.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import torch
 from diffaero_envs.learners.base import Learner
 from diffaero_envs.learners.distributed import init_from_environment
 from diffaero_envs.learners.networks import ENCODERS
+from diffaero_envs.learners.signals import StopRequest
 
 DYNAMICS = ("pmc", "pmd", "quad", "simple_quad")
 SENSORS = ("camera", "lidar", "relpos")
@@ -49,7 +54,9 @@ def build_parser(algorithm: str, description: str) -> argparse.ArgumentParser:
     )
     p.add_argument("--normalize-obs", action="store_true", help="running obs normalization")
     p.add_argument("--log-dir", default=None, help="TensorBoard directory")
-    p.add_argument("--save", default=None, help="checkpoint path written after training")
+    p.add_argument(
+        "--save", default=None, help="checkpoint path, written after training or on SIGINT/SIGTERM"
+    )
     p.add_argument("--resume", default=None, help="checkpoint to continue from")
     p.add_argument("--eval-episodes", type=int, default=256, help="0 skips the evaluation")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -91,7 +98,12 @@ def run(
     else:
         learner = learner_cls(env, learner_cls.config_cls(**overrides))
     start = time.perf_counter()
-    learner.learn(int(args.steps))
+    with StopRequest() as stop:
+        if ctx.is_main:
+            print("training (Ctrl-C or SIGTERM: stop after this iteration and save)", flush=True)
+        learner.learn(int(args.steps))
+    if stop.requested:
+        _save_interrupted(learner, args, stop, ctx.is_main)
     stats = None
     if ctx.is_main:
         minutes = (time.perf_counter() - start) / 60
@@ -106,6 +118,21 @@ def run(
         if args.save:
             print(f"checkpoint: {learner.save(args.save)}")
     return learner, stats
+
+
+def _save_interrupted(
+    learner: Learner, args: argparse.Namespace, stop: StopRequest, is_main: bool
+) -> None:
+    """Write the checkpoint of a run stopped by a signal, then exit with ``128 + signal``."""
+    if is_main:
+        print(
+            f"stopped by {stop.signal_name} after {learner.iteration} iterations "
+            f"({learner.env_steps} env steps)",
+            flush=True,
+        )
+        if args.save:
+            print(f"checkpoint: {learner.save(args.save)}", flush=True)
+    raise SystemExit(stop.exit_code)
 
 
 def main(
