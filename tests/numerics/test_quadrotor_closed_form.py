@@ -442,12 +442,10 @@ def test_preset_tables():
     ("name", "kw", "match"),
     [
         ("quad", {"controller_params": "truth"}, "controller_params"),
-        ("quad", {"rotor_limits": "yes"}, "rotor_limits"),
         ("quad", {"motor_tau": -0.1}, "motor_tau"),
         ("quad", {"motor_tau": float("nan")}, "motor_tau"),
         ("quad", {"dynamics_preset": "cf2"}, "valid presets"),
         ("quad", {"rate_tau": 0.05}, "rate_tau"),
-        ("simple_quad", {"drag": 1}, "drag"),
         ("simple_quad", {"rate_tau": -1.0}, "rate_tau"),
         ("simple_quad", {"dynamics_params": {"drag": 0.5}}, "drag=True"),
         ("simple_quad", {"dynamics_params": {"rate_tau": 0.05}}, "rate_tau > 0"),
@@ -459,6 +457,15 @@ def test_preset_tables():
 def test_invalid_options(name, kw, match):
     with pytest.raises(ValueError, match=match):
         make_dynamics(name, DynamicsConfig(**kw))
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"), [({"rotor_limits": "yes"}, "rotor_limits"), ({"drag": 1}, "drag")]
+)
+def test_mistyped_options(kw, match):
+    """A wrongly typed option is a TypeError naming the key (issue 23 item 6)."""
+    with pytest.raises(TypeError, match=match):
+        DynamicsConfig(**kw)
 
 
 def test_unknown_model_name():
