@@ -94,6 +94,8 @@ class EnvConfig:
             )
         if self.max_episode_steps is not None:
             _check_int(self, "max_episode_steps", 1)
+        else:
+            _check_time_limit(self)
         if self.seed is not None and not isinstance(self.seed, int):
             raise TypeError(f"seed must be an int or None, got {type(self.seed).__name__}")
         ImuConfig.from_env(self)  # validates the imu_* values
@@ -266,6 +268,22 @@ def _check_weights(cfg: Any, name: str) -> None:
             )
         if not math.isfinite(w):
             raise ValueError(f"{name}[{key!r}] must be a finite number, got {w!r}")
+
+
+def _check_time_limit(cfg: Any) -> None:
+    """A task's ``max_time`` must give at least one step, ``round(max_time / dt) >= 1``.
+
+    Runs before the task checks ``max_time`` itself, so other values are left to that check.
+    """
+    max_time = getattr(cfg, "max_time", None)
+    if not (is_number(max_time) and max_time > 0 and math.isfinite(max_time)):
+        return
+    if round(max_time / cfg.dt) < 1:
+        raise ValueError(
+            f"max_time = {max_time} s gives round(max_time / dt) = 0 steps at dt = {cfg.dt} s: "
+            f"the time limit must exceed half a control period (max_time > {cfg.dt / 2:g} "
+            "s); raise max_time or set max_episode_steps"
+        )
 
 
 def _check_int(cfg: Any, name: str, minimum: int) -> None:
