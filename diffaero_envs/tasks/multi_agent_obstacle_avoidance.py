@@ -99,7 +99,9 @@ class MultiAgentObstacleAvoidanceConfig(ObstacleAvoidanceConfig):
             )
         if k is not None:
             if isinstance(k, bool) or not isinstance(k, int):
-                raise TypeError(f"relpos_k must be an integer or None, got {k!r}")
+                raise TypeError(
+                    f"relpos_k must be an integer or None, got {k!r} of type {type(k).__name__}"
+                )
             limit = spec.n_obstacles + n - 1
             if not 1 <= k <= limit:
                 raise ValueError(
