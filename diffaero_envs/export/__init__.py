@@ -1,10 +1,13 @@
 """ONNX export of policies and observation functions, with a deployment contract (SPEC.md 10).
 
-The ONNX parts need the ``onnx`` extra (``onnx``, ``onnxruntime``, ``onnxscript``).
+Every loader (:func:`load_contract`, :func:`onnx_session`, :func:`evaluate_onnx`,
+:func:`read_scene_sdf`) raises :class:`ExportFormatError` (a ``ValueError``) naming the file
+and what is wrong with it. The ONNX parts need the ``onnx`` extra (``onnx``, ``onnxruntime``,
+``onnxscript``).
 """
 
+from diffaero_envs.export.errors import ExportError, ExportFormatError
 from diffaero_envs.export.onnx import (
-    ExportError,
     evaluate_onnx,
     export_onnx,
     load_contract,
@@ -17,6 +20,7 @@ from diffaero_envs.export.sdf import export_scene_sdf, read_scene_sdf
 
 __all__ = [
     "ExportError",
+    "ExportFormatError",
     "evaluate_onnx",
     "export_onnx",
     "export_scene_sdf",

@@ -41,20 +41,30 @@ from torch import Tensor, nn
 from diffaero_envs.dynamics.base import GRAVITY
 from diffaero_envs.dynamics.point_mass import point_mass_attitude
 from diffaero_envs.export import racing
+from diffaero_envs.export.errors import ExportError, ExportFormatError
+from diffaero_envs.export.files import (
+    FORMAT_VERSION,
+    METADATA_KEY,
+    check_file,
+    parse_contract,
+    read_onnx_contract,
+    read_text,
+)
 from diffaero_envs.math.rotations import (
     quat_body_z,
     quat_yaw_cos_sin,
     rotate_z_cs,
 )
 
-FORMAT_VERSION = 1
-METADATA_KEY = "diffaero_contract"
 DEFAULT_OPSET = 18
 POLICY_FILE, OBSERVATION_FILE, CONTRACT_FILE = "policy.onnx", "observation.onnx", "contract.json"
 MAX_BATCH = 65536
 
 __all__ = [
+    "FORMAT_VERSION",
+    "METADATA_KEY",
     "ExportError",
+    "ExportFormatError",
     "evaluate_onnx",
     "export_onnx",
     "load_contract",
@@ -63,10 +73,6 @@ __all__ = [
     "policy_inputs",
     "world_to_action_frame",
 ]
-
-
-class ExportError(ValueError):
-    """The policy or the env cannot be exported as asked (e.g. mismatched input sizes)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -745,21 +751,20 @@ def export_onnx(
 
 
 def load_contract(path: str | os.PathLike) -> dict[str, Any]:
-    """The deployment contract from an export folder, ``contract.json`` or either ONNX file."""
+    """The deployment contract from an export folder, ``contract.json`` or either ONNX file.
+
+    Raises:
+        ExportFormatError: the file is missing, empty, truncated, not JSON (not ONNX), or
+            not a deployment contract of this format version (missing keys, wrong types);
+            the message names the file and what is wrong.
+
+    """
     p = Path(path)
     if p.is_dir():
         p = p / CONTRACT_FILE
     if p.suffix == ".onnx":
-        import onnx
-
-        model = onnx.load(os.fspath(p), load_external_data=False)
-        for prop in model.metadata_props:
-            if prop.key == METADATA_KEY:
-                return json.loads(prop.value)
-        raise ValueError(f"{p} has no {METADATA_KEY!r} metadata entry")
-    if not p.is_file():
-        raise FileNotFoundError(f"no contract at {p}")
-    return json.loads(p.read_text())
+        return read_onnx_contract(p)
+    return parse_contract(read_text(p, "deployment contract"), p)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -858,14 +863,47 @@ def onnx_session(path: str | os.PathLike, threads: int = 1) -> Any:
     """An onnxruntime CPU session with ``threads`` non-spinning threads.
 
     A spinning ORT thread pool (the default) starves a simulator running in the same process.
+
+    Raises:
+        ExportFormatError: the file is missing, empty, or onnxruntime cannot load it
+            (truncated, not ONNX, ...).
+
     """
     import onnxruntime as ort
 
+    p = check_file(path, "ONNX model")
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return ort.InferenceSession(os.fspath(path), options, providers=["CPUExecutionProvider"])
+    try:
+        return ort.InferenceSession(os.fspath(p), options, providers=["CPUExecutionProvider"])
+    except Exception as err:  # onnxruntime's load errors share no base class below Exception
+        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ExportFormatError(p, f"onnxruntime cannot load this ONNX model ({reason})") from err
+
+
+def _check_session_contract(session: Any, path: Path, contract: dict[str, Any]) -> None:
+    """The contract embedded in an ONNX file is the export folder's ``contract.json``."""
+    text = session.get_modelmeta().custom_metadata_map.get(METADATA_KEY)
+    if text is None:
+        raise ExportFormatError(
+            path, f"no {METADATA_KEY!r} metadata entry (truncated, or not written by export_onnx)"
+        )
+    if parse_contract(text, path, f"its {METADATA_KEY!r} metadata entry: ") != contract:
+        problem = f"its contract differs from {CONTRACT_FILE} beside it (different exports?)"
+        raise ExportFormatError(path, problem)
+
+
+def _open_export(folder: Path) -> tuple[dict[str, Any], Any, Any]:
+    """The contract and the policy and observation sessions of an export folder, checked."""
+    contract = load_contract(folder)
+    sessions = []
+    for name in (POLICY_FILE, OBSERVATION_FILE):
+        session = onnx_session(folder / name)
+        _check_session_contract(session, folder / name, contract)
+        sessions.append(session)
+    return contract, sessions[0], sessions[1]
 
 
 @torch.no_grad()
@@ -879,12 +917,16 @@ def evaluate_onnx(
     whole deployed chain is exercised. Episodes are counted as
     :func:`diffaero_envs.learners.evaluate_policy` counts them (each env contributes its first
     ``⌈episodes / N⌉``), so both give the same numbers for the same policy and seed.
+
+    Raises:
+        ExportFormatError: a file of the export is missing or invalid (see
+            :func:`load_contract`, :func:`onnx_session`), or an ONNX file's embedded contract
+            is missing or differs from ``contract.json`` (files of different exports).
+
     """
     folder = Path(path)
     folder = folder if folder.is_dir() else folder.parent
-    contract = load_contract(folder)
-    policy = onnx_session(folder / POLICY_FILE)
-    observation = onnx_session(folder / OBSERVATION_FILE)
+    contract, policy, observation = _open_export(folder)
     core = _core(env)
     obs, _ = env.reset(seed=seed)
     n = int(core.num_envs)

@@ -32,11 +32,14 @@ import numpy as np
 import torch
 
 from diffaero_envs.export import racing
-from diffaero_envs.export.onnx import ExportError, _core, _inner_task
+from diffaero_envs.export.errors import ExportError, ExportFormatError
+from diffaero_envs.export.files import check_file
+from diffaero_envs.export.onnx import _core, _inner_task
 from diffaero_envs.scene.gates import BAR_THICKNESS, gate_boxes
 
 SDF_VERSION = "1.9"
 PLANE_EXTENT = 1000.0  # m, visual size of the ground and ceiling planes
+SDF_HINT = "write it again with diffaero_envs.export.export_scene_sdf(env, env_index, path)"
 
 __all__ = ["export_scene_sdf", "read_scene_sdf"]
 
@@ -186,19 +189,92 @@ def export_scene_sdf(env: Any, env_index: int, path: str | os.PathLike) -> Path:
     return out
 
 
+def _floats(el: ET.Element, tag: str, n: int, default: str | None = None) -> np.ndarray:
+    """The ``n`` finite numbers of child ``tag`` of ``el`` (``ValueError`` naming the tag)."""
+    text = el.findtext(tag, default)
+    if text is None:
+        raise ValueError(f"no <{tag}>")
+    try:
+        values = np.array([float(v) for v in text.split()])
+    except ValueError:
+        raise ValueError(f"<{tag}> {text.strip()!r} is not {n} numbers") from None
+    if values.shape != (n,) or not np.isfinite(values).all():
+        raise ValueError(f"<{tag}> {text.strip()!r} is not {n} finite numbers")
+    return values
+
+
 def _read_gate(model: ET.Element, pose: np.ndarray, out: dict[str, list[Any]]) -> None:
     """Append one ``gate_k`` model: its pose, opening and its bars' world boxes."""
+    links = model.findall("link")
+    if not links:
+        raise ValueError("a gate without bars (no <link>)")
     out["gate_pos"].append(pose[:3])
     out["gate_yaw"].append(pose[5])
     rot = _rotmat(*pose[3:6])
-    for link in model.findall("link"):
-        local = np.array([float(v) for v in link.findtext("pose", "0 0 0 0 0 0").split()])
-        size = np.array([float(v) for v in link.findtext("visual/geometry/box/size").split()])
+    for link in links:
+        local = _floats(link, "pose", 6, "0 0 0 0 0 0")
+        size = _floats(link, "visual/geometry/box/size", 3)
         out["gate_bar_center"].append(pose[:3] + rot @ local[:3])
         out["gate_bar_half"].append(0.5 * size)
         out["gate_bar_rot"].append(rot @ _rotmat(*local[3:6]))
     # the bars' long side is opening·√2 + thickness (scene.gates.gate_boxes)
     out["gate_opening"].append((size[1] - BAR_THICKNESS) / math.sqrt(2.0))
+
+
+def _read_primitive(kind: str, model: ET.Element, pose: np.ndarray, out: dict[str, list]) -> None:
+    """Append one ``sphere_k``, ``box_k`` or ``cylinder_k`` model."""
+    shape = f"link/visual/geometry/{kind}"
+    if kind == "sphere":
+        out["sphere_center"].append(pose[:3])
+        out["sphere_radius"].append(float(_floats(model, f"{shape}/radius", 1)[0]))
+    elif kind == "box":
+        out["box_center"].append(pose[:3])
+        out["box_half"].append(0.5 * _floats(model, f"{shape}/size", 3))
+        out["box_rot"].append(_rotmat(*pose[3:6]))
+    else:
+        out["cyl_center"].append(pose[:3])
+        out["cyl_radius"].append(float(_floats(model, f"{shape}/radius", 1)[0]))
+        out["cyl_half_height"].append(0.5 * float(_floats(model, f"{shape}/length", 1)[0]))
+
+
+_PREFIX = {"sphere": "sphere", "box": "box", "cylinder": "cyl", "gate": "gate"}
+
+
+def _read_model(model: ET.Element, out: dict[str, list], result: dict[str, Any]) -> None:
+    """One ``<model>`` of an exported world into ``out`` (lists) or ``result`` (planes, markers)."""
+    name = model.get("name", "")
+    pose = _floats(model, "pose", 6, "0 0 0 0 0 0")
+    kind, _, index = name.rpartition("_")
+    if name == "ground_plane":
+        result["ground_z"] = pose[2]
+    elif name == "ceiling":
+        result["ceiling_z"] = pose[2]
+    elif name in ("start_marker", "target_marker"):
+        result[name.split("_")[0]] = pose[:3]
+    elif kind in _PREFIX:
+        if not index.isdigit():
+            raise ValueError(f"the index {index!r} after {kind}_ is not a storage index")
+        out[f"{_PREFIX[kind]}_index"].append(int(index))
+        if kind == "gate":
+            _read_gate(model, pose, out)
+        else:
+            _read_primitive(kind, model, pose, out)
+
+
+def _world(path: Path) -> ET.Element:
+    """The ``<world>`` of an SDF file, or :class:`ExportFormatError`."""
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as err:
+        raise ExportFormatError(
+            path, f"not well-formed XML, so not an SDF world (truncated? {err})", SDF_HINT
+        ) from err
+    if root.tag != "sdf":
+        raise ExportFormatError(path, f"the root element is <{root.tag}>, not <sdf>", SDF_HINT)
+    world = root.find("world")
+    if world is None:
+        raise ExportFormatError(path, "the <sdf> element has no <world>", SDF_HINT)
+    return world
 
 
 def read_scene_sdf(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -212,10 +288,15 @@ def read_scene_sdf(path: str | os.PathLike) -> dict[str, np.ndarray]:
     ``gate_index [G]`` (track order), ``gate_pos [G, 3]``, ``gate_yaw [G]``, ``gate_opening
     [G]`` and the world boxes of their bars ``gate_bar_center``, ``gate_bar_half [4G, 3]``,
     ``gate_bar_rot [4G, 3, 3]`` (gate-major, as :func:`~diffaero_envs.scene.gates.gate_boxes`).
+    Models with other names are ignored.
+
+    Raises:
+        ExportFormatError: the file is missing, empty, not well-formed XML, not an SDF world,
+            has no start or target marker, or a model lacks a field or has a malformed one.
+
     """
-    world = ET.parse(path).getroot().find("world")
-    if world is None:
-        raise ValueError(f"{path} has no <world>")
+    p = check_file(path, "SDF world", SDF_HINT)
+    world = _world(p)
     out: dict[str, list[Any]] = {k: [] for k in (
         "sphere_index", "sphere_center", "sphere_radius", "box_index", "box_center", "box_half",
         "box_rot", "cyl_index", "cyl_center", "cyl_radius", "cyl_half_height", "gate_index",
@@ -223,33 +304,14 @@ def read_scene_sdf(path: str | os.PathLike) -> dict[str, np.ndarray]:
         "gate_bar_rot")}  # fmt: skip
     result: dict[str, Any] = {"ground_z": -math.inf, "ceiling_z": math.inf}
     for model in world.findall("model"):
-        name = model.get("name", "")
-        pose = np.array([float(v) for v in model.findtext("pose", "0 0 0 0 0 0").split()])
-        shape = model.find("link/visual/geometry")[0]
-        kind, _, index = name.rpartition("_")
-        if name == "ground_plane":
-            result["ground_z"] = pose[2]
-        elif name == "ceiling":
-            result["ceiling_z"] = pose[2]
-        elif name in ("start_marker", "target_marker"):
-            result[name.split("_")[0]] = pose[:3]
-        elif kind == "gate":
-            out["gate_index"].append(int(index))
-            _read_gate(model, pose, out)
-        elif kind == "sphere":
-            out["sphere_index"].append(int(index))
-            out["sphere_center"].append(pose[:3])
-            out["sphere_radius"].append(float(shape.findtext("radius")))
-        elif kind == "box":
-            out["box_index"].append(int(index))
-            out["box_center"].append(pose[:3])
-            out["box_half"].append([0.5 * float(v) for v in shape.findtext("size").split()])
-            out["box_rot"].append(_rotmat(*pose[3:6]))
-        elif kind == "cylinder":
-            out["cyl_index"].append(int(index))
-            out["cyl_center"].append(pose[:3])
-            out["cyl_radius"].append(float(shape.findtext("radius")))
-            out["cyl_half_height"].append(0.5 * float(shape.findtext("length")))
+        try:
+            _read_model(model, out, result)
+        except ValueError as err:
+            raise ExportFormatError(p, f"model {model.get('name', '')!r}: {err}", SDF_HINT) from err
+    missing = [m for m in ("start", "target") if m not in result]
+    if missing:
+        names = " and ".join(f"{m}_marker" for m in missing)
+        raise ExportFormatError(p, f"no {names} model (not written by export_scene_sdf?)", SDF_HINT)
     shapes = {"center": (0, 3), "half": (0, 3), "rot": (0, 3, 3), "pos": (0, 3)}
     for k, v in out.items():
         empty = shapes.get(k.rsplit("_", 1)[1], (0,))
