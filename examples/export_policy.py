@@ -5,10 +5,10 @@ then runs the exported chain (observation.onnx -> policy.onnx -> physical comman
 against the simulator and prints its success rate next to the PyTorch policy's on the same
 seeds. The env options must be those the checkpoint was trained with.
 
-    python examples/train_bptt.py --num-envs 256 --steps 1e6 --save bptt.pt
-    python examples/export_policy.py --checkpoint bptt.pt --out exported/
+    python examples/train_bptt.py --num-envs 256 --steps 1e6 --save runs/bptt.pt
+    python examples/export_policy.py --checkpoint runs/bptt.pt      # writes runs/exported/
     python examples/export_policy.py --env DiffAero/ObstacleAvoidance-v0 --train-steps 0
-    python examples/export_policy.py --env DiffAero/Racing-v0 --train-steps 0 --sdf race.sdf
+    python examples/export_policy.py --env DiffAero/Racing-v0 --train-steps 0 --sdf runs/race.sdf
     python examples/export_policy.py --env DiffAero/RacingDepth-v0 --dynamics quad --train-steps 0
 
 Without ``--checkpoint`` a BPTT policy is trained for ``--train-steps`` env steps first (0: an
@@ -48,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--dynamics", default="pmc", choices=DYNAMICS)
     p.add_argument("--sensor", default=None, choices=SENSORS, help="exteroceptive sensor")
-    p.add_argument("--out", default="exported", help="output folder")
+    p.add_argument("--out", default="runs/exported", help="output folder")
     p.add_argument("--sdf", default=None, help="also write env 0's scene as an SDF world here")
     p.add_argument("--episodes", type=int, default=64, help="evaluation episodes")
     p.add_argument("--num-envs", type=int, default=32, help="envs of the evaluation")

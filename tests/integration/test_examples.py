@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import importlib.util
 import subprocess
 import sys
@@ -27,6 +28,42 @@ def test_script_help(script: Path) -> None:
     )
     assert out.returncode == 0, out.stderr
     assert "usage" in out.stdout.lower()
+
+
+# options that name where an example writes; their defaults must lie under the ignored runs/
+OUTPUT_OPTIONS = {"--out", "--output", "--logdir", "--save", "--sdf", "--checkpoint-dir"}
+
+
+def _output_defaults(path: Path) -> list[tuple[str, object]]:
+    """``(option, default)`` of every ``add_argument`` of an output option in ``path``."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if not (isinstance(node, ast.Call) and getattr(node.func, "attr", "") == "add_argument"):
+            continue
+        names = {a.value for a in node.args if isinstance(a, ast.Constant)}
+        for kw in node.keywords:
+            if (
+                kw.arg == "default"
+                and names & OUTPUT_OPTIONS
+                and isinstance(kw.value, ast.Constant)
+            ):
+                found.append((sorted(names & OUTPUT_OPTIONS)[0], kw.value.value))
+    return found
+
+
+@pytest.mark.parametrize("script", sorted((ROOT / "examples").glob("*.py")), ids=lambda p: p.name)
+def test_example_outputs_default_under_runs(script: Path) -> None:
+    """Run from a checkout, no example writes outside runs/ (which .gitignore ignores)."""
+    for option, default in _output_defaults(script):
+        if default is not None:
+            assert Path(str(default)).parts[0] == "runs", (option, default)
+    assert "runs/" in (ROOT / ".gitignore").read_text().split()
+
+
+def test_export_policy_writes_under_runs_by_default() -> None:
+    example = _load(ROOT / "examples" / "export_policy.py")
+    args = example.build_parser().parse_args([])
+    assert Path(args.out) == Path("runs/exported") and args.sdf is None
 
 
 def test_fps_benchmark_smoke(tmp_path: Path) -> None:
