@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -23,6 +24,7 @@ import diffaero_envs  # noqa: E402,F401
 from diffaero_envs.dynamics.point_mass import point_mass_attitude  # noqa: E402
 from diffaero_envs.export import (  # noqa: E402
     ExportError,
+    ExportFormatError,
     evaluate_onnx,
     export_onnx,
     export_scene_sdf,
@@ -32,10 +34,21 @@ from diffaero_envs.export import (  # noqa: E402
     read_scene_sdf,
     world_to_action_frame,
 )
+from diffaero_envs.export.onnx import METADATA_KEY  # noqa: E402
 from diffaero_envs.learners import evaluate_policy  # noqa: E402
 from diffaero_envs.learners.networks import Actor, Network, Normalizer  # noqa: E402
 
-TOL = 1e-5
+EPS32 = float(torch.finfo(torch.float32).eps)
+# onnxruntime (MLAS kernels) and torch (ATen's AVX-512, AVX2 or plain "default" kernels)
+# compute the same float32 graphs with different SIMD widths, FMA contraction and summation
+# orders, so they agree to rounding, not to the bit. An output's rounding error is a few
+# float32 ulps of the magnitude it is computed from: ~1 for tanh / GRU values, the action
+# bounds (up to ~40 m/s^2) for physical commands, where a fixed 1e-5 is only ~2 ulps. The worst
+# seen, on AVX2 and with ATEN_CPU_CAPABILITY=default, is ~10 ulps of that magnitude (the CNN's
+# long dot products). 128 ulps (1.5e-5 relative) leaves ~12x headroom for other CPUs and is
+# still ~1000x below the errors of real bugs (a wrong frame, slice, bound or a missing tanh).
+ULPS = 128
+RTOL = ULPS * EPS32
 HIDDEN = 32  # GRU width of the test networks (SPEC default 512; the width is a parameter)
 
 # arch -> (env id, env kwargs, encoder, stochastic)
@@ -132,6 +145,14 @@ class Exported:
             outs.append(h.unsqueeze(0))
         return [o.numpy() for o in outs]
 
+    def action_bound(self, inputs: dict[str, np.ndarray]) -> float:
+        """The largest physical action bound: the magnitude commands are computed from."""
+        if self.point_mass:
+            lo, hi = inputs["min_action"], inputs["max_action"]
+        else:
+            lo, hi = self.env.core.action_low.numpy(), self.env.core.action_high.numpy()
+        return float(max(np.abs(lo).max(), np.abs(hi).max()))
+
     def random_inputs(self, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """Random inputs of ``policy.onnx`` at batch size ``batch``."""
         out: dict[str, np.ndarray] = {}
@@ -183,18 +204,27 @@ def exported(root: Path):
     _CACHE.clear()
 
 
-def _max_err(a: list[np.ndarray], b: list[np.ndarray]) -> float:
-    assert len(a) == len(b)
-    return max(float(np.abs(x - y).max()) for x, y in zip(a, b, strict=True))
+def assert_float32_close(actual: Any, expected: Any, scale: float = 1.0, what: str = "") -> None:
+    """``|actual - expected| <= RTOL * (|expected| + m)``, ``m = max(1, scale, max |expected|)``.
+
+    ``scale``: the magnitude the values are computed from when it exceeds the values'
+    own (a small command from large action bounds).
+    """
+    e = torch.as_tensor(np.asarray(expected))
+    magnitude = max(1.0, float(scale), float(e.abs().max()))
+    torch.testing.assert_close(
+        torch.as_tensor(np.asarray(actual)), e, rtol=RTOL, atol=RTOL * magnitude,
+        msg=lambda m: f"{what} (atol = {ULPS} ulps of {magnitude:.3g}): {m}",
+    )  # fmt: skip
 
 
-def _max_scaled_err(a: list[np.ndarray], b: list[np.ndarray]) -> float:
-    """Max abs error, relative where an output exceeds 1 (physical commands reach ~40 m/s^2,
-    where 1e-5 absolute is a few float32 ulps)."""
-    assert len(a) == len(b)
-    return max(
-        float((np.abs(x - y) / np.maximum(1.0, np.abs(y))).max()) for x, y in zip(a, b, strict=True)
-    )
+def assert_outputs_close(ex: Exported, inputs: dict, actual: list, expected: list) -> None:
+    """All policy outputs of ``ex``; commands (and their norm) scaled by the action bounds."""
+    assert len(actual) == len(expected)
+    commands = {0, 2} if ex.point_mass else {0}  # action, acc_norm; not quat_wxyz_cmd, hidden
+    bound = ex.action_bound(inputs)
+    for i, (a, e) in enumerate(zip(actual, expected, strict=True)):
+        assert_float32_close(a, e, bound if i in commands else 1.0, f"{ex.arch} output {i}")
 
 
 @pytest.mark.parametrize("arch", list(CASES))
@@ -205,7 +235,7 @@ def test_random_inputs_match_pytorch(exported, arch: str) -> None:
         for _ in range(64 // batch if not ex.recurrent else 4):
             inputs = ex.random_inputs(batch, rng)
             if not ex.recurrent:
-                assert _max_err(ex.policy.run(None, inputs), ex.reference(inputs)) <= TOL
+                assert_outputs_close(ex, inputs, ex.policy.run(None, inputs), ex.reference(inputs))
                 continue
             hidden = np.zeros((1, batch, HIDDEN), np.float32)
             hidden_ref = hidden.copy()
@@ -213,7 +243,7 @@ def test_random_inputs_match_pytorch(exported, arch: str) -> None:
                 step = ex.random_inputs(batch, rng)
                 out = ex.policy.run(None, {**step, "hidden_in": hidden})
                 ref = ex.reference({**step, "hidden_in": hidden_ref})
-                assert _max_err(out, ref) <= TOL
+                assert_outputs_close(ex, step, out, ref)
                 hidden, hidden_ref = out[-1], ref[-1]
 
 
@@ -228,11 +258,11 @@ def test_real_observations_match_pytorch_and_env(exported, arch: str) -> None:
     for _ in range(12):
         state = obs["state"] if isinstance(obs, dict) else obs
         obs_onnx = ex.observation.run(None, observation_inputs(env))[0]
-        assert np.abs(obs_onnx - state.numpy()).max() <= TOL
+        assert_float32_close(obs_onnx, state.numpy(), what=f"{arch} observation")
         inputs = policy_inputs(env, obs, hidden)
         out = ex.policy.run(None, inputs)
         ref = ex.reference({**inputs, **({"hidden_in": hidden_ref} if ex.recurrent else {})})
-        assert _max_scaled_err(out, ref) <= TOL
+        assert_outputs_close(ex, inputs, out, ref)
         if ex.recurrent:
             hidden, hidden_ref = out[-1], ref[-1]
         # the exported command is the env's physical action of the PyTorch policy
@@ -245,7 +275,8 @@ def test_real_observations_match_pytorch_and_env(exported, arch: str) -> None:
             else:
                 a = ex.actor(obs)
         u = env.core.rescale_action(a)
-        assert (world_to_action_frame(env, out[0]) - u).abs().max() <= 1e-4
+        bound = ex.action_bound(inputs)
+        assert_float32_close(world_to_action_frame(env, out[0]), u, bound, f"{arch} command")
         noisy = (a + 0.3 * torch.randn(a.shape, generator=gen)).clamp(-1, 1)
         obs, *_ = env.step(noisy)
 
@@ -297,6 +328,24 @@ def test_contract_round_trips_and_matches_env(exported, arch: str) -> None:
         assert [o["name"] for o in io["outputs"]] == [o.name for o in sess.get_outputs()]
         for spec, actual in zip(io["inputs"], sess.get_inputs(), strict=True):
             assert spec["shape"] == actual.shape
+
+
+def test_truncated_export_is_rejected(exported, tmp_path: Path) -> None:
+    """Cuts of a real policy.onnx: in the weights, just before the metadata, inside it."""
+    import shutil
+
+    ex = exported("mlp")
+    data = ex.paths["policy"].read_bytes()
+    meta = data.index(METADATA_KEY.encode())  # metadata_props: written after the graph
+    for name in ("observation.onnx", "contract.json"):
+        shutil.copy(ex.paths[name.split(".")[0]], tmp_path / name)
+    path = tmp_path / "policy.onnx"
+    # meta - 5: the entry's field tag, length and key header; ORT loads that cut
+    for cut in (16, len(data) // 2, meta - 5, len(data) - 1):
+        path.write_bytes(data[:cut])
+        for load in (load_contract, lambda p: evaluate_onnx(p.parent, ex.env, episodes=1)):
+            with pytest.raises(ExportFormatError, match="policy.onnx: .*export_policy.py"):
+                load(path)
 
 
 class Controller(nn.Module):

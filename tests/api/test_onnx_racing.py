@@ -38,7 +38,12 @@ from diffaero_envs.learners import evaluate_policy  # noqa: E402
 from diffaero_envs.scene.gates import gate_boxes  # noqa: E402
 from diffaero_envs.scene.obstacles import rotation_zyx  # noqa: E402
 
-TOL = 1e-5
+# onnxruntime's float32 graph against the float64 SPEC formulas: rounding error is a few
+# float32 ulps of each entry's magnitude (the worst seen is ~2 ulps; asin near the ±80° pitch
+# limit amplifies by ~6). 128 ulps (1.5e-5 relative) leaves headroom for other CPUs' kernels
+# and is ~1000x below a real bug (a wrong frame, sign or angle convention). As test_onnx.ULPS.
+RTOL = 128 * float(np.finfo(np.float32).eps)
+GROUPS = [(0, 3), (3, 6), (6, 9), (9, 12), (12, 13)]  # layout entries: their own magnitudes
 ANGLES = [6, 7, 8, 12]  # rpy_g and the next gate's yaw offset: compared modulo 2π
 ENV_KW = dict(randomize=False, max_time=4.0)
 
@@ -141,9 +146,14 @@ def test_racing_observation_matches_spec_on_random_inputs(deployed) -> None:
             out = observation.run(None, x)[0]
             ref = _spec_observation(x)
             assert out.shape == (batch, 13)
-            err = np.abs(out - ref)
-            err[:, ANGLES] = np.abs(_wrap(out[:, ANGLES] - ref[:, ANGLES]))  # the ±π cut
-            assert (err / np.maximum(1.0, np.abs(ref))).max() <= TOL
+            got = out.astype(np.float64)
+            got[:, ANGLES] = ref[:, ANGLES] + _wrap(got[:, ANGLES] - ref[:, ANGLES])  # ±π cut
+            for a, b in GROUPS:
+                magnitude = max(1.0, float(np.abs(ref[:, a:b]).max()))
+                torch.testing.assert_close(
+                    torch.from_numpy(got[:, a:b]), torch.from_numpy(ref[:, a:b]),
+                    rtol=RTOL, atol=RTOL * magnitude, msg=lambda m, a=a: f"obs[{a}:]: {m}",
+                )  # fmt: skip
 
 
 def test_racing_contract_describes_gate_inputs(deployed) -> None:
