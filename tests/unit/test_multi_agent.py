@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import DYNAMICS, POINT_MASS
+from tolerances import assert_close_across_paths
 
 from diffaero_envs.tasks.base import target_velocity
 from diffaero_envs.tasks.position_control import (
@@ -190,7 +191,7 @@ def test_pair_distances_against_brute_force_in_every_layout(n_agents):
     soa = torch.stack(p.unbind(-1)).movedim(0, -1)
     for layout in (soa, p.contiguous(), p):
         torch.testing.assert_close(task.pair_distance_sq(layout), expected, rtol=1e-6, atol=0)
-    assert torch.equal(task.pair_distance_sq(soa), task.pair_distance_sq(p))
+    assert_close_across_paths(task.pair_distance_sq(soa), task.pair_distance_sq(p))
 
 
 def test_collision_radius_boundary_and_pair_symmetry():

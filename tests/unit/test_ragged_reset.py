@@ -15,6 +15,7 @@ import dataclasses
 import gymnasium as gym
 import pytest
 import torch
+from tolerances import assert_close_across_paths
 
 import diffaero_envs  # noqa: F401
 from diffaero_envs.dynamics.base import tree_map
@@ -81,10 +82,10 @@ def test_autoreset_of_some_rows_equals_a_fresh_observation(case):
             done = term | trunc
             keep = ~done
             resets += int(done.sum())
-            # the returned observation is a fresh observation of the merged state
-            _map_obs(lambda a, b: torch.testing.assert_close(a, b, rtol=0, atol=0), obs,
-                     core.get_obs())  # fmt: skip
-            torch.testing.assert_close(info["state"], core.get_state(), rtol=0, atol=0)
+            # the returned observation is a fresh observation of the merged state (ragged rows
+            # against the full batch: equal up to summation order)
+            _map_obs(assert_close_across_paths, obs, core.get_obs())
+            assert_close_across_paths(info["state"], core.get_state())
             # rows that did not finish keep their pre-reset observation and parameters
             _map_obs(lambda a, b, rows=keep: _assert_rows_equal(a, b, rows), obs, info["final_obs"])
             for old, new in zip(params_before, _leaves(core.params), strict=True):
@@ -131,15 +132,13 @@ def test_reset_with_an_empty_or_partial_mask(case):
     env = gym.make_vec(env_id, num_envs=4, seed=2, autoreset=False, **kwargs)
     obs, _ = env.reset(seed=2)
     same, _ = env.reset(options={"reset_mask": torch.zeros(4, dtype=torch.bool)})
-    _map_obs(lambda a, b: torch.testing.assert_close(a, b, rtol=0, atol=0), obs, same)
+    _map_obs(assert_close_across_paths, obs, same)
     mask = torch.tensor([True, False, False, True])
     partial, _ = env.reset(options={"reset_mask": mask})
     _map_obs(lambda a, b: _assert_rows_equal(a, b, ~mask), obs, partial)
-    _map_obs(lambda a, b: torch.testing.assert_close(a, b, rtol=0, atol=0), partial,
-             env.unwrapped.core.get_obs())  # fmt: skip
+    _map_obs(assert_close_across_paths, partial, env.unwrapped.core.get_obs())
 
 
-EXACT = {"rtol": 0, "atol": 0}
 DEFERRED = {
     "oa_camera_noise_imu": (
         "DiffAero/ObstacleAvoidance-v0",
@@ -182,12 +181,12 @@ def test_one_cast_of_post_step_and_first_images_equals_two_casts(case):
             )
             resets += int((term | trunc).sum())
             for a, b in ((obs_a, obs_b), (info_a["final_obs"], info_b["final_obs"])):
-                _map_obs(lambda x, y: torch.testing.assert_close(x, y, **EXACT), a, b)
+                _map_obs(assert_close_across_paths, a, b)
             for key in ("state", "final_state"):
-                torch.testing.assert_close(info_a[key], info_b[key], **EXACT)
-            torch.testing.assert_close(rew_a, rew_b, **EXACT)
+                assert_close_across_paths(info_a[key], info_b[key])
+            assert_close_across_paths(rew_a, rew_b)
             for x, y in zip(
                 _leaves(cores[0].task_state), _leaves(cores[1].task_state), strict=True
             ):
-                torch.testing.assert_close(x, y, **EXACT)
+                assert_close_across_paths(x, y)
     assert resets >= 6

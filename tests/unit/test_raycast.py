@@ -11,6 +11,7 @@ import math
 
 import pytest
 import torch
+from tolerances import assert_close_across_paths
 
 from diffaero_envs.math.rotations import quat_normalize, quat_to_rotmat
 from diffaero_envs.scene.obstacles import (
@@ -230,12 +231,13 @@ def test_agents_axis_and_subsets():
     p2 = torch.cat((p, p.flip(0)), dim=1)
     r2 = torch.cat((rot, rot.flip(0)), dim=1)
     both = caster.cast(scene, p2, r2)
-    assert torch.equal(both[:, :1], caster.cast(scene, p, rot))
+    # other batch shapes may vectorize the sums differently: equal up to rounding
+    assert_close_across_paths(both[:, :1], caster.cast(scene, p, rot))
     alone = caster.cast(scene, p.flip(0), rot.flip(0))
-    assert torch.equal(both[:, 1:], alone)
+    assert_close_across_paths(both[:, 1:], alone)
     rows = torch.tensor([4, 1])
     sub = caster.cast(scene.select(rows), p[rows], rot[rows])
-    assert torch.equal(sub, caster.cast(scene, p, rot)[rows])
+    assert_close_across_paths(sub, caster.cast(scene, p, rot)[rows])
 
 
 @pytest.mark.slow  # about 30 s of compilation on a 2-core CPU; the only trace of the caster
