@@ -8,6 +8,10 @@ Host synchronisations (DESIGN.md section 5), each marked ``# host sync`` where i
 action finiteness check (off with ``check_actions=False``; compiled steps compute it in their
 graph and read one flag) and, in eager mode, one ``nonzero`` per step that gathers the finished
 rows (the reset then costs those rows only; none when no env finished).
+
+Rows whose state, observation or reward became non-finite are terminated in the step that
+produced them (:func:`guard_nonfinite`) and marked in ``info["nonfinite"]``; the flag read of
+the next step's action check also reads them, and warns once (:class:`NonFiniteReport`).
 """
 
 from __future__ import annotations
@@ -22,12 +26,16 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from diffaero_envs.core.allocator import check_num_envs_fit
 from diffaero_envs.core.config import EnvConfig
 from diffaero_envs.core.validation import (
+    NonFiniteReport,
     non_finite_action,
     non_finite_rows,
     validate_action,
+    validate_device,
     validate_reset_mask,
+    validate_seed,
 )
 from diffaero_envs.dynamics import make_dynamics
 from diffaero_envs.dynamics.base import tree_detach, tree_map, tree_put, tree_take, tree_where
@@ -162,7 +170,13 @@ class BatchedEnv:
         self.device = config.torch_device
         self.dtype = config.torch_dtype
         self.num_envs = int(config.num_envs)
+        validate_device(self.device)
+        validate_seed(config.seed)
         self.model = make_dynamics(config.dynamics, config.dynamics_config())
+        if self.num_envs > 1:  # before the task: some tasks allocate per env (scenes)
+            check_num_envs_fit(
+                self.num_envs, bytes_per_env(task_cls, config, self.model), self.device
+            )
         self.task = task_cls(config, self.model, self.device, self.dtype)
         # after the whole constructor chain: a subclass may replace its parent's weight table
         self.task.loss_weights = self.task.overridden_loss_weights(self.task.loss_weights)
@@ -187,6 +201,9 @@ class BatchedEnv:
         )
         self.generator.manual_seed(seed)
         self._seed = seed
+        self._nonfinite = NonFiniteReport(self.num_envs)
+        # what compiled steps read while nothing is pending (same metadata: no recompile)
+        self._finite_rows = torch.zeros(self.num_envs, dtype=self.dtype, device=self.device)
         # compiled steps check action finiteness in their graph, unless the task draws per-step
         # noise before the step (the check must come before the env changes)
         self._check_in_graph = (
@@ -215,8 +232,7 @@ class BatchedEnv:
             if options.get("reset_mask") is not None:
                 mask = validate_reset_mask(options["reset_mask"], self.num_envs, self.device)
         if seed is not None:
-            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-                raise TypeError(f"seed must be an int, got {seed!r}")
+            validate_seed(seed)
             self.generator.manual_seed(int(seed))
             self._seed = int(seed)
             self.task.on_reseed()
@@ -229,8 +245,9 @@ class BatchedEnv:
         Returns ``(obs, reward, terminated, truncated, info)`` per DESIGN.md section 4.
         """
         a = validate_action(
-            action, self._action_shape(), self.device, self.dtype, self._checks_eagerly
-        )
+            action, self._action_shape(), self.device, self.dtype, self._checks_eagerly,
+            self._nonfinite,
+        )  # fmt: skip
         if not self.multi_agent:
             a = a.unsqueeze(1)
         return self._advance(a, normalized=True)
@@ -238,8 +255,9 @@ class BatchedEnv:
     def step_physical(self, action: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
         """Step with a physical action (model units, no rescaling or clipping); benchmark parity."""
         u = validate_action(
-            action, self._action_shape(), self.device, self.dtype, self._checks_eagerly
-        )
+            action, self._action_shape(), self.device, self.dtype, self._checks_eagerly,
+            self._nonfinite,
+        )  # fmt: skip
         if not self.multi_agent:
             u = u.unsqueeze(1)
         return self._advance(u, normalized=False)
@@ -413,24 +431,31 @@ class BatchedEnv:
         keyed_noise = self._keyed_noise
 
         def fused_step(
-            state, params, task_state, counters, action, noise_state, bounds, normalized, check
-        ):
+            state, params, task_state, counters, action, noise_state, bounds, normalized,
+            pending, check,
+        ):  # fmt: skip
             """Transition and the masked reset in one graph: no host sync (``compile=True``).
 
             ``action`` is normalized (clipped and rescaled here) if ``normalized``, else
-            physical; ``check`` adds its finiteness flag to the outputs. The reset draws expand
-            from the next key of the env's splitmix64 stream ``noise_state`` ``[1]``.
+            physical; ``check`` adds its finiteness flag to the outputs, which also reads the
+            previous step's non-finite rows ``pending`` ``[N]`` (:class:`NonFiniteReport`).
+            The reset draws expand from the next key of the env's splitmix64 stream
+            ``noise_state`` ``[1]``.
 
             Renders twice (post-step images in ``evaluate``, first images in ``after_reset``):
             one shared cast of N + k views (dynamic) measured slower compiled than two.
             """
-            finite = torch.isfinite(action).all() if check else None
+            finite = None
+            if check:
+                finite = torch.isfinite(action).all() & torch.isfinite(pending.sum())
             u, a = physical_action(action, bounds, normalized, clip, with_action)
             noise_state = noise_state + GOLDEN  # splitmix64: one key per step
             key = mix(noise_state)
             state, t, outcome, final_obs, final_state = transition(
                 state, params, task_state, counters.step_count, u, a
             )
+            probe = nonfinite_probe(state, outcome, final_obs)
+            outcome, nonfinite = guard_nonfinite(outcome, probe)
             done = outcome.terminated | outcome.truncated
             team_reward = outcome.reward.sum(-1) if multi_agent else outcome.reward[:, 0]
             episode_return = counters.episode_return + team_reward
@@ -454,7 +479,7 @@ class BatchedEnv:
                 bounds = (lo, 0.5 * (hi - lo))
             step = _StepResult(
                 outcome, final_obs, final_state, obs, priv, done, team_reward, episode_return, t,
-                -outcome.loss, -outcome.loss.sum(-1) if multi_agent else None,
+                -outcome.loss, -outcome.loss.sum(-1) if multi_agent else None, nonfinite, probe,
             )  # fmt: skip
             public = public_step(step, multi_agent, obs_with_grad)
             # what the info dict reads besides `public` (fewer graph outputs to wrap)
@@ -503,6 +528,7 @@ class BatchedEnv:
         episode = {"return": step.episode_return, "length": step.length, "success": outcome.success}
         episode.update(outcome.episode_stats or {})  # task statistics, e.g. racing gates
         info = {
+            "nonfinite": step.nonfinite,
             "diff_reward": public.diff_reward,
             "state": public.state,
             "success": outcome.success,
@@ -532,6 +558,12 @@ class BatchedEnv:
         post, t, outcome = self._evolve(
             self.state, self.params, self.task_state, self.counters.step_count, u, not defer
         )
+        final_obs = None  # deferred images follow the reset; the state they show is checked
+        if not defer:
+            final_obs = self.task.observe(post, outcome.task_state, a_obs, cache=outcome.cache)
+        probe = nonfinite_probe(post, outcome, final_obs)
+        outcome, nonfinite = guard_nonfinite(outcome, probe)
+        self._nonfinite.note(probe)
         done = outcome.terminated | outcome.truncated
         team_reward = outcome.reward.sum(-1) if self.multi_agent else outcome.reward[:, 0]
         episode_return = self.counters.episode_return + team_reward
@@ -548,14 +580,14 @@ class BatchedEnv:
             reset = None if rows is None else (self.state, self.task_state, rows)
             post_ts, first_ts = self.task.render_images(post, post_ts, reset)
             self.task_state = post_ts if rows is None else first_ts
-        final_obs = self.task.observe(post, post_ts, a_obs, cache=outcome.cache)
+            final_obs = self.task.observe(post, post_ts, a_obs, cache=outcome.cache)
         final_state = self.task.privileged_state(post, post_ts)
         obs, priv = final_obs, final_state
         if rows is not None:
             obs, priv = self._first_observation(rows, new_rows, final_obs, final_state)
         return _StepResult(
             outcome, final_obs, final_state, obs, priv, done, team_reward, episode_return, t,
-            -outcome.loss, -outcome.loss.sum(-1) if self.multi_agent else None,
+            -outcome.loss, -outcome.loss.sum(-1) if self.multi_agent else None, nonfinite, probe,
         )  # fmt: skip
 
     def _advance_fused(self, action: Tensor, normalized: bool) -> tuple[_StepResult, _PublicStep]:
@@ -564,14 +596,20 @@ class BatchedEnv:
         Nothing of the env changes before the graph's finiteness flag was read.
         """
         check = self._check_in_graph
+        pending = self._nonfinite.pending
+        pending = self._finite_rows if pending is None else pending
         out = self._fused_step(
             self.state, self.params, self.task_state, self.counters, action, self._noise_state,
-            (self.action_low, self.action_scale), normalized, check,
+            (self.action_low, self.action_scale), normalized, pending, check,
         )  # fmt: skip
-        if check and not bool(out[6]):  # host sync: the finiteness check, outputs discarded
-            raise non_finite_action(non_finite_rows(action), self._action_shape(), self.dtype)
+        if check and not bool(out[6]):  # host sync: the finiteness check
+            rows = non_finite_rows(action)
+            if rows:  # outputs discarded
+                raise non_finite_action(rows, self._action_shape(), self.dtype)
+            self._nonfinite.report(non_finite_rows(pending))
         self.state, self.params, self.task_state, self.counters, bounds, self._noise_state = out[:6]
         self.action_low, self.action_scale = bounds
+        self._nonfinite.note(out[7].probe)
         return out[7], out[8]
 
     def _warm_caches(self) -> None:
@@ -863,3 +901,79 @@ class _StepResult(NamedTuple):
     length: Tensor  # [N] long, steps of the episode including this step
     diff_reward: Tensor  # [N, A], −loss, graph-carrying
     team_diff_reward: Tensor | None  # [N], summed over agents (multi-agent tasks)
+    nonfinite: Tensor  # [N] bool, rows with NaN or inf after the step (guard_nonfinite)
+    probe: Tensor  # [N], NaN in those rows, 0 elsewhere (nonfinite_probe)
+
+
+def tensor_leaves(tree: Any) -> list[Tensor]:
+    """The floating-point tensors of a tensor, dict, tuple or dataclass tree (``None`` skipped)."""
+    if isinstance(tree, Tensor):
+        return [tree] if tree.is_floating_point() else []
+    if isinstance(tree, dict):
+        values = list(tree.values())
+    elif isinstance(tree, (tuple, list)):
+        values = list(tree)
+    elif dataclasses.is_dataclass(tree):
+        values = [getattr(tree, f.name) for f in dataclasses.fields(tree)]
+    else:
+        return []
+    return [x for v in values for x in tensor_leaves(v)]
+
+
+def nonfinite_probe(state: Any, outcome: StepOutcome, obs: Obs | None) -> Tensor:
+    """``[N]``: NaN in the rows with NaN or inf in ``state``, reward, loss or ``obs``; else 0.
+
+    ``state`` is the post-step dynamics state. One concatenation of every ``[N, A, ...]`` leaf
+    and one reduction; ``x * 0`` is NaN exactly for NaN and ±inf (a plain sum could
+    overflow). Outside autograd: it steers no gradient.
+    """
+    with torch.no_grad():
+        leaves = tensor_leaves((state, outcome.reward, outcome.loss, obs))
+        parts = [_components(x) for x in leaves]
+        return (torch.cat(parts, dim=0) * 0.0).sum((0, 2))
+
+
+def _components(x: Tensor) -> Tensor:
+    """An ``[N, A, ...]`` tensor as a ``[k, N, A]`` view (``[N, A]``: k = 1).
+
+    Component-major, as the state's leaves are stored: the concatenation copies whole blocks.
+    """
+    if x.dim() == 2:
+        return x.unsqueeze(0)
+    return x.flatten(2).movedim(-1, 0)
+
+
+def guard_nonfinite(outcome: StepOutcome, probe: Tensor) -> tuple[StepOutcome, Tensor]:
+    """``outcome`` with the rows of ``probe`` that are NaN terminated, and those rows' mask ``[N]``.
+
+    Their reward and loss become 0 through a select (a product with a mask would keep NaN), so
+    they cannot poison a batch; finite rows keep their values and gradient paths.
+    """
+    bad = probe.isnan()
+    rows = bad.unsqueeze(1)  # against [N, A]
+    guarded = dataclasses.replace(
+        outcome,
+        terminated=outcome.terminated | bad,
+        truncated=outcome.truncated & ~bad,
+        reward=torch.where(rows, 0.0, outcome.reward),
+        loss=torch.where(rows, 0.0, outcome.loss),
+    )
+    return guarded, bad
+
+
+def bytes_per_env(task_cls: type[Task], config: EnvConfig, model: Any) -> int:
+    """An estimate from below of one env's memory, from a one-env probe of the task.
+
+    A step keeps about ten copies of a row's observation, privileged state and action alive
+    (the graph, reset rows, info); counting six keeps the estimate below every task's
+    measured use, so a batch that fits is never rejected.
+    """
+    probe = task_cls(
+        dataclasses.replace(config, num_envs=1), model, torch.device("cpu"), config.torch_dtype
+    )
+    bounds = probe.observation_bounds()
+    parts = bounds.values() if isinstance(bounds, dict) else [bounds]
+    n_agents = probe.n_agents
+    obs = sum(np.size(low) for low, _ in parts) * n_agents
+    values = obs + probe.state_dim + n_agents * model.action_dim
+    return 6 * values * config.torch_dtype.itemsize

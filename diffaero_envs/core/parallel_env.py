@@ -19,6 +19,7 @@ from torch import Tensor
 from diffaero_envs.core.batched_env import BatchedEnv
 from diffaero_envs.core.config import build_config
 from diffaero_envs.core.spaces import agent_action_space, agent_observation_space
+from diffaero_envs.core.validation import validate_seed
 from diffaero_envs.tasks.base import Task
 
 # info keys that describe the whole world; the batched view shares them between agents
@@ -32,6 +33,7 @@ _SHARED_INFO = (
     "episode",
     "_episode",
     "reset_mask",
+    "nonfinite",
 )
 
 
@@ -50,8 +52,9 @@ class DiffAeroParallelEnv(ParallelEnv):
     are per world): finished agents are removed from ``agents``, there is no autoreset, and
     ``step`` after the end raises (call ``reset``). ``max_cycles`` (settable) is the episode
     step limit. ``infos[agent]`` holds ``diff_reward`` and ``team_reward`` (floats),
-    ``success`` and ``reward_terms`` (floats per term). ``reset`` accepts and ignores
-    ``options`` (PettingZoo's tests pass arbitrary ones). Runs under ``torch.no_grad()``.
+    ``success``, ``nonfinite`` (bools) and ``reward_terms`` (floats per term). ``reset``
+    accepts and ignores ``options`` (PettingZoo's tests pass arbitrary ones). Runs under
+    ``torch.no_grad()``.
 
     **Batched extension** (``num_envs=N``): every value is a torch tensor with a leading env
     axis on the env device: observations ``[N, D]`` per agent (dict observations: a dict of
@@ -62,10 +65,11 @@ class DiffAeroParallelEnv(ParallelEnv):
     ``infos[agent]["final_obs"]`` (mask ``infos[agent]["_final_obs"]``, with gradient). Each
     ``infos[agent]`` also has ``diff_reward`` ``[N]`` (the differentiable reward, graph-connected
     through the shared dynamics) and ``reward_terms``; the world-level ``team_reward``,
-    ``team_diff_reward``, ``state``, ``final_state``, ``success``, ``episode`` and ``reset_mask``
-    are the same objects in every agent's info. ``state()`` is ``[N, S]``. ``reset(seed,
-    options={"reset_mask": m})`` resets the masked worlds only. Call :meth:`detach` between
-    differentiable rollouts; see :class:`BatchedEnv` for the full gradient contract.
+    ``team_diff_reward``, ``state``, ``final_state``, ``success``, ``episode``, ``reset_mask``
+    and ``nonfinite`` are the same objects in every agent's info. ``state()`` is ``[N, S]``.
+    ``reset(seed, options={"reset_mask": m})`` resets the masked worlds only. Call
+    :meth:`detach` between differentiable rollouts; see :class:`BatchedEnv` for the full
+    gradient contract.
 
     Args:
         task_cls: a multi-agent task class (``task_cls.multi_agent`` is True).
@@ -109,6 +113,8 @@ class DiffAeroParallelEnv(ParallelEnv):
                 )
             kwargs["autoreset"] = False
         kwargs.update(num_envs=1 if num_envs is None else num_envs, n_agents=n_agents)
+        if "seed" in kwargs:  # the one seed rule; numpy ints as Python ints
+            kwargs["seed"] = validate_seed(kwargs["seed"])
         if max_cycles is not None:
             kwargs["max_episode_steps"] = max_cycles
         self.core = BatchedEnv(task_cls, build_config(task_cls.config_cls, kwargs, env_id))
@@ -170,6 +176,7 @@ class DiffAeroParallelEnv(ParallelEnv):
         self, seed: int | None = None, options: dict | None = None
     ) -> tuple[dict[str, Any], dict[str, dict]]:
         """Start new episodes; ``seed`` re-seeds the env's generator."""
+        validate_seed(seed)
         if isinstance(seed, np.integer):
             seed = int(seed)
         if self.batched:
@@ -253,13 +260,14 @@ class DiffAeroParallelEnv(ParallelEnv):
         obs_np, rew = _world_numpy(obs), reward[0].tolist()
         diff, team = info["diff_reward"][0].tolist(), float(info["team_reward"][0])
         terms = {k: v[0].tolist() for k, v in info["reward_terms"].items()}
-        success = bool(info["success"][0])
+        success, nonfinite = bool(info["success"][0]), bool(info["nonfinite"][0])
         terminated, truncated = bool(term[0]), bool(trunc[0])
         infos = {
             a: {
                 "diff_reward": diff[i],
                 "team_reward": team,
                 "success": success,
+                "nonfinite": nonfinite,
                 "reward_terms": {k: v[i] for k, v in terms.items()},
             }
             for i, a in enumerate(agents)

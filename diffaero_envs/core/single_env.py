@@ -15,6 +15,7 @@ from diffaero_envs.core.spaces import (
     single_observation_space,
     single_state_space,
 )
+from diffaero_envs.core.validation import validate_seed
 from diffaero_envs.tasks.base import Task
 
 _FORCED = {"num_envs": 1, "device": "cpu", "autoreset": False}
@@ -25,7 +26,7 @@ class DiffAeroEnv(gym.Env):
 
     Episodes end with ``terminated`` or ``truncated``; call :meth:`reset` afterwards (no
     autoreset, as ``gym.Env`` expects). ``info`` holds numpy copies of the batched env's keys
-    (``diff_reward`` as a float, ``state``, ``success``, ``reward_terms``).
+    (``diff_reward`` as a float, ``state``, ``success``, ``nonfinite``, ``reward_terms``).
     """
 
     metadata = {"render_modes": []}
@@ -41,6 +42,8 @@ class DiffAeroEnv(gym.Env):
                     f"use gym.make_vec(id, num_envs=..., device=...) for batched or GPU envs"
                 )
             kwargs[key] = value
+        if "seed" in kwargs:  # the one seed rule; numpy ints as Python ints
+            kwargs["seed"] = validate_seed(kwargs["seed"])
         modes = list(task_cls.render_modes)
         if render_mode is not None and render_mode not in modes:
             raise ValueError(
@@ -64,6 +67,7 @@ class DiffAeroEnv(gym.Env):
         self, *, seed: int | None = None, options: dict | None = None
     ) -> tuple[np.ndarray, dict]:
         """Start a new episode; ``seed`` re-seeds both ``np_random`` and the torch generator."""
+        seed = validate_seed(seed)  # before Gymnasium's own check (gymnasium.error.Error)
         super().reset(seed=seed)
         if options:
             raise ValueError(
@@ -90,6 +94,7 @@ class DiffAeroEnv(gym.Env):
             "diff_reward": float(info["diff_reward"][0]),
             "state": _np(info["state"][0]),
             "success": bool(info["success"][0]),
+            "nonfinite": bool(info["nonfinite"][0]),
             "reward_terms": {k: float(v[0]) for k, v in info["reward_terms"].items()},
         }
         return _first(obs), float(reward[0]), term, trunc, out_info

@@ -1,4 +1,7 @@
-"""Input validation at the env boundary: actions and reset masks (DESIGN.md section 4, step 1).
+"""Input validation at the env boundary (DESIGN.md section 4, step 1), and non-finite rows.
+
+Actions, reset masks, seeds and devices are checked here; :class:`NonFiniteReport` warns about
+env rows whose state, observation or reward became non-finite.
 
 Every check runs before anything of the env changes, and every error says what was wrong, what
 was expected and, for non-finite actions, which env rows are affected.
@@ -6,11 +9,100 @@ was expected and, for non-finite actions, which env rows are affected.
 
 from __future__ import annotations
 
+import operator
+import warnings
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
+
+MAX_SEED = 2**64 - 1  # torch.Generator.manual_seed takes 64 bits
+
+
+def validate_seed(seed: Any) -> int | None:
+    """The one seed rule of every face: ``None``, or an int in ``[0, 2**64 - 1]``.
+
+    Python and numpy integers are accepted (returned as a Python int); ``bool``, floats and
+    strings raise ``TypeError``, integers out of range ``ValueError``.
+    """
+    if seed is None:
+        return None
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(
+            f"seed must be an int in [0, 2**64 - 1] or None, got {seed!r} ({type(seed).__name__})"
+        )
+    value = operator.index(seed)
+    if not 0 <= value <= MAX_SEED:
+        raise ValueError(f"seed must be an int in [0, 2**64 - 1] or None, got {value}")
+    return value
+
+
+def validate_device(device: torch.device) -> None:
+    """Fail with a clear ``ValueError`` for a CUDA or MPS device this torch build or machine lacks.
+
+    Without it torch fails later and elsewhere (e.g. "Cannot get CUDA generator without
+    ATen_cuda library", or an ``AssertionError`` from a tensor constructor).
+    """
+    name = str(device)
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            why = (
+                "this torch build has no CUDA support"
+                if torch.version.cuda is None
+                else "no CUDA device is visible (check the driver and CUDA_VISIBLE_DEVICES)"
+            )
+            raise ValueError(
+                f"device={name!r} was requested, but CUDA is not available: {why} "
+                f"(torch {torch.__version__}); use device='cpu'"
+            )
+        count = torch.cuda.device_count()
+        if device.index is not None and device.index >= count:
+            raise ValueError(
+                f"device={name!r} was requested, but only {count} CUDA device(s) are visible "
+                f"(cuda:0 to cuda:{count - 1})"
+            )
+    elif device.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(
+            f"device={name!r} was requested, but MPS is not available on this machine; "
+            "use device='cpu'"
+        )
+
+
+class NonFiniteReport:
+    """Env rows a step found non-finite, warned about once per env at the next flag read.
+
+    A step stores its per-row probe in :attr:`pending` (``[N]``: NaN in the rows whose state,
+    observation or reward became non-finite, 0 in the others). The next action finiteness
+    check adds ``pending.sum()`` to the flag it reads anyway, so the report needs no host sync
+    of its own; it fires one step late. After the one warning nothing is pending any more.
+    """
+
+    def __init__(self, num_envs: int) -> None:
+        self.num_envs = num_envs
+        self.pending: Tensor | None = None
+        self.warned = False
+
+    def note(self, probe: Tensor) -> None:
+        """Keep the probe of the latest step (until the one warning was given)."""
+        if not self.warned:
+            self.pending = probe
+
+    def report(self, rows: list[int]) -> None:
+        """Warn about the rows ``rows`` (once per env; no rows: nothing to say)."""
+        if not rows or self.warned:
+            return
+        self.warned, self.pending = True, None
+        shown = rows[:10] + (["..."] if len(rows) > 10 else [])
+        warnings.warn(
+            f"env rows {shown} ({len(rows)} of {self.num_envs}) became non-finite at the last "
+            "step (NaN or inf in the state, observation or reward): they were terminated "
+            "(and reset, with autoreset), their reward and diff_reward set to 0, and "
+            'info["nonfinite"] marks them. Check the actions (step_physical takes them '
+            "unscaled) and the dynamics parameters. This warning is shown once per env.",
+            RuntimeWarning,
+            stacklevel=5,
+        )
 
 
 def validate_action(
@@ -19,13 +111,15 @@ def validate_action(
     device: torch.device,
     dtype: torch.dtype,
     check_finite: bool = True,
+    nonfinite: NonFiniteReport | None = None,
 ) -> Tensor:
     """Return ``action`` as a ``dtype`` tensor on ``device`` of exactly ``shape``.
 
     Accepts floating-point torch tensors (on the env device) and floating-point numpy arrays
     (or nested lists of floats). Raises ``TypeError`` for integer, bool, complex, string or
     ``None`` actions and for tensors on another device; ``ValueError`` for a wrong shape or
-    non-finite values.
+    non-finite values. The finiteness check also reads the rows ``nonfinite`` holds from the
+    env's last step, and reports them (:class:`NonFiniteReport`).
     """
     if action is None:
         raise TypeError(f"action is None; pass a float tensor or array of shape {shape}")
@@ -56,10 +150,16 @@ def validate_action(
         )
     if tensor.dtype != dtype:  # check after the cast: float64 beyond float32's range -> inf
         tensor = tensor.to(dtype)
-    if check_finite and not bool(torch.isfinite(tensor.sum())):  # host sync: finiteness check
+    if not check_finite:
+        return tensor
+    pending = None if nonfinite is None else nonfinite.pending
+    flag = tensor.sum() if pending is None else tensor.sum() + pending.sum()
+    if not bool(torch.isfinite(flag)):  # host sync: the finiteness check
         rows = non_finite_rows(tensor)  # a finite action's sum may still overflow to inf
         if rows:
             raise non_finite_action(rows, shape, dtype)
+        if pending is not None:
+            nonfinite.report(non_finite_rows(pending))
     return tensor
 
 

@@ -18,6 +18,7 @@ from diffaero_envs.core.spaces import (
     single_observation_space,
     single_state_space,
 )
+from diffaero_envs.core.validation import validate_seed
 from diffaero_envs.tasks.base import Task
 
 
@@ -58,6 +59,8 @@ class DiffAeroVectorEnv(VectorEnv):
                 f"use None{' or one of ' + str(modes) if modes else ''}"
             )
         kwargs.setdefault("num_envs", 1)
+        if "seed" in kwargs:  # the one seed rule; numpy ints as Python ints
+            kwargs["seed"] = validate_seed(kwargs["seed"])
         config = build_config(task_cls.config_cls, kwargs, env_id)
         self.core = BatchedEnv(task_cls, config)
         self.num_envs = self.core.num_envs
@@ -84,6 +87,7 @@ class DiffAeroVectorEnv(VectorEnv):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Tensor, dict]:
         """Reset all envs (or ``options["reset_mask"]``); ``seed`` re-seeds the generator."""
+        validate_seed(seed)  # before Gymnasium's own check, which raises gymnasium.error.Error
         if isinstance(seed, np.integer):
             seed = int(seed)
         super().reset(seed=seed)

@@ -76,9 +76,10 @@ def test_non_finite_check_can_be_disabled():
     env.reset(seed=0)
     action = torch.zeros(env.action_space.shape)
     action[1, 2] = float("nan")
-    obs = env.step(action)[0]  # no error: the check is off
-    assert torch.isnan(obs[1]).any()
-    assert torch.isfinite(obs[[0, 2, 3]]).all()  # rows stay independent
+    obs, _, terminated, _, info = env.step(action)  # no error: the check is off
+    assert torch.isnan(info["final_obs"][1]).any()  # the row went non-finite
+    assert info["nonfinite"].tolist() == [False, True, False, False]  # rows stay independent
+    assert terminated[1] and torch.isfinite(obs).all()  # ... and row 1 was reset
 
 
 @pytest.mark.parametrize(
@@ -163,9 +164,8 @@ def test_bad_reset_mask(env, mask, exc, match):
 def test_bad_reset_arguments(env):
     mask = np.ones(N, dtype=bool)
     rejects(env, ValueError, "reset_mask", lambda: env.reset(options={"mask": mask}))
-    for seed in ("0", 1.5, True, -1):  # Gymnasium's own seed check may answer first
-        bad_seed = (TypeError, ValueError, gym.error.Error)
-        rejects(env, bad_seed, "(?i)seed", lambda seed=seed: env.reset(seed=seed))
+    for seed, exc in (("0", TypeError), (1.5, TypeError), (True, TypeError), (-1, ValueError)):
+        rejects(env, exc, "seed", lambda seed=seed: env.reset(seed=seed))
 
 
 # ----------------------------------------------------------------------------------------------
