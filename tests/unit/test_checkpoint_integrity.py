@@ -13,11 +13,13 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import queue
 import random
 import signal
 import stat
 import subprocess
 import sys
+import threading
 import time
 import warnings
 from argparse import Namespace
@@ -344,19 +346,32 @@ def _signal_when(cmd: list[str], ready: str, sig: int, cwd: Path) -> tuple[int, 
         stderr=subprocess.STDOUT,
         text=True,
     )
-    lines = []
+    lines: queue.Queue[str | None] = queue.Queue()
+    reader = threading.Thread(target=lambda: [*map(lines.put, proc.stdout), lines.put(None)])
+    reader.start()
+    out, deadline = [], time.monotonic() + 120
     try:
-        for line in proc.stdout:
-            lines.append(line)
+        while time.monotonic() < deadline:
+            try:
+                line = lines.get(timeout=1.0)
+            except queue.Empty:
+                continue
+            if line is None:
+                break
+            out.append(line)
             if ready in line:
                 time.sleep(1.0)
                 proc.send_signal(sig)
+                proc.wait(timeout=120)
                 break
-        rest, _ = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
-    return proc.returncode, "".join(lines) + rest
+            proc.wait()
+        reader.join(timeout=10)
+    while not lines.empty():
+        out.append(lines.get() or "")
+    return proc.returncode, "".join(out)
 
 
 def test_train_shac_saves_its_checkpoint_on_sigint(tmp_path: Path) -> None:
