@@ -313,6 +313,15 @@ class Learner:
                 same episodes. A learner restored with :meth:`load` resets on its first call,
                 so it repeats exactly the updates of the saved learner after :meth:`reset`.
 
+        Training stops between two updates (never inside one) when a
+        :class:`~diffaero_envs.learners.signals.StopRequest` is active and a signal arrived;
+        without one, a first Ctrl-C is deferred to the end of the current update and then
+        raised as ``KeyboardInterrupt``, so the learner can still be saved.
+
+        Raises:
+            NonFiniteGradientError: ``nonfinite_patience`` updates in a row had a non-finite
+                gradient or loss.
+
         """
         if reset or (reset is None and self._obs is None):
             self.reset()

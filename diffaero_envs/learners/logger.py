@@ -70,7 +70,14 @@ class TrainLogger:
 
     """
 
-    SHOWN = ("episode/success", "episode/return", "actor_loss", "critic_loss", "fps")
+    SHOWN = (
+        "episode/success",
+        "episode/return",
+        "actor_loss",
+        "critic_loss",
+        "fps",
+        "nonfinite_updates",  # only present when updates were skipped
+    )
 
     def __init__(
         self,
