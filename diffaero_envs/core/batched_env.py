@@ -203,7 +203,9 @@ class BatchedEnv:
         self._seed = seed
         self._nonfinite = NonFiniteReport(self.num_envs)
         # what compiled steps read while nothing is pending (same metadata: no recompile)
-        self._finite_rows = torch.zeros(self.num_envs, dtype=self.dtype, device=self.device)
+        self._finite_rows = None
+        if config.compile:
+            self._finite_rows = torch.zeros(self.num_envs, dtype=self.dtype, device=self.device)
         # compiled steps check action finiteness in their graph, unless the task draws per-step
         # noise before the step (the check must come before the env changes)
         self._check_in_graph = (
@@ -431,8 +433,8 @@ class BatchedEnv:
         keyed_noise = self._keyed_noise
 
         def fused_step(
-            state, params, task_state, counters, action, noise_state, bounds, normalized,
-            pending, check,
+            state, params, task_state, counters, action, noise_state, bounds, normalized, check,
+            pending=None,
         ):  # fmt: skip
             """Transition and the masked reset in one graph: no host sync (``compile=True``).
 
@@ -447,7 +449,9 @@ class BatchedEnv:
             """
             finite = None
             if check:
-                finite = torch.isfinite(action).all() & torch.isfinite(pending.sum())
+                finite = torch.isfinite(action).all()
+                if pending is not None:
+                    finite = finite & torch.isfinite(pending.sum())
             u, a = physical_action(action, bounds, normalized, clip, with_action)
             noise_state = noise_state + GOLDEN  # splitmix64: one key per step
             key = mix(noise_state)
@@ -600,7 +604,7 @@ class BatchedEnv:
         pending = self._finite_rows if pending is None else pending
         out = self._fused_step(
             self.state, self.params, self.task_state, self.counters, action, self._noise_state,
-            (self.action_low, self.action_scale), normalized, pending, check,
+            (self.action_low, self.action_scale), normalized, check, pending,
         )  # fmt: skip
         if check and not bool(out[6]):  # host sync: the finiteness check
             rows = non_finite_rows(action)
@@ -938,9 +942,9 @@ def _components(x: Tensor) -> Tensor:
 
     Component-major, as the state's leaves are stored: the concatenation copies whole blocks.
     """
-    if x.dim() == 2:
-        return x.unsqueeze(0)
-    return x.flatten(2).movedim(-1, 0)
+    if x.dim() == 3:
+        return x.permute(2, 0, 1)
+    return x.unsqueeze(0) if x.dim() == 2 else x.flatten(2).permute(2, 0, 1)
 
 
 def guard_nonfinite(outcome: StepOutcome, probe: Tensor) -> tuple[StepOutcome, Tensor]:
