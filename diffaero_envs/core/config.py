@@ -20,6 +20,7 @@ from typing import Any, TypeVar
 import numpy as np
 import torch
 
+from diffaero_envs.core.validation import validate_seed
 from diffaero_envs.dynamics.base import DynamicsConfig, is_number
 from diffaero_envs.sensors.imu import ImuConfig
 
@@ -96,8 +97,7 @@ class EnvConfig:
             _check_int(self, "max_episode_steps", 1)
         else:
             _check_time_limit(self)
-        if self.seed is not None and not isinstance(self.seed, int):
-            raise TypeError(f"seed must be an int or None, got {type(self.seed).__name__}")
+        object.__setattr__(self, "seed", validate_seed(self.seed))  # the one seed rule
         ImuConfig.from_env(self)  # validates the imu_* values
         _check_weights(self, "loss_weights")
         if self.dynamics_params is not None and not isinstance(self.dynamics_params, Mapping):

@@ -99,7 +99,9 @@ def test_one_world_view_values_and_episode_end():
         assert len(set(term.values())) == 1 and len(set(trunc.values())) == 1
         team = infos["drone_0"]["team_reward"]
         assert team == pytest.approx(sum(rew.values()), rel=1e-5, abs=1e-5)
-        assert set(infos["drone_0"]) == {"diff_reward", "team_reward", "success", "reward_terms"}
+        assert set(infos["drone_0"]) == {
+            "diff_reward", "team_reward", "success", "nonfinite", "reward_terms"
+        }  # fmt: skip
         assert env.state_space.contains(env.state())
     assert any(term.values()) or any(trunc.values())
     with pytest.raises(RuntimeError, match="reset"):

@@ -139,7 +139,6 @@ SEED_LAYERS = {
     "parallel reset": lambda seed: _pz().reset(seed=seed),
     "parallel one-world reset": lambda seed: _pz(None).reset(seed=seed),
 }
-CONFIG_TYPED = {"BatchedEnv(seed=)"}  # EnvConfig takes Python ints only (numpy: TypeError)
 
 
 @pytest.mark.parametrize("layer", SEED_LAYERS)
@@ -148,17 +147,12 @@ def test_bad_seeds_give_one_error_in_every_layer(layer, seed, exc):
     with pytest.raises((ValueError, TypeError)) as err:
         SEED_LAYERS[layer](seed)
     assert type(err.value) is exc, err.value
-    if layer in CONFIG_TYPED and not isinstance(seed, int):
-        assert "seed" in str(err.value)  # EnvConfig's own type check answers first
-        return
     assert str(err.value).startswith("seed must be an int in [0, 2**64 - 1] or None")
 
 
 @pytest.mark.parametrize("layer", SEED_LAYERS)
 @pytest.mark.parametrize("seed", GOOD_SEEDS, ids=repr)
 def test_good_seeds_are_accepted_in_every_layer(layer, seed):
-    if layer in CONFIG_TYPED and not isinstance(seed, int):
-        pytest.skip("EnvConfig(seed=) takes a Python int (core/config.py)")
     SEED_LAYERS[layer](seed)
 
 
