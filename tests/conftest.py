@@ -18,6 +18,13 @@ DYNAMICS = ["pmc", "pmd", "quad", "simple_quad"]
 POINT_MASS = ("pmc", "pmd")
 
 
+def pytest_configure(config):
+    """One torch thread per pytest-xdist worker: the workers already use every core, and
+    intra-op threads on top of them would oversubscribe it."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        torch.set_num_threads(1)
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _sb3_log_dir(tmp_path_factory):
     """SB3 models made without a log folder create ``$TMPDIR/SB3-<date>`` each (hundreds per

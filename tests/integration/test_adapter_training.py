@@ -1,7 +1,7 @@
 """Short PPO trainings through each adapter raise PositionControl's success rate.
 
 Each library trains through its example (``examples/train_<lib>_ppo.py``, ``reward_preset="rl"``)
-for a fixed number of env steps, capped at 60 s of training on one CPU thread, and the
+for a fixed number of env steps on one CPU thread (a generous time cap only guards a hang), and the
 deterministic policy is evaluated on the first episode of 128 fresh envs before and after. The
 untrained policy never succeeds (0 %); each short training must reach at least 50 % (on an idle
 2-core CPU they reach 90-100 %; ``benchmarks/learning_rl.py`` records the full curves).
@@ -16,9 +16,10 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-# Training seconds per library: TorchRL's PPO collects ~13 k env-steps/s on the 2-core CI CPU,
-# so 60 s stopped it at ~0.77 M of its 1.2 M steps, right at the success threshold.
-MAX_TRAIN_S = {"sb3": 60.0, "rsl_rl": 60.0, "torchrl": 100.0}
+# A safety cap only: the budgets below are in env-steps, so what a run learns does not depend on
+# the host's speed (a wall-clock budget stopped TorchRL's PPO short of its steps on a busy CPU,
+# below the success threshold). Each run takes 20-130 s on one core of the 2-core CI CPU.
+MAX_TRAIN_S = {"sb3": 600.0, "rsl_rl": 600.0, "torchrl": 600.0}
 MIN_SUCCESS_GAIN = 0.5  # required success-rate improvement (the untrained policy: 0)
 
 # Fixed step budgets (about 20-90 s of training on an idle 2-core CPU), stopped early once the

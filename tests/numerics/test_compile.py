@@ -217,7 +217,7 @@ def test_compiled_multi_agent_steps_match_eager_values_and_gradients():
             "DiffAero/MultiAgentPositionControl-v0",
             num_envs=5,
             n_agents=3,
-            dynamics="quad",
+            dynamics="pmc",  # the gather operator is under test; the quad graph compiles far longer
             seed=2,
             compile=c,
             dtype="float64",

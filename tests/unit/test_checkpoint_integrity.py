@@ -293,6 +293,15 @@ def test_a_learner_stopped_inside_an_update_refuses_to_save(tmp_path: Path) -> N
     assert not (tmp_path / "x.pt").exists()
 
 
+@pytest.fixture
+def python_sigint():
+    """Python's own SIGINT handler for the test (pytest-xdist workers ignore SIGINT)."""
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
+
+
+@pytest.mark.usefixtures("python_sigint")
 def test_ctrl_c_inside_an_update_is_raised_at_the_iteration_boundary(tmp_path: Path) -> None:
     learner = _shac()
     _fail_in_critic_update(learner, 2, lambda: os.kill(os.getpid(), signal.SIGINT))
@@ -304,6 +313,7 @@ def test_ctrl_c_inside_an_update_is_raised_at_the_iteration_boundary(tmp_path: P
     assert resumed.iteration == 2
 
 
+@pytest.mark.usefixtures("python_sigint")
 def test_a_stop_request_ends_learn_at_a_boundary() -> None:
     learner = _shac()
     _fail_in_critic_update(learner, 3, lambda: os.kill(os.getpid(), signal.SIGINT))
@@ -322,6 +332,7 @@ def _load_example_common():
     return module
 
 
+@pytest.mark.usefixtures("python_sigint")
 def test_rl_examples_stop_on_a_signal_and_report_it() -> None:
     common = _load_example_common()
     args = Namespace(time_budget=None, target_success=None, target_streak=2, no_progress=True)
