@@ -48,8 +48,10 @@ def test_readme_shape() -> None:
     assert {lang for lang, _ in BLOCKS} <= {"python", "bash", "text"}, "untagged or unknown fence"
     assert TEXT.count("```") == 2 * len(BLOCKS), "a fence the pattern did not pair"
     assert len(PYTHON) >= 3 and len(BASH) >= 3
-    # the test command CI runs stays alone in its own block
-    assert "python -m pytest tests -q\n" in BASH
+    # the README's test command is the one CI runs
+    lines = "\n".join(BASH).splitlines()
+    (command,) = [line for line in lines if line.startswith("python -m pytest tests")]
+    assert command in (ROOT / ".ci" / "run").read_text().splitlines()
 
 
 def test_links_resolve() -> None:
