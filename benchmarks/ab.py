@@ -1,11 +1,11 @@
 """Interleaved A/B step throughput of two revisions: faster, slower or the same.
 
 Absolute env-steps/s move by 10-30 % on a shared host, so a before/after comparison of two
-separate benchmark runs says little. This script checks out revision A (default: ``HEAD~1``) in
-a temporary git worktree and times each point of ``benchmarks/fps.py`` (``--point``: one fresh
-process, best of ``--rounds`` rounds) alternately with A's code and with the working tree's
-(B), ``--pairs`` times, so both see the same load. It reports every pair's ratio B / A and their
-median per point.
+separate benchmark runs says little. This script checks out revision A (default: ``HEAD~1``) and
+B (``--head``; default: the working tree) in temporary git worktrees and times each point of
+``benchmarks/fps.py`` (``--point``: one fresh process, best of ``--rounds`` rounds) alternately
+with A's code and B's, ``--pairs`` times, so both see the same load. It reports every pair's
+ratio B / A and their median per point.
 
 Usage::
 
@@ -41,6 +41,15 @@ def machine_name() -> str:
     except OSError:
         pass
     return f"{os.uname().machine}, {os.cpu_count()} cores"
+
+
+def worktree(path: Path, rev: str) -> Path:
+    """A detached git worktree of ``rev`` at ``path``."""
+    subprocess.run(
+        ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), rev],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    return path
 
 
 def revision(tree: Path) -> str:
@@ -114,7 +123,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--base", default="HEAD~1", help="revision A (B: the working tree)")
+    parser.add_argument("--base", default="HEAD~1", help="revision A")
+    parser.add_argument("--head", default=None, help="revision B (default: the working tree)")
     parser.add_argument("--points", nargs="+", default=DEFAULT_POINTS, help="DYNAMICS:NUM_ENVS")
     parser.add_argument("--mode", default="random", choices=("random", "freefall"))
     parser.add_argument("--compile", action="store_true", help="compile=True in both")
@@ -127,19 +137,18 @@ def main() -> None:
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
-        base = Path(tmp) / "base"
-        subprocess.run(
-            ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(base), args.base],
-            check=True, capture_output=True,
-        )  # fmt: skip
+        base = worktree(Path(tmp) / "a", args.base)
+        head = ROOT if args.head is None else worktree(Path(tmp) / "b", args.head)
         try:
-            revs = {"a": revision(base), "b": revision(ROOT)}
-            print(f"A = {revs['a']}, B = {revs['b']} (working tree)", flush=True)
-            rows = compare(base, ROOT, args)
+            revs = {"a": revision(base), "b": revision(head)}
+            print(f"A = {revs['a']}, B = {revs['b']}", flush=True)
+            rows = compare(base, head, args)
         finally:
-            subprocess.run(
-                ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)], check=False
-            )
+            for tree in {base, head} - {ROOT}:
+                subprocess.run(
+                    ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)],
+                    check=False,
+                )
     options = {k: v for k, v in vars(args).items() if k != "name"}
     result = {"machine": machine_name(), "revisions": revs, "options": options, "points": rows}
     RESULTS.mkdir(exist_ok=True)
