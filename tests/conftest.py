@@ -25,6 +25,16 @@ def pytest_configure(config):
         torch.set_num_threads(1)
 
 
+@pytest.fixture
+def one_thread():
+    """One intra-op torch thread for the test (small tensors: threads only add OpenMP stalls on
+    a shared 2-core CPU), restored afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _sb3_log_dir(tmp_path_factory):
     """SB3 models made without a log folder create ``$TMPDIR/SB3-<date>`` each (hundreds per

@@ -33,13 +33,7 @@ ROOM = "DiffAero/ObstacleAvoidanceRoom-v0"
 SENSORS = ["camera", "lidar", "relpos"]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one intra-op thread avoids OpenMP stalls on a shared 2-core CPU."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make(env_id=OA, n=4, **kw):

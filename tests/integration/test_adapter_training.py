@@ -40,14 +40,6 @@ def _example(library: str):
     return module
 
 
-@pytest.fixture
-def one_thread():
-    """One torch thread (faster on a shared 2-core CPU), restored afterwards."""
-    before = torch.get_num_threads()
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.mark.parametrize("library", list(RUNS))
 def test_short_training_improves_success(library, tmp_path, one_thread):
     pytest.importorskip(LIBRARY_MODULE[library])

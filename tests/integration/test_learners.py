@@ -23,12 +23,7 @@ from diffaero_envs.testing.point_reach import PointReachEnv
 ENV_ID = "DiffAero/PositionControl-v0"
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _pc(num_envs: int, seed: int = 0, **kw):

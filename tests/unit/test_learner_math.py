@@ -39,12 +39,7 @@ C = 0.8  # the constant action
 B = math.atanh(C)  # the actor's output bias
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _toy_env() -> PointReachEnv:

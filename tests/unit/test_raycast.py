@@ -35,13 +35,7 @@ from diffaero_envs.sensors.raycast import (
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one intra-op thread avoids OpenMP stalls on a shared 2-core CPU."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make_scene(spheres=(), boxes=(), cylinders=(), ground=None, ceiling=None, n=1) -> Scene:

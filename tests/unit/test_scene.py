@@ -27,14 +27,7 @@ from diffaero_envs.scene.obstacles import (
     scene_noise_from_key,
 )
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one intra-op thread avoids OpenMP stalls on a shared 2-core CPU."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def episode(preset: str, n: int, seed: int = 0, randomize: bool = True):
