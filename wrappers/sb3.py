@@ -8,12 +8,17 @@ This is the package's one numpy boundary: observations leave as float32 arrays (
   the returned observation is already the first one of the next episode, SB3's same-step
   autoreset);
 * ``"TimeLimit.truncated"``: ``truncated and not terminated`` (SB3 bootstraps only then);
-* ``"episode"``: ``{"r": return, "l": length, "t": seconds since construction}`` (what SB3's
-  ``Monitor`` writes) and ``"is_success"``: the episode's success flag.
+* ``"episode"``: ``{"r": return, "l": length, "t": seconds}``, written by SB3's own
+  ``VecMonitor`` and ``"is_success"``: the episode's success flag.
 
-Because the adapter writes Monitor's episode statistics itself, from the env's own undiscounted
-rewards (below any ``VecNormalize``), ``env_is_wrapped(Monitor)`` answers ``True``, so
-``evaluate_policy`` reads them and does not warn.
+:class:`Sb3VecEnv` **is** a ``VecMonitor`` over the slots adapter :class:`Sb3SlotsVecEnv`, so the
+episode statistics take SB3's own path: they count the undiscounted rewards below any
+``VecNormalize``, ``model.ep_info_buffer`` fills, ``evaluate_policy`` reads them without warning,
+and a user's own ``VecMonitor(Sb3VecEnv(vec))`` does not warn either (no slot claims to be
+wrapped in a ``Monitor``; the outer monitor recounts the same episodes).
+
+``render_mode="rgb_array"`` on the vector env gives ``get_images()``/``render()`` (one frame per
+world, tiled by SB3), e.g. for SB3's ``VecVideoRecorder``.
 
 Every step runs under ``torch.no_grad()``, so no autograd graph grows across SB3 rollouts; the env
 is detached once at construction. Install the library with ``pip install "diffaero-envs[sb3]"``.
@@ -21,7 +26,6 @@ is detached once at construction. Install the library with ``pip install "diffae
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -39,9 +43,10 @@ _vec_env = require(
 _monitor = require("stable_baselines3.common.monitor", "sb3", "diffaero_envs.wrappers.sb3")
 
 VecEnv = _vec_env.VecEnv
+VecMonitor = _vec_env.VecMonitor
 VecEnvIndices = None | int | Sequence[int]
 
-__all__ = ["BatchedSlotsVecEnv", "Sb3VecEnv"]
+__all__ = ["BatchedSlotsVecEnv", "Sb3SlotsVecEnv", "Sb3VecEnv"]
 
 
 def float32_space(space: spaces.Space) -> spaces.Space:
@@ -122,22 +127,18 @@ class BatchedSlotsVecEnv(VecEnv):
         raise NotImplementedError("the batched env does not render images")
 
 
-class Sb3VecEnv(BatchedSlotsVecEnv):
-    """An SB3 ``VecEnv`` over a batched torch vector env with same-step autoreset.
+class Sb3SlotsVecEnv(BatchedSlotsVecEnv):
+    """The rows of a batched torch vector env with same-step autoreset as SB3 ``VecEnv`` slots.
 
     Args:
         env: a ``gym.make_vec("DiffAero/...", num_envs=N, device=...)`` env (any torch
             ``VectorEnv`` with ``AutoresetMode.SAME_STEP``, ``info["final_obs"]`` and
-            ``info["episode"]`` of this package's contract).
+            ``info["episode"]["success"]`` of this package's contract).
 
-    The ``num_envs`` SB3 slots are the rows of one batched env (see
-    :class:`BatchedSlotsVecEnv` for ``get_attr``/``set_attr``/``env_method``). ``seed(s)``
-    seeds the env's generator with ``s`` at the next ``reset()`` (one generator serves all rows).
-
-    Example::
-
-        vec = gym.make_vec("DiffAero/PositionControl-v0", num_envs=256, reward_preset="rl")
-        PPO("MlpPolicy", VecNormalize(Sb3VecEnv(vec))).learn(1_000_000)
+    It writes no ``info["episode"]`` (its :class:`Sb3VecEnv` monitor does) and tells SB3 that no
+    slot is ``Monitor``-wrapped. See :class:`BatchedSlotsVecEnv` for
+    ``get_attr``/``set_attr``/``env_method``; ``seed(s)`` seeds the env's generator with ``s``
+    at the next ``reset()`` (one generator serves all rows).
 
     """
 
@@ -157,9 +158,28 @@ class Sb3VecEnv(BatchedSlotsVecEnv):
             env.single_action_space,
         )
         self._actions: Tensor | None = None
-        self._t_start = time.time()
         if hasattr(env, "detach"):
             env.detach()  # a graph left by earlier differentiable use must not leak in
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        """False: no slot is wrapped (a ``VecMonitor`` above counts the episodes)."""
+        return [False for _ in self._get_indices(indices)]
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        """One ``[H, W, 3]`` uint8 frame per env (``render_mode="rgb_array"``).
+
+        A task whose renderer draws a single world (Racing) gives that one frame.
+
+        Raises:
+            RuntimeError: the vector env was built without ``render_mode="rgb_array"``.
+
+        """
+        if self.render_mode != "rgb_array":
+            raise RuntimeError(
+                "get_images() needs the vector env built with render_mode='rgb_array', "
+                f"got {self.render_mode!r}"
+            )
+        return list(render_all(self.env, self.num_envs))
 
     # -- reset and step --------------------------------------------------------------------------
     def reset(self) -> np.ndarray | dict[str, np.ndarray]:
@@ -184,31 +204,66 @@ class Sb3VecEnv(BatchedSlotsVecEnv):
         with torch.no_grad():
             obs, reward, terminated, truncated, info = self.env.step(self._actions)
         self._actions = None
-        episode = info["episode"]
         # One host transfer for every per-env scalar.
         packed = torch.stack(
             [
                 reward.to(torch.float32),
                 terminated.to(torch.float32),
                 truncated.to(torch.float32),
-                episode["return"].to(torch.float32),
-                episode["length"].to(torch.float32),
-                episode["success"].to(torch.float32),
+                info["episode"]["success"].to(torch.float32),
             ]
         ).cpu()
-        rew, term, trunc, ep_ret, ep_len, ep_succ = packed.numpy()
+        rew, term, trunc, success = packed.numpy()
         term, trunc = term > 0.5, trunc > 0.5
         dones = term | trunc
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         done_idx = np.flatnonzero(dones)
         if done_idx.size:
             final = to_numpy(info["final_obs"])
-            elapsed = round(time.time() - self._t_start, 6)
             for i in done_idx:
                 infos[i] = {
                     "terminal_observation": numpy_row(final, i),
                     "TimeLimit.truncated": bool(trunc[i] and not term[i]),
-                    "episode": {"r": float(ep_ret[i]), "l": int(ep_len[i]), "t": elapsed},
-                    "is_success": bool(ep_succ[i] > 0.5),
+                    "is_success": bool(success[i] > 0.5),
                 }
         return to_numpy(obs), rew.copy(), dones, infos
+
+
+class Sb3VecEnv(VecMonitor):
+    """An SB3 ``VecEnv`` over a batched torch vector env: SB3's ``VecMonitor`` over its slots.
+
+    Args:
+        env: a ``gym.make_vec("DiffAero/...", num_envs=N, device=...)`` env (see
+            :class:`Sb3SlotsVecEnv`).
+        filename: ``VecMonitor``'s optional CSV log of the episodes.
+        info_keywords: info keys ``VecMonitor`` copies into each episode record.
+
+    The ``num_envs`` SB3 slots are the rows of one batched env; attributes not found here
+    (``env``, ``device``, ``get_attr`` and the other plumbing) are the slots adapter's.
+
+    Example::
+
+        vec = gym.make_vec("DiffAero/PositionControl-v0", num_envs=256, reward_preset="rl")
+        PPO("MlpPolicy", VecNormalize(Sb3VecEnv(vec))).learn(1_000_000)
+
+    """
+
+    def __init__(
+        self, env: Any, filename: str | None = None, info_keywords: tuple[str, ...] = ()
+    ) -> None:
+        super().__init__(Sb3SlotsVecEnv(env), filename=filename, info_keywords=info_keywords)
+
+
+def render_all(env: Any, num_envs: int) -> tuple[np.ndarray, ...]:
+    """The vector env's ``render()`` with every world drawn (not only its first ``render_envs``)."""
+    if getattr(env, "render_envs", num_envs) >= num_envs:
+        return tuple(env.render())
+    own = vars(env).get("render_envs")  # an instance override, restored afterwards
+    env.render_envs = num_envs
+    try:
+        return tuple(env.render())
+    finally:
+        if own is None:
+            del env.render_envs  # back to the class default
+        else:
+            env.render_envs = own

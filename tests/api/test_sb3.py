@@ -14,7 +14,7 @@ pytest.importorskip("stable_baselines3")
 from stable_baselines3 import PPO, SAC  # noqa: E402
 from stable_baselines3.common.evaluation import evaluate_policy  # noqa: E402
 from stable_baselines3.common.monitor import Monitor  # noqa: E402
-from stable_baselines3.common.vec_env import VecEnv, VecNormalize  # noqa: E402
+from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize  # noqa: E402
 
 from diffaero_envs.wrappers.sb3 import Sb3VecEnv  # noqa: E402
 
@@ -94,8 +94,43 @@ def test_seed_reset_and_attribute_plumbing():
     with pytest.raises(ValueError, match="all of them"):
         env.set_attr("custom_flag", 1, indices=[0])
     assert env.env_method("get_state", indices=[0, 1])[0].shape == (6, 13)
-    assert env.env_is_wrapped(Monitor) == [True] * 6
+    assert env.env_is_wrapped(Monitor) == [False] * 6  # its own VecMonitor counts episodes
     assert env.env_is_wrapped(VecNormalize) == [False] * 6
+
+
+def test_vec_monitor_on_top_is_quiet_and_counts_the_env_episodes():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # "statistics will be overwritten" would fail the test
+        env = VecMonitor(_twins()[0])
+    _, raw = _twins()
+    env.reset()
+    raw.reset()
+    gen = torch.Generator().manual_seed(2)
+    episodes = 0
+    for _ in range(20):
+        actions = random_actions(6, 3, gen)
+        _, _, dones, infos = env.step(actions.numpy())
+        *_, info = raw.step(actions)
+        for i in np.flatnonzero(dones):
+            assert infos[i]["episode"]["l"] == int(info["episode"]["length"][i])
+            assert infos[i]["episode"]["r"] == pytest.approx(float(info["episode"]["return"][i]))
+            assert infos[i]["is_success"] == bool(info["episode"]["success"][i])
+            episodes += 1
+    assert episodes > 6
+
+
+def test_get_images_gives_one_frame_per_env():
+    env = Sb3VecEnv(make_vec(10, render_mode="rgb_array", **SHORT, seed=0))  # more than 8
+    env.reset()
+    images = env.get_images()
+    assert len(images) == 10
+    assert all(im.dtype == np.uint8 and im.shape == images[0].shape for im in images)
+    assert images[0].ndim == 3 and images[0].shape[2] == 3
+    assert not np.array_equal(images[0], images[9])  # each world's own chase camera
+    assert env.render().ndim == 3  # SB3 tiles them
+    assert len(env.env.render()) == env.env.render_envs  # the vector env's own default stays
+    with pytest.raises(RuntimeError, match="rgb_array"):
+        _twins()[0].get_images()
 
 
 def test_rejects_env_without_same_step_autoreset():
