@@ -26,8 +26,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from diffaero_envs.config import validate_seed
 from diffaero_envs.core.allocator import check_num_envs_fit
-from diffaero_envs.core.config import EnvConfig
 from diffaero_envs.core.validation import (
     NonFiniteReport,
     non_finite_action,
@@ -35,12 +35,12 @@ from diffaero_envs.core.validation import (
     validate_action,
     validate_device,
     validate_reset_mask,
-    validate_seed,
 )
 from diffaero_envs.dynamics import make_dynamics
 from diffaero_envs.dynamics.base import tree_detach, tree_map, tree_put, tree_take, tree_where
 from diffaero_envs.math.splitmix import GOLDEN, KeyedNoise, draw_keys, mix, row_axes
 from diffaero_envs.tasks.base import StepOutcome, Task
+from diffaero_envs.tasks.config import EnvConfig
 from diffaero_envs.tasks.with_imu import WithImu
 
 Obs = Tensor | dict[str, Tensor]

@@ -16,10 +16,9 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from torch import Tensor
 
+from diffaero_envs.config import build_config, validate_seed
 from diffaero_envs.core.batched_env import BatchedEnv
-from diffaero_envs.core.config import build_config
 from diffaero_envs.core.spaces import agent_action_space, agent_observation_space
-from diffaero_envs.core.validation import validate_seed
 from diffaero_envs.tasks.base import Task
 
 # info keys that describe the whole world; the batched view shares them between agents

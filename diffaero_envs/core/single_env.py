@@ -8,14 +8,13 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from diffaero_envs.config import build_config, validate_seed
 from diffaero_envs.core.batched_env import BatchedEnv
-from diffaero_envs.core.config import build_config
 from diffaero_envs.core.spaces import (
     single_action_space,
     single_observation_space,
     single_state_space,
 )
-from diffaero_envs.core.validation import validate_seed
 from diffaero_envs.tasks.base import Task
 
 _FORCED = {"num_envs": 1, "device": "cpu", "autoreset": False}

@@ -1,7 +1,8 @@
 """Input validation at the env boundary (DESIGN.md section 4, step 1), and non-finite rows.
 
-Actions, reset masks, seeds and devices are checked here; :class:`NonFiniteReport` warns about
-env rows whose state, observation or reward became non-finite.
+Actions, reset masks and devices are checked here (seeds by the one seed rule,
+:func:`diffaero_envs.config.validate_seed`); :class:`NonFiniteReport` warns about env rows whose
+state, observation or reward became non-finite.
 
 Every check runs before anything of the env changes, and every error says what was wrong, what
 was expected and, for non-finite actions, which env rows are affected.
@@ -9,33 +10,12 @@ was expected and, for non-finite actions, which env rows are affected.
 
 from __future__ import annotations
 
-import operator
 import warnings
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
-
-MAX_SEED = 2**64 - 1  # torch.Generator.manual_seed takes 64 bits
-
-
-def validate_seed(seed: Any) -> int | None:
-    """The one seed rule of every face: ``None``, or an int in ``[0, 2**64 - 1]``.
-
-    Python and numpy integers are accepted (returned as a Python int); ``bool``, floats and
-    strings raise ``TypeError``, integers out of range ``ValueError``.
-    """
-    if seed is None:
-        return None
-    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
-        raise TypeError(
-            f"seed must be an int in [0, 2**64 - 1] or None, got {seed!r} ({type(seed).__name__})"
-        )
-    value = operator.index(seed)
-    if not 0 <= value <= MAX_SEED:
-        raise ValueError(f"seed must be an int in [0, 2**64 - 1] or None, got {value}")
-    return value
 
 
 def validate_device(device: torch.device) -> None:

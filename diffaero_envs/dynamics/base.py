@@ -13,10 +13,10 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
-import numpy as np
 import torch
 from torch import Tensor
 
+from diffaero_envs.config import check_field_types, is_number
 from diffaero_envs.dynamics.stability import StiffMode, check_stiffness
 
 GRAVITY = 9.81  # m/s^2, world z-up: gravity vector (0, 0, -GRAVITY)
@@ -100,13 +100,6 @@ class ParamSpec:
         spec = dataclasses.replace(self, default=default, low=low, high=high)
         spec.check(name, value)
         return spec
-
-
-def is_number(value: Any) -> bool:
-    """A real number (Python or NumPy), not a bool."""
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
-        value, (bool, np.bool_)
-    )
 
 
 def apply_param_overrides(
@@ -343,8 +336,6 @@ class DynamicsConfig:
     rate_tau: float | None = None  # simple_quad: body-rate lag [s], 0 = off
 
     def __post_init__(self) -> None:
-        from diffaero_envs.core.config import check_field_types  # config imports this module
-
         check_field_types(self)
 
 

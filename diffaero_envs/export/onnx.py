@@ -50,6 +50,8 @@ from diffaero_envs.export.files import (
     read_onnx_contract,
     read_text,
 )
+from diffaero_envs.export.introspect import find_core as _core
+from diffaero_envs.export.introspect import inner_task as _inner_task
 from diffaero_envs.math.rotations import (
     quat_body_z,
     quat_yaw_cos_sin,
@@ -78,28 +80,6 @@ __all__ = [
 # ----------------------------------------------------------------------------------------------
 # env introspection
 # ----------------------------------------------------------------------------------------------
-def _core(env: Any) -> Any:
-    """The :class:`BatchedEnv` behind a vector env, a wrapper or the core itself."""
-    seen = env
-    for _ in range(16):
-        if hasattr(seen, "task") and hasattr(seen, "model") and hasattr(seen, "state"):
-            return seen
-        nxt = getattr(seen, "core", None) or getattr(seen, "env", None)
-        if nxt is None:
-            nxt = getattr(seen, "unwrapped", None)
-            if nxt is seen:
-                nxt = None
-        if nxt is None:
-            break
-        seen = nxt
-    raise ExportError(f"cannot find a diffaero_envs BatchedEnv inside {type(env).__name__}")
-
-
-def _inner_task(core: Any) -> Any:
-    task = core.task
-    return getattr(task, "inner", task)
-
-
 def _env_id(env: Any, core: Any) -> str:
     spec = getattr(env, "spec", None)
     if spec is not None and getattr(spec, "id", None):

@@ -34,7 +34,7 @@ import torch
 from diffaero_envs.export import racing
 from diffaero_envs.export.errors import ExportError, ExportFormatError
 from diffaero_envs.export.files import check_file
-from diffaero_envs.export.onnx import _core, _inner_task
+from diffaero_envs.export.introspect import find_core, inner_task
 from diffaero_envs.scene.gates import BAR_THICKNESS, gate_boxes
 
 SDF_VERSION = "1.9"
@@ -162,8 +162,8 @@ def export_scene_sdf(env: Any, env_index: int, path: str | os.PathLike) -> Path:
         ExportError: the task has no obstacle scene or gates, or ``env_index`` is out of range.
 
     """
-    core = _core(env)
-    task = _inner_task(core)
+    core = find_core(env)
+    task = inner_task(core)
     task_state = getattr(core.task_state, "inner", core.task_state)
     scene = getattr(task_state, "scene", None)
     if scene is None and not racing.is_racing(task):

@@ -473,11 +473,12 @@ def scene_noise_from_key(spec: SceneSpec, key: Tensor, dtype: torch.dtype) -> Te
     return torch.cat((u[:n_u], radius * torch.cos(angle), radius * torch.sin(angle)))
 
 
-def _pick(table: tuple[float, ...], index: Tensor, like: Tensor) -> Tensor:
+def table_lookup(table: tuple[float, ...], index: Tensor, like: Tensor) -> Tensor:
+    """``table[index]`` as a tensor of ``like``'s dtype and device."""
     return torch.tensor(table, dtype=like.dtype, device=like.device)[index]
 
 
-def _choices(u: Tensor, sizes: tuple[int, ...]) -> list[Tensor]:
+def uniform_choices(u: Tensor, sizes: tuple[int, ...]) -> list[Tensor]:
     """Independent uniform integer choices in ``range(s)`` for each s, from one uniform."""
     total = math.prod(sizes)
     idx = (u * total).long().clamp_(0, total - 1)
@@ -599,30 +600,30 @@ def sample_episode(
     u_b, pos = u[pos : pos + 5 * B].view(5, B, n_env).transpose(1, 2), pos + 5 * B
     u_c = u[pos : pos + 2 * C].view(2, C, n_env).transpose(1, 2)
     # Sizes from the discrete sets.
-    (ri,) = _choices(u_s[1], (len(spec.sphere_radii),))
-    s_rad = _pick(spec.sphere_radii, ri, start)
-    li, wi, hi_ = _choices(u_b[1], (len(spec.box_lengths),) * 2 + (len(spec.box_heights),))
+    (ri,) = uniform_choices(u_s[1], (len(spec.sphere_radii),))
+    s_rad = table_lookup(spec.sphere_radii, ri, start)
+    li, wi, hi_ = uniform_choices(u_b[1], (len(spec.box_lengths),) * 2 + (len(spec.box_heights),))
     b_half = 0.5 * stack_last(
         (
-            _pick(spec.box_lengths, li, start),
-            _pick(spec.box_lengths, wi, start),
-            _pick(spec.box_heights, hi_, start),
+            table_lookup(spec.box_lengths, li, start),
+            table_lookup(spec.box_lengths, wi, start),
+            table_lookup(spec.box_heights, hi_, start),
         )
     )
     tilt = math.radians(spec.box_tilt_deg)
     b_rot = rotation_zyx(
         (2.0 * u_b[2] - 1.0) * tilt, (2.0 * u_b[3] - 1.0) * tilt, (2.0 * u_b[4] - 1.0) * math.pi
     )
-    ci, chi = _choices(u_c[1], (len(spec.cylinder_radii), len(spec.cylinder_heights)))
-    c_rad = _pick(spec.cylinder_radii, ci, start)
-    c_hh = 0.5 * _pick(spec.cylinder_heights, chi, start)
+    ci, chi = uniform_choices(u_c[1], (len(spec.cylinder_radii), len(spec.cylinder_heights)))
+    c_rad = table_lookup(spec.cylinder_radii, ci, start)
+    c_hh = 0.5 * table_lookup(spec.cylinder_heights, chi, start)
     # Placement along the path, all random obstacles at once.
     tau = torch.cat((u_s[0], u_b[0], u_c[0]), dim=1)
     rho = torch.cat((s_rad, dot(b_half, b_half).sqrt(), (c_rad**2 + c_hh**2).sqrt()), dim=1)
     centre = place_along_path(spec, start, target, tau, normal, rho)
     s_c, b_c, c_c = centre.split((S, B, C), dim=1)
     if spec.room:
-        b_c, b_half, b_rot = _with_walls(b_c, b_half, b_rot, L, H)
+        b_c, b_half, b_rot = with_walls(b_c, b_half, b_rot, L, H)
     ground = -H
     ceiling = H if spec.room else torch.full_like(H, math.inf)
     scene = build_scene(s_c, s_rad, b_c, b_half, b_rot, c_c, c_rad, c_hh, ground, ceiling)
@@ -637,7 +638,7 @@ def sample_episode(
     return start, target, L, scene
 
 
-def _with_walls(
+def with_walls(
     centre: Tensor, half: Tensor, rot: Tensor, L: Tensor, H: Tensor
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Prepend the four room walls (axis-aligned, 0.1 m thick, spanning ±H) to the boxes."""

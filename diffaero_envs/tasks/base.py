@@ -14,9 +14,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from diffaero_envs.core.config import EnvConfig
 from diffaero_envs.dynamics.base import DynamicsModel, tree_where
 from diffaero_envs.math.rotations import quat_body_z, rotate_z_cs
+from diffaero_envs.tasks.config import EnvConfig
 
 NORM_EPS_SQ = 1e-12  # squared-norm floor: keeps d‖x‖/dx finite at x = 0
 

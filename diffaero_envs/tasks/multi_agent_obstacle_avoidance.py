@@ -27,15 +27,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from diffaero_envs.core.config import check_positive
+from diffaero_envs.config import check_positive
 from diffaero_envs.dynamics.base import DynamicsModel
 from diffaero_envs.math.rotations import cross, dot, rotate_z_cs, stack_last
 from diffaero_envs.scene.obstacles import (
     Scene,
     SceneSpec,
-    _choices,
-    _pick,
-    _with_walls,
     build_scene,
     hash_uniform,
     nearest_offsets,
@@ -44,6 +41,9 @@ from diffaero_envs.scene.obstacles import (
     scene_noise_from_key,
     start_from_noise,
 )
+from diffaero_envs.scene.obstacles import table_lookup as _pick
+from diffaero_envs.scene.obstacles import uniform_choices as _choices
+from diffaero_envs.scene.obstacles import with_walls as _with_walls
 from diffaero_envs.sensors.relpos import relative_positions
 from diffaero_envs.tasks.base import StepOutcome, safe_norm
 from diffaero_envs.tasks.obstacle_avoidance import (

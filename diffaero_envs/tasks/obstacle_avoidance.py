@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from diffaero_envs.core.config import EnvConfig, check_positive, check_range
+from diffaero_envs.config import check_positive, check_range
 from diffaero_envs.dynamics.base import DynamicsModel, tree_cat, tree_map, tree_where
 from diffaero_envs.math.rotations import quat_to_rotmat, stack_last
 from diffaero_envs.math.splitmix import draw_keys
@@ -66,6 +66,7 @@ from diffaero_envs.tasks.base import (
     squared_norm,
     weighted_sum,
 )
+from diffaero_envs.tasks.config import EnvConfig
 
 SENSORS = ("camera", "lidar", "relpos")
 PRIVILEGED_LAYOUTS = ("storage", "sorted")

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from diffaero_envs.core.config import EnvConfig, check_positive, check_range
+from diffaero_envs.config import check_positive, check_range
 from diffaero_envs.math.rotations import (
     quat_to_euler_zyx,
     soa_zeros,
@@ -26,6 +26,7 @@ from diffaero_envs.tasks.base import (
     target_velocity,
     weighted_sum,
 )
+from diffaero_envs.tasks.config import EnvConfig
 
 
 @dataclass(frozen=True)

@@ -61,7 +61,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from diffaero_envs.core.config import EnvConfig, check_positive, check_range
+from diffaero_envs.config import check_positive, check_range
 from diffaero_envs.dynamics.base import DynamicsModel
 from diffaero_envs.math.rotations import stack_last
 from diffaero_envs.scene.gates import (
@@ -84,6 +84,7 @@ from diffaero_envs.tasks.base import (
     squared_norm,
     weighted_sum,
 )
+from diffaero_envs.tasks.config import EnvConfig
 
 OBSERVATIONS = ("state", "depth")
 

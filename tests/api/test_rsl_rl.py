@@ -16,12 +16,12 @@ from rsl_rl.runners import OnPolicyRunner  # noqa: E402
 from diffaero_envs.wrappers.rsl_rl import RslRlVecEnv, default_runner_cfg  # noqa: E402
 
 
-def _twins(num_envs: int = 6, dict_obs: bool = False, **kwargs):
+def _twins(num_envs: int = 6, dict_obs: bool = False, clip_actions=None, **kwargs):
     kw = {**SHORT, "seed": 11, **kwargs}
     raw, inner = make_vec(num_envs, **kw), make_vec(num_envs, **kw)
     if dict_obs:
         inner = DictObsVectorEnv(inner)
-    env = RslRlVecEnv(inner)
+    env = RslRlVecEnv(inner, clip_actions=clip_actions)
     raw.reset()
     return env, raw
 
@@ -71,7 +71,7 @@ def test_step_time_outs_and_post_reset_observations():
         done = term | trunc
         if done.any():
             log = extras["log"]
-            torch.testing.assert_close(log["length"], info["episode"]["length"][done].float())
+            assert set(log) == {"return", "success"}  # rsl_rl counts the length itself
             torch.testing.assert_close(log["return"], info["episode"]["return"][done])
             torch.testing.assert_close(log["success"], info["episode"]["success"][done].float())
         else:
@@ -79,6 +79,56 @@ def test_step_time_outs_and_post_reset_observations():
         seen["terminated"] += int(term.sum())
         seen["truncated"] += int(trunc.sum())
     assert seen["terminated"] > 0 and seen["truncated"] > 0, seen
+
+
+def test_clip_actions_clamps_before_stepping_and_narrows_the_space():
+    env, raw = _twins(clip_actions=0.25)
+    assert env.clip_actions == 0.25
+    assert env.single_action_space.shape == (3,) and env.action_space.shape == (6, 3)
+    assert (env.single_action_space.low == -0.25).all()
+    assert (env.single_action_space.high == 0.25).all()
+    actions = 2.0 * torch.ones(6, 3)
+    obs, *_ = env.step(actions)
+    r_obs, *_ = raw.step(actions.clamp(-0.25, 0.25))
+    torch.testing.assert_close(obs["policy"], r_obs)
+    unclipped, _ = _twins()
+    assert (unclipped.single_action_space.low == -1).all() and unclipped.clip_actions is None
+    with pytest.raises(ValueError, match="clip_actions"):
+        _twins(clip_actions=0.0)
+
+
+def test_reset_seed_spaces_and_render_mode():
+    env, raw = _twins()
+    obs, extras = env.reset()
+    assert isinstance(extras, dict) and obs.batch_size == torch.Size([6])
+    raw_obs, _ = raw.reset()  # the second reset of each (the adapter reset once when built)
+    torch.testing.assert_close(obs["policy"], raw_obs)
+    assert env.get_observations() is obs
+    assert env.seed(5) == 5
+    first = env.get_observations()["policy"].clone()
+    env.step(torch.zeros(6, 3))
+    env.seed(5)
+    torch.testing.assert_close(env.get_observations()["policy"], first)
+    assert torch.equal(env.episode_length_buf, torch.zeros(6, dtype=torch.long))
+    assert isinstance(env.seed(), int)  # -1: a random seed, returned
+    single = env.single_observation_space
+    assert set(single.spaces) == {"policy", "critic"}
+    assert single["policy"].shape == (9,) and single["critic"].shape == (13,)
+    assert env.observation_space["policy"].shape == (6, 9)
+    assert env.single_action_space.shape == (3,) and env.action_space.shape == (6, 3)
+    assert env.render_mode is None
+    rendering, _ = _twins(render_mode="rgb_array")
+    assert rendering.render_mode == "rgb_array"
+
+
+def test_runner_prints_mean_episode_length_once(tmp_path: Path, capsys):
+    env, _ = _twins(num_envs=16)
+    torch.manual_seed(0)
+    OnPolicyRunner(env, _small_cfg(), log_dir=str(tmp_path), device="cpu").learn(2)
+    printed = capsys.readouterr().out
+    assert printed.count("Learning iteration") == 2
+    assert printed.count("Mean episode length") == 2  # rsl_rl's own, once per iteration
+    assert printed.count("Mean episode success") == 2
 
 
 def test_episode_length_buf_is_settable():

@@ -15,8 +15,8 @@ from conftest import ENV_ID
 
 import diffaero_envs
 from diffaero_envs import BatchedEnv
+from diffaero_envs.config import build_config
 from diffaero_envs.core import allocator
-from diffaero_envs.core.config import build_config
 from diffaero_envs.pettingzoo import position_control_v0
 from diffaero_envs.tasks.position_control import PositionControl
 

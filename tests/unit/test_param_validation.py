@@ -17,9 +17,10 @@ import torch
 
 import diffaero_envs  # noqa: F401  (registers the ids)
 import diffaero_envs.dynamics.base as dynamics_base
-from diffaero_envs.core.config import OWN_TYPE_RULES, EnvConfig
+from diffaero_envs.config import OWN_TYPE_RULES
 from diffaero_envs.dynamics import PRESETS, DynamicsConfig, make_dynamics
 from diffaero_envs.dynamics.stability import REAL_STABILITY_BOUND, stability_function
+from diffaero_envs.tasks.config import EnvConfig
 
 F64 = torch.float64
 DT = 1.0 / 30.0
