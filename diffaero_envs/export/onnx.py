@@ -774,12 +774,9 @@ def _target_measurements(core: Any, task: Any) -> dict[str, np.ndarray]:
     """``target_vel_w``, ``v_w`` and ``quat_wxyz`` of Position Control / Obstacle Avoidance."""
     state, ts = core.state, core.task_state
     ts_inner = getattr(ts, "inner", ts)
-    if hasattr(task, "target_velocity"):
-        tvel = task.target_velocity(state, ts_inner)
-    else:
-        from diffaero_envs.tasks.base import target_velocity
+    from diffaero_envs.tasks.base import target_velocity
 
-        tvel = target_velocity(state.position, ts_inner.target, ts_inner.v_max)
+    tvel = target_velocity(state.position, ts_inner.target, ts_inner.v_max)
     return {
         "target_vel_w": _np(tvel[:, 0]),
         "v_w": _np(state.velocity[:, 0]),

@@ -41,6 +41,22 @@ class StepOutcome:
     # task statistics of the episode so far, name -> [N] (merged into info["episode"])
     episode_stats: dict[str, Tensor] | None = None
 
+    @classmethod
+    def of(
+        cls,
+        channels: tuple[Tensor, Tensor, dict[str, Tensor], dict[str, Tensor]],
+        flags: tuple[Tensor, Tensor, Tensor],
+        task_state: Any,
+        cache: Any = None,
+        episode_stats: dict[str, Tensor] | None = None,
+    ) -> StepOutcome:
+        """The outcome of one step from its channels, flags and new task state.
+
+        ``channels = (loss, reward, loss terms, reward terms)``, ``flags = (terminated,
+        truncated, success)``: the order of the fields above.
+        """
+        return cls(*channels, *flags, task_state, cache, episode_stats)
+
 
 class Task:
     """Base class of the tasks; subclasses implement the methods below.
@@ -223,10 +239,19 @@ def smooth_l1_of_norm(x: Tensor) -> Tensor:
 
 
 def target_velocity(position: Tensor, target: Tensor, v_max: Tensor) -> Tensor:
-    """``(p* − p) / max(‖p* − p‖ / v_max, 1)`` (detached), ``[N, A, 3]``."""
+    """``(p* − p) / max(‖p* − p‖ / v_max, 1)`` (detached), ``[N, A, 3]`` (SPEC.md 7.1)."""
     delta = (target - position).detach()
-    scale = (safe_norm(delta) / v_max).clamp_min(1.0)
-    return delta / scale.unsqueeze(-1)
+    return capped_velocity(delta, safe_norm(delta), v_max)
+
+
+def capped_velocity(delta: Tensor, dist: Tensor, v_max: Tensor) -> Tensor:
+    """The target velocity ``delta / max(dist / v_max, 1)`` ``[N, A, 3]`` (SPEC.md 7.1).
+
+    ``delta = p* − p`` (detached) and ``dist = ‖delta‖`` ``[N, A]``: the one definition of the
+    formula, for a step that has the distance at hand already; :func:`target_velocity`
+    computes both from the positions.
+    """
+    return delta / (dist / v_max).clamp_min(1.0).unsqueeze(-1)
 
 
 def own_state_observation(

@@ -45,7 +45,7 @@ from diffaero_envs.scene.obstacles import table_lookup as _pick
 from diffaero_envs.scene.obstacles import uniform_choices as _choices
 from diffaero_envs.scene.obstacles import with_walls as _with_walls
 from diffaero_envs.sensors.relpos import relative_positions
-from diffaero_envs.tasks.base import StepOutcome, safe_norm
+from diffaero_envs.tasks.base import safe_norm
 from diffaero_envs.tasks.obstacle_avoidance import (
     VEL_BOUND,
     Episodes,
@@ -563,34 +563,10 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
         """Inter-agent collisions ``[N, n]`` bool (``‖p_i − p_j‖ < collision_radius``)."""
         return self.pairs.collisions(position)
 
-    def evaluate(
-        self,
-        prev_state: Any,
-        state: Any,
-        task_state: ObstacleAvoidanceState,
-        step_count: Tensor,
-        render: bool = True,
-    ) -> StepOutcome:
-        """Collisions (obstacles, planes, agents), truncations, both channels; renders.
+    def other_drones(self, position: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The other drones as spheres of radius ``r_drone``, and the inter-agent collisions.
 
-        ``render=False`` keeps the previous images (for :meth:`render_images`).
+        See :meth:`ObstacleAvoidance.other_drones`; the spheres count in ``oa`` (SPEC.md 7.5).
         """
-        ts = task_state
-        dist_g, dist_t, tvel = self.target_geometry(state.position, ts)
-        nearest, dist = self.geometry(ts.scene, state.position)
-        d_near, d_dist = drone_offsets(self.pairs, state.position, self.r_drone)
-        p = state.position.detach()
-        ground = ts.scene.ground_z.unsqueeze(1)
-        hit = (p[..., 2] - self.r_drone < ground) | self.collisions(p)  # [N, n]
-        hit = hit | (dist < self.r_drone).any(-1)  # False without obstacles (`amin` would raise)
-        terminated, truncated, success, arrived, arrive_time = self.episode_end(
-            ts, p, dist_t, hit, step_count
-        )
-        all_near = torch.cat((nearest, d_near), dim=2)  # the other drones count in `oa`
-        all_dist = torch.cat((dist, d_dist), dim=2)
-        terms = self.terms(state, dist_g, tvel, all_near, all_dist, ts)
-        loss, reward, detached = self.channels(terms, hit, arrived)
-        return self.outcome(
-            state, ts, (loss, reward, terms, detached), (terminated, truncated, success),
-            arrive_time, nearest, dist, tvel, render,
-        )  # fmt: skip
+        d_near, d_dist = drone_offsets(self.pairs, position, self.r_drone)
+        return d_near, d_dist, self.collisions(position.detach())

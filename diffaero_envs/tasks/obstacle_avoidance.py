@@ -60,10 +60,12 @@ from diffaero_envs.sensors.relpos import RELPOS_BOUND, nearest_offsets_first, re
 from diffaero_envs.tasks.base import (
     StepOutcome,
     Task,
+    capped_velocity,
     own_state_observation,
     safe_norm,
     smooth_l1_of_norm,
     squared_norm,
+    target_velocity,
     weighted_sum,
 )
 from diffaero_envs.tasks.config import EnvConfig
@@ -677,15 +679,9 @@ class ObstacleAvoidance(Task):
 
     def heading(self, state: Any, task_state: ObstacleAvoidanceState) -> Tensor:
         """Target velocity, for ``align_yaw='target'``."""
-        return self.target_velocity(state, task_state)
+        return target_velocity(state.position, task_state.target, task_state.v_max)
 
     # -- geometry and sensors -------------------------------------------------------------
-    def target_velocity(self, state: Any, task_state: ObstacleAvoidanceState) -> Tensor:
-        """``(p* − p) / max(‖p* − p‖ / v_max, 1)`` (detached), ``[N, A, 3]``."""
-        delta = (task_state.target - state.position).detach()
-        scale = (safe_norm(delta) / task_state.v_max).clamp_min(1.0)
-        return delta / scale.unsqueeze(-1)
-
     def geometry(self, scene: Scene, position: Tensor) -> tuple[Tensor, Tensor]:
         """Nearest point − p ``[N, A, M, 3]`` and distance ``[N, A, M]`` of every obstacle."""
         return nearest_offsets(scene, position, include_ceiling=self.room)
@@ -714,7 +710,10 @@ class ObstacleAvoidance(Task):
         cache: Any = None,
     ) -> dict[str, Tensor]:
         """``{"state": [N, A, D], "perception": ...}`` (SPEC.md 7.3)."""
-        tvel = self.target_velocity(state, task_state) if cache is None else cache["target_vel"]
+        if cache is None:
+            tvel = target_velocity(state.position, task_state.target, task_state.v_max)
+        else:
+            tvel = cache["target_vel"]
         last = last_action if self.config.last_action_in_obs else None
         own = own_state_observation(state, tvel, last, self.local, self.point_mass)
         return {"state": own, "perception": self.perception(state, task_state)}
@@ -808,7 +807,7 @@ class ObstacleAvoidance(Task):
         offset = position - ts.target
         dist_g = safe_norm(offset)
         dist_t = dist_g.detach()
-        tvel = -offset.detach() / (dist_t / ts.v_max).clamp_min(1.0).unsqueeze(-1)
+        tvel = capped_velocity(-offset.detach(), dist_t, ts.v_max)
         return dist_g, dist_t, tvel
 
     def episode_end(
@@ -843,6 +842,15 @@ class ObstacleAvoidance(Task):
         reward = self.reward_constant - weighted_sum(detached, self.reward_weights)
         return loss, reward, detached
 
+    def other_drones(self, position: Tensor) -> tuple[Tensor, Tensor, Tensor] | None:
+        """What the other drones of a world add to :meth:`evaluate`; ``None`` (one drone).
+
+        Multi-agent tasks return ``(nearest − p [N, A, K, 3], distance [N, A, K], collided
+        [N, A])``: the K other drones as obstacles of the ``oa`` term, and the inter-agent
+        collisions.
+        """
+        return None
+
     def evaluate(
         self,
         prev_state: Any,
@@ -853,7 +861,9 @@ class ObstacleAvoidance(Task):
     ) -> StepOutcome:
         """Collisions, truncations and both reward channels; renders the post-step image.
 
-        ``render=False`` keeps the previous image (for :meth:`render_images`).
+        Obstacles, the ground (and ceiling) and, with several agents, the other drones
+        (:meth:`other_drones`) count as collisions and in the ``oa`` term. ``render=False``
+        keeps the previous image (for :meth:`render_images`).
         """
         ts = task_state
         dist_g, dist_t, tvel = self.target_geometry(state.position, ts)
@@ -862,33 +872,18 @@ class ObstacleAvoidance(Task):
         ground = ts.scene.ground_z.unsqueeze(1)
         # `any` over the obstacles is False for a scene without any (`amin` would raise)
         hit = (dist < self.r_drone).any(-1) | (p[..., 2] - self.r_drone < ground)  # [N, A]
+        avoid_near, avoid_dist = nearest, dist
+        others = self.other_drones(state.position)
+        if others is not None:
+            d_near, d_dist, collided = others
+            hit = hit | collided
+            avoid_near = torch.cat((nearest, d_near), dim=2)
+            avoid_dist = torch.cat((dist, d_dist), dim=2)
         terminated, truncated, success, arrived, arrive_time = self.episode_end(
             ts, p, dist_t, hit, step_count
         )
-        terms = self.terms(state, dist_g, tvel, nearest, dist, ts)
+        terms = self.terms(state, dist_g, tvel, avoid_near, avoid_dist, ts)
         loss, reward, detached = self.channels(terms, hit, arrived)
-        return self.outcome(
-            state, ts, (loss, reward, terms, detached), (terminated, truncated, success),
-            arrive_time, nearest, dist, tvel, render,
-        )  # fmt: skip
-
-    def outcome(
-        self,
-        state: Any,
-        ts: ObstacleAvoidanceState,
-        channels: tuple,
-        flags: tuple[Tensor, Tensor, Tensor],
-        arrive_time: Tensor,
-        nearest: Tensor,
-        dist: Tensor,
-        tvel: Tensor,
-        render: bool = True,
-    ) -> StepOutcome:
-        """Render the post-step image (if ``render``) and pack the step's :class:`StepOutcome`.
-
-        ``channels = (loss, reward, terms, detached terms)``, ``flags = (terminated, truncated,
-        success)``.
-        """
         perception = ts.perception
         if self.sensor is not None and render:
             perception = _render_region(self, ts, state.position, state.quat)
@@ -899,7 +894,12 @@ class ObstacleAvoidance(Task):
             dist=dist,
             perception=perception,
         )
-        return StepOutcome(*channels, *flags, new_state, cache={"target_vel": tvel})
+        return StepOutcome.of(
+            (loss, reward, terms, detached),
+            (terminated, truncated, success),
+            new_state,
+            cache={"target_vel": tvel},
+        )
 
     def make_renderer(self, core: Any, render_mode: str) -> Any:
         """A chase-camera renderer of env 0 (``render_mode="rgb_array"``)."""

@@ -18,6 +18,7 @@ from diffaero_envs.math.rotations import (
 from diffaero_envs.tasks.base import (
     StepOutcome,
     Task,
+    capped_velocity,
     cat_last,
     own_state_observation,
     safe_norm,
@@ -201,8 +202,7 @@ class PositionControl(Task):
         offset = state.position - task_state.target  # graph-carrying, shared by every term
         dist_g = safe_norm(offset)
         dist = dist_g.detach()
-        # target_vel = (p* − p) / max(‖p* − p‖ / v_max, 1), detached (SPEC.md 7.1)
-        tvel = -offset.detach() / (dist / task_state.v_max).clamp_min(1.0).unsqueeze(-1)
+        tvel = capped_velocity(-offset.detach(), dist, task_state.v_max)  # SPEC.md 7.1
         px, py, pz = state.position.detach().abs().unbind(-1)
         out_of_box = torch.maximum(torch.maximum(px, py), pz) > self.config.half_size  # [N, A]
         return dist_g, dist, tvel, out_of_box
@@ -242,14 +242,9 @@ class PositionControl(Task):
         else:
             reward = self.positive_reward(detached, dist)
         new_task_state = PositionControlState(task_state.target, task_state.v_max, arrive_time)
-        return StepOutcome(
-            loss,
-            reward,
-            terms,
-            detached,
-            terminated,
-            truncated,
-            success,
+        return StepOutcome.of(
+            (loss, reward, terms, detached),
+            (terminated, truncated, success),
             new_task_state,
             cache={"target_vel": tvel},
         )
@@ -683,14 +678,9 @@ class MultiAgentPositionControl(PositionControl):
             detached["near"] = self.proximity(dist_sq).to(dist.dtype)
             reward = self.positive_reward(detached, dist) * (1.0 - detached["near"])
         new_task_state = PositionControlState(task_state.target, task_state.v_max, arrive_time)
-        return StepOutcome(
-            loss,
-            reward,
-            terms,
-            detached,
-            terminated,
-            truncated,
-            success,
+        return StepOutcome.of(
+            (loss, reward, terms, detached),
+            (terminated, truncated, success),
             new_task_state,
             cache={"target_vel": tvel},
         )

@@ -79,9 +79,11 @@ from diffaero_envs.scene.gates import (
 from diffaero_envs.tasks.base import (
     StepOutcome,
     Task,
+    capped_velocity,
     safe_norm,
     smooth_l1_of_norm,
     squared_norm,
+    target_velocity,
     weighted_sum,
 )
 from diffaero_envs.tasks.config import EnvConfig
@@ -363,9 +365,7 @@ class Racing(Task):
     def heading(self, state: Any, task_state: RacingState) -> Tensor:
         """Target velocity toward the target gate, for ``align_yaw='target'``."""
         gate = stack_last(fields(task_state.ahead)[:3, 0].unbind(0))
-        delta = (gate - state.position).detach()
-        scale = (safe_norm(delta) / task_state.v_max).clamp_min(1.0)
-        return delta / scale.unsqueeze(-1)
+        return target_velocity(state.position, gate, task_state.v_max)
 
     # -- observations -----------------------------------------------------------------------
     def observe(
@@ -475,8 +475,7 @@ class Racing(Task):
         dist_g = safe_norm(offset)
         dist = dist_g.detach()
         prev_dist = safe_norm(prev_p - gate)
-        # target_vel = (g − p) / max(‖g − p‖ / v_max, 1), detached (SPEC.md 7.1)
-        tvel = -offset.detach() / (dist / ts.v_max).clamp_min(1.0).unsqueeze(-1)
+        tvel = capped_velocity(-offset.detach(), dist, ts.v_max)  # toward the gate (SPEC.md 7.1)
 
         px, py, pz = p_det.unbind(-1)
         bound = self.config.bound_xy
@@ -500,15 +499,9 @@ class Racing(Task):
         loss = weighted_sum(terms, self.loss_weights)
         detached = {k: v.detach() for k, v in terms.items()}
         reward = self.reward_constant - weighted_sum(detached, self.reward_weights)
-        return StepOutcome(
-            loss,
-            reward,
-            terms,
-            detached,
-            terminated,
-            truncated,
-            success,
+        return StepOutcome.of(
+            (loss, reward, terms, detached),
+            (terminated, truncated, success),
             ts,
-            cache=None,
             episode_stats={"n_passed_gates": ts.n_passed.sum(-1), "lap_time": lap_time},
         )
