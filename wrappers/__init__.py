@@ -19,7 +19,7 @@ also reachable lazily from this package (``from diffaero_envs.wrappers import Sb
 For PPO and other model-free learners build the env with ``reward_preset="rl"`` (SPEC.md 7.2): the
 default Position Control reward is negative far from the target, and PPO then learns to leave
 the box early; the ``"rl"`` preset is positive and bounded with an arrival bonus, and PPO in
-each library reaches 95-100 % success in minutes on a CPU (``benchmarks/learning_rl.py``).
+each library reaches 95-100 % success (``benchmarks/learning_rl.py``).
 """
 
 from __future__ import annotations

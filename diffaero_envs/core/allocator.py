@@ -9,8 +9,8 @@ CPU allocator setting for large batches: keep freed memory in the process (glibc
 A step at thousands of envs allocates and frees tensors of several MB (a multi-agent
 observation at 4096 worlds of 8 agents is 12.7 MB). glibc's malloc serves such blocks with
 ``mmap`` and gives them back on free (``munmap``, or a trim of the heap top), so the next
-step faults every page in again: on the 2-core benchmark CPU that was 10–30 % of an eager
-multi-agent step (``benchmarks/results/fps_ma_cpu_tuned_malloc.json``). PyTorch's CPU
+step faults every page in again, a large share of an eager multi-agent step (figures in
+docs/PERFORMANCE.md, ``benchmarks/results/fps_ma_cpu_tuned_malloc.json``). PyTorch's CPU
 allocator has no cache of its own; its performance guide suggests jemalloc or tcmalloc
 (``LD_PRELOAD``). :func:`keep_freed_memory` is the in-process glibc equivalent of
 ``MALLOC_MMAP_THRESHOLD_=268435456 MALLOC_TRIM_THRESHOLD_=1073741824``: it changes malloc for

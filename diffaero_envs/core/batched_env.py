@@ -57,8 +57,8 @@ class PrivateCompiled:
     """``torch.compile`` of a private copy of the closure ``fn``, guarded on its inputs only.
 
     Dynamo caches compiled graphs per code object and tells them apart by guards: here about
-    450 per call, most on the task's and model's Python attributes that a step reads (~70 µs
-    of a ~0.9 ms compiled Position Control step at 4096 envs). Those objects (frozen config,
+    450 per call, most on the task's and model's Python attributes that a step reads, and
+    checking them all is a visible part of a small compiled step. Those objects (frozen config,
     constants set at construction) never change once an env is built, so only the guards that
     can fail are kept (:func:`input_guards`), and the copy gives every env a cache of its own:
     envs with equal shapes but other settings (e.g. ``max_episode_steps``) never share a graph.
@@ -420,7 +420,7 @@ class BatchedEnv:
                 new_rows = (new_rows[0], None)
             counters = counters.zeroed_where(done)
             # row-major observations: a copy with the k rows written (the select of
-            # gathered_put reads every row's slot: slower at 1024 x 8 x 97); not the spare
+            # gathered_put reads every row's slot, costly for wide rows); not the spare
             obs, priv = first_observation(
                 task, rows, new_rows, task_state, counters.last_action, final_obs, final_state,
                 put_but_spare,
@@ -445,7 +445,8 @@ class BatchedEnv:
             ``noise_state`` ``[1]``.
 
             Renders twice (post-step images in ``evaluate``, first images in ``after_reset``):
-            one shared cast of N + k views (dynamic) measured slower compiled than two.
+            one shared cast of N + k views would give the graph a dynamic batch size, which
+            compiles to slower code than two casts of static sizes.
             """
             finite = None
             if check:
@@ -620,7 +621,7 @@ class BatchedEnv:
         """Run one eager transition (result discarded) before tracing.
 
         Lazily built per-device caches of the model and task then exist already; a cache filled
-        inside the compiled graph fails its guards and forces recompiles (quad ran 15x slower).
+        inside the compiled graph fails its guards and forces recompiles.
         """
         hover = self.model.hover_action(self.params)
         last = self.counters.last_action  # zeros if observed (tasks concatenate it), else None

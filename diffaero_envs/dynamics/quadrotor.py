@@ -309,7 +309,7 @@ class Quadrotor(DynamicsModel):
         """Integrate the component-major blocks ``(P, Q, V, W[, F])``, each ``[k, N, A]``.
 
         One tensor per field rather than one packed ``[13, N, A]`` buffer: packing saves
-        integrator ops but costs copies in ``f`` (measured slower at 4096 envs), and the packed
+        integrator ops but costs copies in ``f`` that outweigh them, and the packed
         buffer would cross the size at which the CPU splits single element-wise ops across
         threads.
         """

@@ -7,7 +7,7 @@ Every function takes tensors of shape ``[..., 3]`` / ``[..., 4]`` / ``[..., 3, 3
 Layout note: the simulation core stores vectors component-major (``soa_*`` helpers below), so a
 field of logical shape ``[N, A, 3]`` is a view of a ``[3, N, A]`` buffer. Component slices
 ``x[..., k]`` are then contiguous and per-component arithmetic runs at full speed on the CPU
-(about 4x faster than on interleaved storage at 4096 envs). All functions here are written with
+(contiguous vector loads instead of stride-3 ones). All functions here are written with
 component unbinding and ``stack_last``, so they keep that layout and also work on ordinary
 contiguous tensors.
 """

@@ -1,8 +1,8 @@
 """splitmix64 on int64 tensors: counter-based random numbers that compiled code can compute.
 
 A generator call is a host-side op that ``torch.compile`` cannot trace with a user generator,
-and on the CPU it costs about 3 ns per value (Mersenne Twister), which is ~10 % of a compiled
-Position Control step at 4096 envs. splitmix64 (Steele, Lea and Flood, "Fast splittable
+and on the CPU it is a sequential Mersenne Twister pass over every value, a noticeable part of
+a compiled step at large batches. splitmix64 (Steele, Lea and Flood, "Fast splittable
 pseudorandom number generators", OOPSLA 2014) is a pure function of a seed and a counter, so a
 whole batch of draws is a handful of fused integer ops: the compiled step takes one drawn key
 and expands every reset draw from it inside its graph.

@@ -8,12 +8,12 @@ ray's range). Rendering carries no gradient (SPEC.md 5.2).
 
 Strategies (both give the same distances, tested):
 
-* ``"ragged"`` (default on every device; measured several times faster than ``"dense"`` on the
-  CPU at every size of the benchmark grid): a dense, static-shape pass tests the culling capsule
-  of every (view, primitive) pair against the range and the sensor's outer bounds; the
-  surviving pairs are gathered with ``nonzero`` (a host synchronisation), tested against every
-  tile's bounding planes (factorized into tile rows and columns), and the surviving
-  (pair, tile) triples are intersected with the rays of their tile only. Results are
+* ``"ragged"`` (default on every device: it intersects only what culling keeps, where
+  ``"dense"`` intersects every ray with every primitive): a dense, static-shape pass tests the
+  culling capsule of every (view, primitive) pair against the range and the sensor's outer
+  bounds; the surviving pairs are gathered with ``nonzero`` (a host synchronisation), tested
+  against every tile's bounding planes (factorized into tile rows and columns), and the
+  surviving (pair, tile) triples are intersected with the rays of their tile only. Results are
   scatter-min'ed into the ground/ceiling hits. Cost follows what each sensor can see.
 * ``"dense"``: every primitive against every ray, chunked over rays; static shapes, no host
   synchronisation (for CUDA graphs / full-graph compilation), cost ``N·M·rays``.

@@ -74,13 +74,13 @@ class Task:
     # images to :meth:`render_images` (an eager step casts all its images in one call).
     defers_render: bool = False
     # ``compile=True``: generate the graph's wrapper in C++ (inductor's ``cpp_wrapper``). Pays off
-    # for the sensor tasks' large graphs (~190 buffers per step: 11 % faster at 9x16, 1024 envs);
-    # about even for Position Control's, whose compile it slows.
+    # for the sensor tasks' large graphs (~190 buffers per step, each a Python call otherwise);
+    # not for Position Control's small one, whose compile it slows.
     compile_cpp_wrapper: bool = False
     # ``compile=True`` on the CPU: reset only the finished rows in the graph (a ``nonzero``)
     # instead of every row under a mask. Pays off where a new episode is costly to build (the
-    # multi-agent start cells: 3.7 ms of a 5.6 ms step at 1024 worlds of 8); single-agent
-    # Position Control's masked reset measured faster.
+    # multi-agent start cells), as only the finished rows pay for it; where it is cheap
+    # (single-agent Position Control) the masked reset, with no host sync, wins.
     compiled_reset_rows: bool = False
 
     def __init__(
@@ -282,7 +282,7 @@ def cat_last(parts: list[Tensor]) -> Tensor:
 
     The parts are stored component-major and the result row-major: inductor turns a ``cat``
     of such parts into 16x16 tile transposes (padded for 3-vectors) and one of the components
-    into strided stores, measured ~5 % faster for a whole compiled Position Control step.
+    into strided stores, which are cheaper.
     """
     if torch.compiler.is_compiling():
         return torch.stack([c for p in parts for c in p.unbind(-1)], dim=-1)

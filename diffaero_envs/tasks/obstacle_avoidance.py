@@ -243,8 +243,8 @@ class EpisodeBlock:
     """Episode keys made together and handed out in order (eager resets).
 
     An eager autoreset starts a few episodes per step, and building them costs about the same
-    ~350 small ops whatever their number (1.6 ms for 20 rows, 4.4 ms for 256 on the 2-core
-    CPU); so keys come in blocks whose episodes (start rows, targets, scenes, start geometry)
+    ~350 small ops whatever their number (a per-call cost, not a per-row one); so keys come in
+    blocks whose episodes (start rows, targets, scenes, start geometry)
     are built in one batch when first needed. A block holds the keys of the request that
     opened it (drawn from the env's generator) and keys derived from them
     (:func:`derive_keys`). Mutable: the cursor advances with every hand-out.
@@ -396,7 +396,7 @@ class ObstacleAvoidance(Task):
         self.camera_noise = config.sensor == "camera" and self.sensor.cfg.has_noise
         # One cast for the post-step and the first images (Task.render_images) saves a cast's
         # fixed culling cost; above ~32 x 32 pixels per image the per-pixel work dominates and
-        # the varying N + k image buffer costs more in allocator page faults (64 x 64: +3 ms).
+        # the varying N + k image buffer costs more in allocator page faults than it saves.
         self.defers_render = (
             self.sensor is not None and math.prod(self.sensor.shape) <= SHARED_CAST_MAX_PIXELS
         )
@@ -650,7 +650,7 @@ class ObstacleAvoidance(Task):
         ``state`` / ``task_state`` are the post-step ones (``evaluate(render=False)``);
         ``reset = (state, task_state, rows)`` the merged ones after ``after_reset(render=False)``
         and the long rows ``[k]`` that start new episodes. One cast of N + k views costs about
-        one of N (each cast pays its culling ops, ~1.4 ms at 9 x 16, whatever its size).
+        one of N (each cast pays its fixed culling ops whatever its size).
         Returns both task states with their images (the reset one ``None`` without ``reset``);
         the reset state's image buffer is overwritten in place (it must be owned by that state,
         as the env's out-of-place row merge makes it).

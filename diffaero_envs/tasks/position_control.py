@@ -370,8 +370,7 @@ def observation_gather_index(n: int) -> tuple[list[int], list[int]]:
 
 
 # Rows per block of the CPU gathers: one block's subtrahend (``rows x len(b)`` floats) stays
-# in the L2 cache instead of a batch-sized temporary (4096 worlds of 8: 8.6 MB; the gathers
-# alone ran 28 % faster, the eager step the same within noise).
+# in the L2 cache instead of a batch-sized temporary (4096 worlds of 8: 8.6 MB).
 GATHER_BLOCK_ELEMENTS = 1 << 17
 
 
@@ -402,8 +401,7 @@ def relative_gather(features: Tensor, a: Tensor, b: Tensor, n: int, start: int) 
 
     Inductor lowers ``index_select`` with constant indices to scalar indirect loads with bounds
     checks inside its fused loops, and a broadcast-difference form to strided loops with
-    integer division per element; with this operator the compiled multi-agent steps ran
-    10–40 % faster on the 2-core CPU (4096 worlds of 8: 1.72 → 2.40 M agent-steps/s). An
+    integer division per element, both slower than ATen's gather kernels. An
     opaque operator keeps ATen's kernels; its backward scatters the gradient back with
     ``index_add``.
     """
@@ -634,7 +632,7 @@ class MultiAgentPositionControl(PositionControl):
         """``‖p_i − p_j‖²`` of every pair i < j, ``[N, pairs]`` (detached)."""
         num_envs, n = position.shape[:2]
         # [3 N, n] rows (a view: component-major state); a gather along the last axis of a 2-D
-        # tensor takes the fast path, along the last of [3, N, n] it ran 4.6x slower (n = 8)
+        # tensor takes the fast path, along the last of [3, N, n] a slow generic one
         p = position.detach().movedim(-1, 0).reshape(3 * num_envs, n)
         d = p.index_select(1, self._pair_i) - p.index_select(1, self._pair_j)  # [3 N, pairs]
         d = d.view(3, num_envs, -1)

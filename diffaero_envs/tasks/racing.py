@@ -387,8 +387,8 @@ class Racing(Task):
         parts.extend(row[5:9])
         if self.config.last_action_in_obs:
             parts.extend(last_action.unbind(-1))
-        # Stacking contiguous components on a leading axis, then one transposing copy, is
-        # several times faster on the CPU than stacking on the last axis.
+        # Stacking contiguous components on a leading axis, then one transposing copy, avoids
+        # the element-strided writes of stacking on the last axis.
         return torch.stack(parts, dim=0).movedim(0, -1).contiguous()
 
     def privileged_state(self, state: Any, task_state: RacingState) -> Tensor:
