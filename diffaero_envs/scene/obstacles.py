@@ -550,11 +550,14 @@ def place_along_path(
     tau: Tensor,
     normal: Tensor,
     rho: Tensor,
+    ends: Tensor,
 ) -> Tensor:
     """Obstacle centres around the start-target segment (SPEC.md 7.3), ``[N, K, 3]``.
 
     ``start``, ``target`` ``[N, 3]``; ``tau`` ``[N, K]`` uniforms; ``normal`` ``[2, N, K]``
-    standard normals; ``rho`` ``[N, K]`` bounding radii for the push rule.
+    standard normals; ``rho`` ``[N, K]`` bounding radii for the push rule: once, by
+    ``safety`` along the lateral offset, when a centre is closer than ``ρ + safety`` to the
+    nearest of ``ends`` ``[N, E, 3]`` (the start and the target; every agent's with several).
     """
     delta = target - start  # [N, 3]
     dx, dy, _ = delta.unbind(-1)
@@ -568,11 +571,9 @@ def place_along_path(
     n2 = normal[1] * sigma * spec.height_scale
     offset = n1.unsqueeze(-1) * e_h.unsqueeze(1) + n2.unsqueeze(-1) * e_3.unsqueeze(1)
     centre = start.unsqueeze(1) + tau.unsqueeze(-1) * delta.unsqueeze(1) + offset
-    # Parity push: once, by `safety`, along the offset direction, if too close to either end.
-    near = torch.zeros_like(tau, dtype=torch.bool)
-    for end in (start, target):
-        gap = centre - end.unsqueeze(1)
-        near = near | (dot(gap, gap) < (rho + spec.safety) ** 2)
+    # Parity push: once, by `safety`, along the offset direction, if too close to any end.
+    gap = centre.unsqueeze(2) - ends.unsqueeze(1)  # [N, K, E, 3]
+    near = dot(gap, gap).amin(-1) < (rho + spec.safety) ** 2  # [N, K]
     direction = offset / dot(offset, offset).clamp_min(1e-12).sqrt().unsqueeze(-1)
     return torch.where(near.unsqueeze(-1), centre + spec.safety * direction, centre)
 
@@ -584,17 +585,31 @@ def sample_episode(
 
     Pure and vectorized. Returns ``(start [N, 3], target [N, 3], L [N], scene)``; L is drawn
     from ``spec.half_size`` if ``randomize`` (the room's env-size randomization), else the
-    middle of the range. Obstacles whose surface ends up within ``spec.clearance`` of the start
-    or the target after the parity push are disabled [fix: the original's single push does not
-    always clear tall boxes].
+    middle of the range. The scene is :func:`sample_scene` around the start-target segment.
+    """
+    L, start = start_from_noise(spec, noise, randomize)
+    target = sample_target(spec, L, start, noise[1])
+    ends = torch.stack((start, target), dim=1)  # [N, 2, 3]
+    return start, target, L, sample_scene(spec, noise, L, start, target, ends)
+
+
+def sample_scene(
+    spec: SceneSpec, noise: Tensor, L: Tensor, start: Tensor, target: Tensor, ends: Tensor
+) -> Scene:
+    """The obstacle scene of every env along ``start -> target`` ``[N, 3]`` (SPEC.md 7.3).
+
+    Sizes and attitudes from the discrete sets and the placement (:func:`place_along_path`)
+    come from the draws of :func:`scene_noise`; ``L`` ``[N]`` is the half size. ``ends``
+    ``[N, E, 3]`` are the points obstacles keep clear of: pushed away from (the parity push)
+    and, when their surface still lies within ``spec.clearance`` of one, disabled [fix: the
+    original's single push does not always clear tall boxes]. One agent's are its start and
+    target; a formation's every agent's (SPEC.md 7.5).
     """
     n_env = noise.shape[1]
     S, B, C = spec.n_spheres, spec.n_boxes, spec.n_cylinders
     u = noise[: spec.n_uniform]
     normal = noise[spec.n_uniform :].view(2, spec.n_random, n_env).transpose(1, 2)
-    L, start = start_from_noise(spec, noise, randomize)
     H = spec.height_scale * L
-    target = sample_target(spec, L, start, u[1])
     pos = 5
     u_s, pos = u[pos : pos + 2 * S].view(2, S, n_env).transpose(1, 2), pos + 2 * S
     u_b, pos = u[pos : pos + 5 * B].view(5, B, n_env).transpose(1, 2), pos + 5 * B
@@ -620,22 +635,20 @@ def sample_episode(
     # Placement along the path, all random obstacles at once.
     tau = torch.cat((u_s[0], u_b[0], u_c[0]), dim=1)
     rho = torch.cat((s_rad, dot(b_half, b_half).sqrt(), (c_rad**2 + c_hh**2).sqrt()), dim=1)
-    centre = place_along_path(spec, start, target, tau, normal, rho)
+    centre = place_along_path(spec, start, target, tau, normal, rho, ends)
     s_c, b_c, c_c = centre.split((S, B, C), dim=1)
     if spec.room:
         b_c, b_half, b_rot = with_walls(b_c, b_half, b_rot, L, H)
     ground = -H
     ceiling = H if spec.room else torch.full_like(H, math.inf)
     scene = build_scene(s_c, s_rad, b_c, b_half, b_rot, c_c, c_rad, c_hh, ground, ceiling)
-    # Disable random obstacles that touch the clearance balls of the start and the target.
-    ends = torch.stack((start, target), dim=1)  # [N, 2, 3]
+    # Disable random obstacles that touch the clearance balls of the ends.
     _, dist = nearest_offsets(scene, ends, include_ceiling=False)
     free = (dist >= spec.clearance).all(1)  # [N, S + walls + B + C]
     walls = spec.n_walls
     if walls:  # the walls stay (the start box keeps 0.45 m from them)
         free[:, S : S + walls] = True
-    scene = scene.with_enabled(free)  # the same scene with the masks (cheaper than a rebuild)
-    return start, target, L, scene
+    return scene.with_enabled(free)  # the same scene with the masks (cheaper than a rebuild)
 
 
 def with_walls(

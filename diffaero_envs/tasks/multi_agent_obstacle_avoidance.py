@@ -18,7 +18,6 @@ The relative-position sensor and the OA shaping term see the other drones as sph
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -29,26 +28,20 @@ from torch import Tensor
 
 from diffaero_envs.config import check_positive
 from diffaero_envs.dynamics.base import DynamicsModel
-from diffaero_envs.math.rotations import cross, dot, rotate_z_cs, stack_last
+from diffaero_envs.math.rotations import rotate_z_cs, stack_last
 from diffaero_envs.scene.obstacles import (
     Scene,
     SceneSpec,
-    build_scene,
     hash_uniform,
-    nearest_offsets,
-    rotation_zyx,
+    sample_scene,
     sample_target,
     scene_noise_from_key,
     start_from_noise,
 )
-from diffaero_envs.scene.obstacles import table_lookup as _pick
-from diffaero_envs.scene.obstacles import uniform_choices as _choices
-from diffaero_envs.scene.obstacles import with_walls as _with_walls
 from diffaero_envs.sensors.relpos import relative_positions
 from diffaero_envs.tasks.base import safe_norm
 from diffaero_envs.tasks.obstacle_avoidance import (
     VEL_BOUND,
-    Episodes,
     ObstacleAvoidance,
     ObstacleAvoidanceConfig,
     ObstacleAvoidanceState,
@@ -284,92 +277,6 @@ def formation_centres(
     return L, start * scale, target
 
 
-def place_near_formation(
-    spec: SceneSpec,
-    start: Tensor,
-    target: Tensor,
-    tau: Tensor,
-    normal: Tensor,
-    rho: Tensor,
-    ends: Tensor,
-) -> Tensor:
-    """Obstacle centres around the centre line ``start -> target`` ``[N, K, 3]`` (SPEC.md 7.5).
-
-    Placement as :func:`~diffaero_envs.scene.obstacles.place_along_path`; the push rule (once,
-    by ``safety`` along the lateral offset) applies when a centre is closer than
-    ``ρ + safety`` to the nearest of ``ends`` ``[N, E, 3]`` (every agent's start and target).
-    """
-    delta = target - start  # [N, 3]
-    dx, dy, _ = delta.unbind(-1)
-    e_h = stack_last((-dy, dx, torch.zeros_like(dx)))
-    e_h = e_h / dot(e_h, e_h).clamp_min(1e-12).sqrt().unsqueeze(-1)
-    e_d = delta / dot(delta, delta).clamp_min(1e-12).sqrt().unsqueeze(-1)
-    e_3 = cross(e_d, e_h)
-    sigma = 2.0 * (tau - 0.5).abs() * (spec.sigma_max - spec.sigma_min) + spec.sigma_min
-    n1 = normal[0] * sigma
-    n2 = normal[1] * sigma * spec.height_scale
-    offset = n1.unsqueeze(-1) * e_h.unsqueeze(1) + n2.unsqueeze(-1) * e_3.unsqueeze(1)
-    centre = start.unsqueeze(1) + tau.unsqueeze(-1) * delta.unsqueeze(1) + offset
-    gap = centre.unsqueeze(2) - ends.unsqueeze(1)  # [N, K, E, 3]
-    nearest_sq = (gap * gap).sum(-1).amin(-1)  # [N, K]
-    near = nearest_sq < (rho + spec.safety) ** 2
-    direction = offset / dot(offset, offset).clamp_min(1e-12).sqrt().unsqueeze(-1)
-    return torch.where(near.unsqueeze(-1), centre + spec.safety * direction, centre)
-
-
-def formation_scene(
-    spec: SceneSpec,
-    draws: Tensor,
-    L: Tensor,
-    start: Tensor,
-    target: Tensor,
-    ends: Tensor,
-) -> Scene:
-    """The obstacle scene of every env around the formation's centre line.
-
-    Sizes and attitudes as :func:`~diffaero_envs.scene.obstacles.sample_episode` (same draws);
-    placement by :func:`place_near_formation`; random obstacles whose surface lies within
-    ``spec.clearance`` of any agent's start or target (``ends`` ``[N, E, 3]``) are disabled,
-    so no obstacle overlaps a start or a target.
-    """
-    n_env = draws.shape[1]
-    S, B, C = spec.n_spheres, spec.n_boxes, spec.n_cylinders
-    u = draws[: spec.n_uniform]
-    normal = draws[spec.n_uniform :].view(2, spec.n_random, n_env).transpose(1, 2)
-    H = spec.height_scale * L
-    pos = 5
-    u_s, pos = u[pos : pos + 2 * S].view(2, S, n_env).transpose(1, 2), pos + 2 * S
-    u_b, pos = u[pos : pos + 5 * B].view(5, B, n_env).transpose(1, 2), pos + 5 * B
-    u_c = u[pos : pos + 2 * C].view(2, C, n_env).transpose(1, 2)
-    (ri,) = _choices(u_s[1], (len(spec.sphere_radii),))
-    s_rad = _pick(spec.sphere_radii, ri, start)
-    li, wi, hi_ = _choices(u_b[1], (len(spec.box_lengths),) * 2 + (len(spec.box_heights),))
-    lengths = (spec.box_lengths, spec.box_lengths, spec.box_heights)
-    picks = zip(lengths, (li, wi, hi_), strict=True)
-    b_half = 0.5 * stack_last(tuple(_pick(table, i, start) for table, i in picks))
-    tilt = math.radians(spec.box_tilt_deg)
-    b_rot = rotation_zyx(
-        (2.0 * u_b[2] - 1.0) * tilt, (2.0 * u_b[3] - 1.0) * tilt, (2.0 * u_b[4] - 1.0) * math.pi
-    )
-    ci, chi = _choices(u_c[1], (len(spec.cylinder_radii), len(spec.cylinder_heights)))
-    c_rad = _pick(spec.cylinder_radii, ci, start)
-    c_hh = 0.5 * _pick(spec.cylinder_heights, chi, start)
-    tau = torch.cat((u_s[0], u_b[0], u_c[0]), dim=1)
-    rho = torch.cat((s_rad, dot(b_half, b_half).sqrt(), (c_rad**2 + c_hh**2).sqrt()), dim=1)
-    centre = place_near_formation(spec, start, target, tau, normal, rho, ends)
-    s_c, b_c, c_c = centre.split((S, B, C), dim=1)
-    if spec.room:
-        b_c, b_half, b_rot = _with_walls(b_c, b_half, b_rot, L, H)
-    ceiling = H if spec.room else torch.full_like(H, math.inf)
-    scene = build_scene(s_c, s_rad, b_c, b_half, b_rot, c_c, c_rad, c_hh, -H, ceiling)
-    _, dist = nearest_offsets(scene, ends, include_ceiling=False)
-    free = (dist >= spec.clearance).all(1)  # [N, S + walls + B + C]
-    walls = spec.n_walls
-    if walls:  # the walls stay (the start box keeps 0.45 m from them)
-        free[:, S : S + walls] = True
-    return scene.with_enabled(free)
-
-
 # ----------------------------------------------------------------------------------------------
 # the task
 # ----------------------------------------------------------------------------------------------
@@ -486,14 +393,7 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
         start = centre.unsqueeze(1) + formation_offsets(
             self._phase, extra[1], self.formation_radius
         )
-        if self.sensor is not None:
-            u = extra[2:].view(3, a, n).transpose(1, 2)
-            mount = self.sensor.mount_from_noise(u, self.config.randomize).contiguous()
-        else:
-            mount = torch.eye(3, device=start.device, dtype=start.dtype).expand(n, a, 3, 3)
-        blank = self._blank(n, start)
-        state = dataclasses.replace(blank, v_max=v_max, half_size=half, mount=mount, pending=keys)
-        return StartRows(start, state)
+        return self.start_rows(keys, start, half, v_max, extra[2:].view(3, a, n).transpose(1, 2))
 
     def episode(self, keys: Tensor) -> tuple[Tensor, Tensor, Scene]:
         """Agent starts, agent targets ``[R, n, 3]`` and the scene of episodes with ``keys``."""
@@ -505,14 +405,8 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
         starts = centre.unsqueeze(1) + offsets
         targets = target_c.unsqueeze(1) + offsets
         ends = torch.cat((starts, targets), dim=1)
-        scene = formation_scene(self.spec, draws, half, centre, target_c, ends)
+        scene = sample_scene(self.spec, draws, half, centre, target_c, ends)
         return starts, targets, scene
-
-    def build_episodes(self, keys: Tensor) -> Episodes:
-        """Agent targets ``[R, n, 3]``, scenes and start geometry of episodes ``keys`` (pure)."""
-        starts, targets, scene = self.episode(keys)
-        nearest, dist = self.geometry(scene, starts)
-        return Episodes(targets, scene, nearest, dist)
 
     # -- geometry and sensors -------------------------------------------------------------
     def render(

@@ -510,12 +510,16 @@ class ObstacleAvoidance(Task):
 
     def build_episodes(self, keys: Tensor) -> Episodes:
         """Targets, scenes and start geometry of the episodes with ``keys`` ``[R]`` (pure)."""
+        starts, targets, scene = self.episode(keys)
+        nearest, dist = self.geometry(scene, starts)
+        return Episodes(targets, scene, nearest, dist)
+
+    def episode(self, keys: Tensor) -> tuple[Tensor, Tensor, Scene]:
+        """Starts, targets ``[R, A, 3]`` and the scene of the episodes with ``keys`` (pure)."""
         draws = scene_noise_from_key(self.spec, keys, self.dtype)
         start, target, _, scene = sample_episode(self.spec, draws, self.config.randomize)
         a = self.n_agents
-        start = start.unsqueeze(1).expand(-1, a, 3)
-        nearest, dist = self.geometry(scene, start)
-        return Episodes(target.unsqueeze(1).expand(-1, a, 3), scene, nearest, dist)
+        return start.unsqueeze(1).expand(-1, a, 3), target.unsqueeze(1).expand(-1, a, 3), scene
 
     def episodes_from_noise(self, keys: Tensor) -> tuple[Tensor, ObstacleAvoidanceState]:
         """Start (SPEC.md 7.3), speed cap and sensor mount of every row.
@@ -544,13 +548,24 @@ class ObstacleAvoidance(Task):
         extra = hash_uniform(keys, 4 * a, self.dtype, first).view(4, a, n).transpose(1, 2)
         lo, hi = self.v_max_range
         v_max = (lo + (hi - lo) * extra[0]).contiguous()
+        return self.start_rows(keys, start.unsqueeze(1).expand(n, a, 3), half, v_max, extra[1:])
+
+    def start_rows(
+        self, keys: Tensor, start: Tensor, half: Tensor, v_max: Tensor, mount_noise: Tensor
+    ) -> StartRows:
+        """:class:`StartRows` of ``keys`` ``[R]``, placeholders where :meth:`after_reset` fills in.
+
+        From the starts ``[R, A, 3]``, half sizes ``[R]``, speed caps ``[R, A]`` and sensor
+        mount draws ``[3, R, A]``.
+        """
+        n, a = start.shape[:2]
         if self.sensor is not None:  # row-major: compiled steps guard on strides
-            mount = self.sensor.mount_from_noise(extra[1:], self.config.randomize).contiguous()
+            mount = self.sensor.mount_from_noise(mount_noise, self.config.randomize).contiguous()
         else:
             mount = torch.eye(3, device=start.device, dtype=start.dtype).expand(n, a, 3, 3)
         blank = self._blank(n, start)
         state = dataclasses.replace(blank, v_max=v_max, half_size=half, mount=mount, pending=keys)
-        return StartRows(start.unsqueeze(1).expand(n, a, 3), state)
+        return StartRows(start, state)
 
     def _blank(self, n: int, like: Tensor) -> ObstacleAvoidanceState:
         """Placeholder rows (shapes only): one cached row expanded to ``n`` (any reset size).
