@@ -53,10 +53,10 @@ from diffaero_envs.export.files import (
 from diffaero_envs.export.introspect import find_core as _core
 from diffaero_envs.export.introspect import inner_task as _inner_task
 from diffaero_envs.math.rotations import (
-    quat_body_z,
     quat_yaw_cos_sin,
     rotate_z_cs,
 )
+from diffaero_envs.tasks.base import own_state_layout, own_state_vector, target_velocity
 
 DEFAULT_OPSET = 18
 POLICY_FILE, OBSERVATION_FILE, CONTRACT_FILE = "policy.onnx", "observation.onnx", "contract.json"
@@ -175,14 +175,7 @@ def _task_layout(core: Any) -> list[tuple[str, int, str, str, bool]]:
     task = _inner_task(core)
     if racing.is_racing(task):
         return racing.layout_entries(task)
-    frame = _observation_frame(core)
-    entries: list[tuple[str, int, str, str, bool]] = [("target_vel", 3, frame, "m/s", False)]
-    if task.point_mass and task.local:
-        entries.append(("z_B", 3, "world", "unit vector", False))
-    else:
-        entries.append(("quat_wxyz", 4, "body->world", "unit quaternion", not task.point_mass))
-    entries.append(("velocity", 3, frame, "m/s", True))
-    return entries
+    return own_state_layout(task.local, task.point_mass)
 
 
 def _observation_layout(core: Any) -> list[dict[str, Any]]:
@@ -483,16 +476,12 @@ class ObservationGraph(nn.Module):
         """``(target_vel_w, v_w, quat_wxyz[, last_action][, imu]) -> obs [B, D]``."""
         inputs = dict(zip(self.names, xs, strict=True))
         tvel, vel, quat = inputs["target_vel_w"], inputs["v_w"], inputs["quat_wxyz"]
-        if self.local:
-            c, s = quat_yaw_cos_sin(quat)
-            tvel, vel = rotate_z_cs(c, -s, tvel), rotate_z_cs(c, -s, vel)
-        middle = quat_body_z(quat) if (self.point_mass and self.local) else quat
-        parts = [tvel, middle, vel]
-        if "last_action" in inputs:
-            parts.append(inputs["last_action"])
+        cos_sin = quat_yaw_cos_sin(quat) if self.local else None
+        last = inputs.get("last_action")
+        obs = own_state_vector(tvel, quat, vel, cos_sin, last, self.point_mass)
         if "imu" in inputs:
-            parts.append(inputs["imu"])
-        return torch.cat(parts, dim=-1)
+            obs = torch.cat([obs, inputs["imu"]], dim=-1)
+        return obs
 
 
 # ----------------------------------------------------------------------------------------------
@@ -774,8 +763,6 @@ def _target_measurements(core: Any, task: Any) -> dict[str, np.ndarray]:
     """``target_vel_w``, ``v_w`` and ``quat_wxyz`` of Position Control / Obstacle Avoidance."""
     state, ts = core.state, core.task_state
     ts_inner = getattr(ts, "inner", ts)
-    from diffaero_envs.tasks.base import target_velocity
-
     tvel = target_velocity(state.position, ts_inner.target, ts_inner.v_max)
     return {
         "target_vel_w": _np(tvel[:, 0]),

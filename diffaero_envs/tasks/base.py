@@ -259,22 +259,51 @@ def own_state_observation(
 ) -> Tensor:
     """``[target velocity, z_B | q, v (, last action)]`` ``[N, A, D]`` (SPEC.md 7.2, 7.3).
 
-    In the local layout the vectors are rotated into the yaw frame; point masses show z_B
-    (local) or q (world) without gradient, quadrotors q with its graph.
+    :func:`own_state_vector` of the state's attitude, velocity and (local layout) yaw frame.
     """
-    quat = state.quat
-    if local:
-        c, s = state.yaw_cos_sin()
-        tvel, vel = rotate_z_cs(c, -s, tvel), rotate_z_cs(c, -s, state.velocity)
-    else:
-        vel = state.velocity
+    cos_sin = state.yaw_cos_sin() if local else None
+    return own_state_vector(tvel, state.quat, state.velocity, cos_sin, last_action, point_mass)
+
+
+def own_state_vector(
+    tvel: Tensor,
+    quat: Tensor,
+    velocity: Tensor,
+    cos_sin: tuple[Tensor, Tensor] | None,
+    last_action: Tensor | None,
+    point_mass: bool,
+) -> Tensor:
+    """The own-state observation from world-frame quantities, laid out as :func:`own_state_layout`.
+
+    ``cos_sin`` ``(cos ψ, sin ψ)`` selects the local layout: the vectors are rotated into the
+    yaw frame. Point masses show z_B (local) or q (world) without gradient, quadrotors q with
+    its graph. The tasks' observations and the exported ``observation.onnx`` both call this.
+    """
+    if cos_sin is not None:
+        c, s = cos_sin
+        tvel, velocity = rotate_z_cs(c, -s, tvel), rotate_z_cs(c, -s, velocity)
     middle = quat  # quadrotors: q with its graph
     if point_mass:  # z_B (world) in the local layout, q (no gradient) in the world one
-        middle = quat_body_z(quat.detach()) if local else quat.detach()
-    parts = [tvel, middle, vel]
+        middle = quat_body_z(quat.detach()) if cos_sin is not None else quat.detach()
+    parts = [tvel, middle, velocity]
     if last_action is not None:
         parts.append(last_action)
     return cat_last(parts)
+
+
+def own_state_layout(local: bool, point_mass: bool) -> list[tuple[str, int, str, str, bool]]:
+    """``(name, size, frame, units, grad)`` of :func:`own_state_vector`'s entries.
+
+    Before the last action (SPEC.md 7.2, 7.3); the ONNX contract records it.
+    """
+    frame = "local" if local else "world"
+    entries: list[tuple[str, int, str, str, bool]] = [("target_vel", 3, frame, "m/s", False)]
+    if point_mass and local:
+        entries.append(("z_B", 3, "world", "unit vector", False))
+    else:
+        entries.append(("quat_wxyz", 4, "body->world", "unit quaternion", not point_mass))
+    entries.append(("velocity", 3, frame, "m/s", True))
+    return entries
 
 
 def cat_last(parts: list[Tensor]) -> Tensor:
