@@ -61,6 +61,7 @@ from diffaero_envs.tasks.base import (
     StepOutcome,
     Task,
     capped_velocity,
+    own_state_layout,
     own_state_observation,
     safe_norm,
     smooth_l1_of_norm,
@@ -386,9 +387,8 @@ class ObstacleAvoidance(Task):
             self.perception_shape: tuple[int, ...] = (1, *self.sensor.shape)
         else:
             self.perception_shape = (self.relpos_k, 3)
-        self.state_width = (9 if (self.point_mass and self.local) else 10) + (
-            self.act_dim if config.last_action_in_obs else 0
-        )
+        own = sum(e[1] for e in own_state_layout(self.local, self.point_mass))  # 9 | 10
+        self.state_width = own + (self.act_dim if config.last_action_in_obs else 0)
         self.obs_dim = self.state_width
         self.sorted_privileged = config.privileged_layout == "sorted"
         self.state_dim = 13 + math.prod(self.perception_shape) + 3 * self.n_obstacles

@@ -20,6 +20,7 @@ from diffaero_envs.tasks.base import (
     Task,
     capped_velocity,
     cat_last,
+    own_state_layout,
     own_state_observation,
     safe_norm,
     smooth_l1_of_norm,
@@ -113,7 +114,7 @@ class PositionControl(Task):
         self.local = config.obs_frame == "local"
         self.loss_weights, self.reward_weights, self.reward_constant = WEIGHTS[model.family]
         self.rl_reward = RL_REWARD[model.family] if config.reward_preset == "rl" else None
-        base = 9 if (self.point_mass and self.local) else 10
+        base = sum(e[1] for e in own_state_layout(self.local, self.point_mass))  # 9 | 10
         self.act_dim = model.action_dim
         self.obs_dim = base + (self.act_dim if config.last_action_in_obs else 0)
         self.state_dim = 13
