@@ -463,4 +463,4 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
         See :meth:`ObstacleAvoidance.other_drones`; the spheres count in ``oa`` (SPEC.md 7.5).
         """
         d_near, d_dist = drone_offsets(self.pairs, position, self.r_drone)
-        return d_near, d_dist, self.collisions(position.detach())
+        return d_near, d_dist, self.collisions(position)  # detached there
