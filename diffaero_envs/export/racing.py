@@ -24,8 +24,9 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from diffaero_envs.math.rotations import quat_body_z, quat_yaw_cos_sin, rotate_z_cs
+from diffaero_envs.math.rotations import quat_yaw_cos_sin
 from diffaero_envs.scene.gates import attitude_parts, gate_relative, world_to_gate, wrap_angle
+from diffaero_envs.tasks.racing_depth import depth_state
 
 GATE_FRAME = "target gate: R_wg = RotZ(gate_yaw)^T, x = pass direction, z up"
 STATE_INPUTS = (
@@ -161,9 +162,7 @@ class RacingObservationGraph(nn.Module):
     def _depth_state(self, inputs: dict[str, Tensor]) -> list[Tensor]:
         """``[z_B (point mass) | q (quads), Rzᵀ v]`` of ``RacingDepth``."""
         quat = inputs["quat_wxyz"]
-        c, s = quat_yaw_cos_sin(quat)
-        velocity = rotate_z_cs(c, -s, inputs["v_w"])
-        return [quat_body_z(quat) if self.point_mass else quat, velocity]
+        return [depth_state(quat, inputs["v_w"], quat_yaw_cos_sin(quat), None, self.point_mass)]
 
 
 def _gate_yaws(task: Any, task_state: Any, rows: Tensor) -> tuple[Tensor, Tensor]:

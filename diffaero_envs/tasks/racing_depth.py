@@ -106,11 +106,10 @@ class GatePerception:
 
     def observe(self, state: Any, depth: Tensor, last_action: Tensor | None) -> dict[str, Tensor]:
         """``{"state": [N, A, D], "perception": [N, A, 1, H, W]}``."""
-        c, s = state.yaw_cos_sin()
-        velocity = rotate_z_cs(c, -s, state.velocity)
-        attitude = quat_body_z(state.quat.detach()) if self.point_mass else state.quat
-        parts = [attitude, velocity] + ([last_action] if last_action is not None else [])
-        return {"state": torch.cat(parts, dim=-1), "perception": depth.unsqueeze(-3)}
+        own = depth_state(
+            state.quat, state.velocity, state.yaw_cos_sin(), last_action, self.point_mass
+        )
+        return {"state": own, "perception": depth.unsqueeze(-3)}
 
     def bounds(self, speed: float, act_dim: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Finite bounds of both entries (unit vectors ±1, speeds ±``speed``, depth [0, 1])."""
@@ -119,6 +118,26 @@ class GatePerception:
         ).astype(np.float32)
         image = np.zeros((1, *self.shape), dtype=np.float32)
         return {"state": (-high, high), "perception": (image, image + 1.0)}
+
+
+def depth_state(
+    quat: Tensor,
+    velocity: Tensor,
+    cos_sin: tuple[Tensor, Tensor],
+    last_action: Tensor | None,
+    point_mass: bool,
+) -> Tensor:
+    """``[z_B (point mass, no gradient) | q (quads), Rzᵀ v (, last action)]`` (SPEC.md 7.4).
+
+    The state entry of the depth observation from world-frame quantities and the yaw frame
+    ``(cos ψ, sin ψ)``; the task's observation and the exported ``observation.onnx`` both
+    call this.
+    """
+    c, s = cos_sin
+    velocity = rotate_z_cs(c, -s, velocity)
+    attitude = quat_body_z(quat.detach()) if point_mass else quat
+    parts = [attitude, velocity] + ([last_action] if last_action is not None else [])
+    return torch.cat(parts, dim=-1)
 
 
 def distinct_gates(course: Tensor) -> Tensor:
