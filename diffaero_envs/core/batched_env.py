@@ -324,6 +324,22 @@ class BatchedEnv:
         """The last seed given to the generator."""
         return self._seed
 
+    # the step closures and compiled graphs that :meth:`_make_cores` builds (not picklable)
+    _BUILT = ("_evolve", "_transition", "_masked_reset", "_fused_step", "_keyed_noise")
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Everything but the built cores: state, params, task state, counters, generator."""
+        return {k: v for k, v in self.__dict__.items() if k not in self._BUILT}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Rebuild the cores; the unpickled env continues the same trajectory."""
+        self.__dict__.update(state)
+        noise_state = self._noise_state  # _make_cores clears the compiled steps' stream
+        self._make_cores()
+        self._noise_state = noise_state
+        if self.config.compile:
+            self._warm_caches()
+
     # ------------------------------------------------------------------------------------------
     # internals
     # ------------------------------------------------------------------------------------------
