@@ -35,6 +35,13 @@ _SHARED_INFO = (
     "nonfinite",
 )
 
+# why there is no "human" mode (PettingZoo's render_test asks for it first, so it does not apply)
+_NO_HUMAN = (
+    "; there is no 'human' mode: the envs are headless (no window, as on training servers), "
+    "so show the rgb_array frames yourself (pettingzoo.test.render_test, which asks for "
+    "'human' first, does not apply; tests/api/test_pettingzoo.py runs its checks on rgb_array)"
+)
+
 
 class DiffAeroParallelEnv(ParallelEnv):
     """A multi-agent task as a PettingZoo ``ParallelEnv``, one world or a batch of worlds.
@@ -66,7 +73,11 @@ class DiffAeroParallelEnv(ParallelEnv):
     through the shared dynamics) and ``reward_terms``; the world-level ``team_reward``,
     ``team_diff_reward``, ``state``, ``final_state``, ``success``, ``episode``, ``reset_mask``
     and ``nonfinite`` are the same objects in every agent's info. ``state()`` is ``[N, S]``.
-    ``reset(seed, options={"reset_mask": m})`` resets the masked worlds only. Call
+    ``reset(seed, options={"reset_mask": m})`` resets the masked worlds only (other option keys
+    are ignored, as in the one-world view). ``render_mode="human"`` is refused: the envs are
+    headless, so PettingZoo's ``render_test`` (it asks for ``"human"`` first) does not apply.
+    Envs pickle with the standard :mod:`pickle` (an unpickled env continues the same
+    trajectory). Call
     :meth:`detach` between differentiable rollouts; see :class:`BatchedEnv` for the full
     gradient contract.
 
@@ -102,6 +113,7 @@ class DiffAeroParallelEnv(ParallelEnv):
             raise ValueError(
                 f"render_mode {render_mode!r} is not supported by {name}; "
                 f"use None{' or one of ' + str(modes) if modes else ''}"
+                + (_NO_HUMAN if render_mode == "human" else "")
             )
         self.batched = num_envs is not None
         if not self.batched:
@@ -178,8 +190,9 @@ class DiffAeroParallelEnv(ParallelEnv):
         validate_seed(seed)
         if isinstance(seed, np.integer):
             seed = int(seed)
-        if self.batched:
-            obs, info = self.core.reset(seed=seed, options=options)
+        if self.batched:  # only reset_mask means something; PettingZoo's tests pass others
+            mask = (options or {}).get("reset_mask")
+            obs, info = self.core.reset(seed=seed, options={"reset_mask": mask})
         else:  # one world: PettingZoo's tests pass arbitrary options, which mean nothing here
             obs, info = self.core.reset(seed=seed)
         self.agents = list(self.possible_agents)

@@ -289,3 +289,27 @@ def test_bad_construction_raises():
         diffaero_envs.parallel_env(MA_ID, n_agent=3)
     with pytest.raises(ValueError, match="one world"):
         position_control_v0.env(num_envs=4)
+
+
+def test_batched_view_accepts_the_options_of_pettingzoo_tests():
+    """reset(seed, options) as PettingZoo's tests call it; reset_mask still acts."""
+    env = position_control_v0.parallel_env(n_agents=2, num_envs=3)
+    env.reset(seed=0, options=None)
+    env.reset(seed=0, options={"options": 1})  # parallel_test / api_test pass this
+    before = env.state().clone()
+    mask = torch.tensor([True, False, False])
+    env.reset(options={"reset_mask": mask, "options": 1})
+    assert torch.equal(env.state()[1:], before[1:]) and not torch.equal(env.state()[0], before[0])
+
+
+def test_render_test_refuses_human_with_the_reason_and_passes_on_rgb_array():
+    """render_test asks for render_mode="human" first: refused, the message says why."""
+    from pettingzoo.test import render_test
+
+    with pytest.raises(ValueError, match="no 'human' mode: the envs are headless.*render_test"):
+        render_test(position_control_v0.env)
+
+    def rgb_env(render_mode=None):
+        return position_control_v0.env(n_agents=2, render_mode="rgb_array")
+
+    render_test(rgb_env)  # its rgb_array checks on every mode the env lists
