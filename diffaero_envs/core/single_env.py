@@ -26,6 +26,11 @@ class DiffAeroEnv(gym.Env):
     Episodes end with ``terminated`` or ``truncated``; call :meth:`reset` afterwards (no
     autoreset, as ``gym.Env`` expects). ``info`` holds numpy copies of the batched env's keys
     (``diff_reward`` as a float, ``state``, ``success``, ``nonfinite``, ``reward_terms``).
+
+    :attr:`max_episode_steps` is the env's own episode limit; ``gym.make(id,
+    max_episode_steps=N)`` sets it, and Gymnasium's ``TimeLimit`` holds the same value, so the
+    truncation comes once (:mod:`diffaero_envs.registration`). The env pickles with the
+    standard :mod:`pickle` and the copy continues the same trajectory.
     """
 
     metadata = {"render_modes": []}

@@ -34,6 +34,10 @@ class DiffAeroVectorEnv(VectorEnv):
     observations ``[N, A, ...]``, ``reward`` and ``info["diff_reward"]`` per agent ``[N, A]``,
     ``info["team_reward"]`` / ``info["team_diff_reward"]`` ``[N]``; ``single_*_space`` describe one
     world (leading agent axis) and ``state_space`` the global state.
+
+    ``max_episode_steps`` (keyword and attribute) is the env's own episode limit, the spec's
+    value by default. The env pickles with the standard :mod:`pickle` and the copy continues
+    the same trajectory.
     """
 
     render_envs = 8  # render() draws the first this-many worlds (one frame each)
