@@ -152,3 +152,11 @@ def test_aec_env_pickles():
         warnings.simplefilter("error")
         copy = pickle.loads(pickle.dumps(env))
     assert copy.agents == env.agents
+
+
+@pytest.mark.slow
+def test_compiled_vector_env_pickles_and_continues():
+    """compile=True: the compiled cores are rebuilt and the keyed noise stream is kept."""
+    env = gym.make_vec(PC, num_envs=4, seed=1, compile=True, max_episode_steps=4)
+    env.reset(seed=1)
+    _continues_after_pickle(env, torch.full(env.action_space.shape, 0.1), steps=6)
