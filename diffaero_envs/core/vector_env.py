@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 from typing import Any
 
 import numpy as np
 import torch
+from gymnasium.envs.registration import EnvSpec
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from torch import Tensor
@@ -86,7 +88,20 @@ class DiffAeroVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.state_space = batch_space(self.single_state_space, self.num_envs)
         self.max_episode_steps = self.core.max_steps
+        self._spec: EnvSpec | None = None
         self.closed = False
+
+    @property
+    def spec(self) -> EnvSpec | None:
+        """The spec ``gym.make_vec`` set, with the env's own ``max_episode_steps``."""
+        return self._spec
+
+    @spec.setter
+    def spec(self, spec: EnvSpec | None) -> None:
+        # make_vec copies the registered default; the keyword or max_time may have changed it
+        if spec is not None and spec.max_episode_steps is not None:
+            spec = dataclasses.replace(spec, max_episode_steps=self.max_episode_steps)
+        self._spec = spec
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Tensor, dict]:
         """Reset all envs (or ``options["reset_mask"]``); ``seed`` re-seeds the generator."""

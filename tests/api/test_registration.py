@@ -160,3 +160,11 @@ def test_compiled_vector_env_pickles_and_continues():
     env = gym.make_vec(PC, num_envs=4, seed=1, compile=True, max_episode_steps=4)
     env.reset(seed=1)
     _continues_after_pickle(env, torch.full(env.action_space.shape, 0.1), steps=6)
+
+
+def test_vector_spec_reports_the_env_limit_and_round_trips():
+    env = gym.make_vec(PC, num_envs=2, max_episode_steps=7)
+    assert env.spec.max_episode_steps == 7 == env.max_episode_steps
+    assert gym.make_vec(PC, num_envs=2, max_time=2.0).spec.max_episode_steps == 60
+    spec = EnvSpec.from_json(env.spec.to_json())
+    assert spec == env.spec and gym.make_vec(spec).core.max_steps == 7
