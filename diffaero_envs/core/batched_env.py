@@ -942,14 +942,18 @@ def tensor_leaves(tree: Any) -> list[Tensor]:
 
 
 def nonfinite_probe(state: Any, outcome: StepOutcome, obs: Obs | None) -> Tensor:
-    """``[N]``: NaN in the rows with NaN or inf in ``state``, reward, loss or ``obs``; else 0.
+    """``[N]``: NaN in the rows with NaN or inf in the reward, loss or ``obs``; else 0.
 
-    ``state`` is the post-step dynamics state. One concatenation of every ``[N, A, ...]`` leaf
-    and one reduction; ``x * 0`` is NaN exactly for NaN and ±inf (a plain sum could
-    overflow). Outside autograd: it steers no gradient.
+    What a step returns is checked, not every dynamics leaf: each leaf of the post-step
+    ``state`` reaches the observation or the loss within the step (positions, velocities and
+    attitude directly, thrust, rotor and rate states through the integration), and the few
+    returned tensors cost far fewer ops than the whole state. Without an observation (tasks
+    that cast their images after the reset) the ``state`` leaves stand in for it. One
+    concatenation and one reduction; ``x * 0`` is NaN exactly for NaN and ±inf (a plain sum
+    could overflow). Outside autograd: it steers no gradient.
     """
     with torch.no_grad():
-        leaves = tensor_leaves((state, outcome.reward, outcome.loss, obs))
+        leaves = tensor_leaves((outcome.reward, outcome.loss, state if obs is None else obs))
         parts = [_components(x) for x in leaves]
         return (torch.cat(parts, dim=0) * 0.0).sum((0, 2))
 
