@@ -27,21 +27,11 @@ import sys
 import tempfile
 from pathlib import Path
 
+from machine import cpu_name
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 DEFAULT_POINTS = ["pmc:1024", "pmc:8192", "quad:1024", "quad:8192"]
-
-
-def machine_name() -> str:
-    """CPU model and core count (the A/B ratio is specific to the machine)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return f"{line.split(':', 1)[1].strip()}, {os.cpu_count()} cores"
-    except OSError:
-        pass
-    return f"{os.uname().machine}, {os.cpu_count()} cores"
 
 
 def worktree(path: Path, rev: str) -> Path:
@@ -152,7 +142,7 @@ def main() -> None:
                     check=False,
                 )
     options = {k: v for k, v in vars(args).items() if k != "name"}
-    result = {"machine": machine_name(), "revisions": revs, "options": options, "points": rows}
+    result = {"machine": cpu_name(), "revisions": revs, "options": options, "points": rows}
     RESULTS.mkdir(exist_ok=True)
     out = RESULTS / f"ab_{args.name}.json"
     out.write_text(json.dumps(result, indent=2) + "\n")
