@@ -159,7 +159,7 @@ def test_privileged_grad_keeps_the_values_and_gives_the_offsets_the_gradient_of_
         else:
             grad = None
         grads.append(torch.zeros_like(position) if grad is None else grad)
-    torch.testing.assert_close(privs[1], privs[0], rtol=0, atol=0)  # the same values
+    torch.testing.assert_close(privs[1], privs[0], rtol=0, atol=0)  # one kernel, the same inputs
     assert torch.equal(grads[0], torch.zeros_like(grads[0]))  # detached: no position gradient
     # With the gradient: d(nearest − p)/dp = −I per enabled obstacle (nearest points held fixed),
     # d(p* − p)/dp = −I, d(height)/dp = e_z; disabled obstacles read zeros and pass nothing.

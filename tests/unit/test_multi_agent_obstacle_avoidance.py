@@ -285,6 +285,7 @@ def test_privileged_grad_passes_each_agents_position_gradient_through_the_global
     position = core.state.position.clone().requires_grad_()
     state = dataclasses.replace(core.state, position=position)
     glob = core.task.privileged_state(state, core.task_state)
+    # get_state runs the same privileged_state kernel on the same inputs: bit equal
     torch.testing.assert_close(glob.detach(), env.get_state(), rtol=0, atol=0)
     enabled = torch.isfinite(core.task_state.dist).sum(-1, keepdim=True)  # [N, n, 1]
     agents = glob[:, : 16 * a].view(n, a, 16)

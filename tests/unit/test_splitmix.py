@@ -88,6 +88,7 @@ def test_keyed_noise_of_some_rows_equals_those_rows_of_the_full_draw():
     full = noise(key)
     rows = torch.tensor([4, 0, 4])
     part = noise(key, rows)
+    # counter-based draws are elementwise per row (no reduction): a subset is bit equal
     torch.testing.assert_close(part[0], full[0][:, rows], rtol=0, atol=0)
     torch.testing.assert_close(part[1][0], full[1][0][rows], rtol=0, atol=0)
     assert part[1][1] is None
