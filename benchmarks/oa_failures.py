@@ -54,7 +54,7 @@ def rollout(env: gym.vector.VectorEnv, policy: torch.nn.Module, seed: int) -> di
         obs, _, te, tr, info = env.step(policy(obs))
         new = (te | tr) & ~done
         end[new], term[new] = t, te[new]
-        succ[new] = info["episode"]["success"][new].bool()
+        succ[new] = info["episode_stats"]["success"][new].bool()
         done |= te | tr
         if bool(done.all()):
             break

@@ -112,9 +112,9 @@ def evaluate(
         else:
             obs, _, term, trunc, info = env.step(act(obs))
         first = (term | trunc) & ~done
-        success |= first & info["episode"]["success"]
-        ret = torch.where(first, info["episode"]["return"].to(ret.dtype), ret)
-        length = torch.where(first, info["episode"]["length"].to(ret.dtype), length)
+        success |= first & info["episode_stats"]["success"]
+        ret = torch.where(first, info["episode_stats"]["return"].to(ret.dtype), ret)
+        length = torch.where(first, info["episode_stats"]["length"].to(ret.dtype), length)
         done |= first
         if bool(done.all()):
             break

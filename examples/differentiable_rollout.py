@@ -55,8 +55,8 @@ def evaluate(
     for _ in range(env.max_episode_steps):
         obs, _, term, trunc, info = env.step(policy(obs))
         first = (term | trunc) & ~finished
-        success |= first & info["episode"]["success"]
-        returns = torch.where(first, info["episode"]["return"], returns)
+        success |= first & info["episode_stats"]["success"]
+        returns = torch.where(first, info["episode_stats"]["return"], returns)
         finished |= first
         if bool(finished.all()):
             break

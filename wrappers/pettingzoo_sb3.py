@@ -104,8 +104,8 @@ class PettingZooSb3VecEnv(BatchedSlotsVecEnv):
             [
                 terminated[first].float(),
                 truncated[first].float(),
-                info["episode"]["length"].float(),
-                info["episode"]["success"].float(),
+                info["episode_stats"]["length"].float(),
+                info["episode_stats"]["success"].float(),
             ]
         ).repeat_interleave(n_agents, dim=1)  # world values per slot
         packed = torch.cat([reward[None], self._returns[None], world]).cpu().numpy()

@@ -160,7 +160,7 @@ class RslRlVecEnv(_rsl_env.VecEnv):
         done = terminated | truncated
         self._obs = self._pack(obs, info["state"])
         extras: dict[str, Any] = {"time_outs": truncated & ~terminated}
-        episode = info["episode"]
+        episode = info["episode_stats"]
         # No "length": rsl_rl logs its own "Mean episode length", a second one would repeat it.
         stats = torch.stack(
             [episode["return"].to(reward.dtype), episode["success"].to(reward.dtype)], dim=-1

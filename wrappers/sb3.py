@@ -133,7 +133,7 @@ class Sb3SlotsVecEnv(BatchedSlotsVecEnv):
     Args:
         env: a ``gym.make_vec("DiffAero/...", num_envs=N, device=...)`` env (any torch
             ``VectorEnv`` with ``AutoresetMode.SAME_STEP``, ``info["final_obs"]`` and
-            ``info["episode"]["success"]`` of this package's contract).
+            ``info["episode_stats"]["success"]`` of this package's contract).
 
     It writes no ``info["episode"]`` (its :class:`Sb3VecEnv` monitor does) and tells SB3 that no
     slot is ``Monitor``-wrapped. See :class:`BatchedSlotsVecEnv` for
@@ -210,7 +210,7 @@ class Sb3SlotsVecEnv(BatchedSlotsVecEnv):
                 reward.to(torch.float32),
                 terminated.to(torch.float32),
                 truncated.to(torch.float32),
-                info["episode"]["success"].to(torch.float32),
+                info["episode_stats"]["success"].to(torch.float32),
             ]
         ).cpu()
         rew, term, trunc, success = packed.numpy()

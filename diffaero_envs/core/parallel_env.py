@@ -19,6 +19,7 @@ from torch import Tensor
 from diffaero_envs.config import build_config, validate_seed
 from diffaero_envs.core.batched_env import BatchedEnv
 from diffaero_envs.core.spaces import agent_action_space, agent_observation_space
+from diffaero_envs.core.vector_env import rename_episode_stats
 from diffaero_envs.tasks.base import Task
 
 # info keys that describe the whole world; the batched view shares them between agents
@@ -29,8 +30,8 @@ _SHARED_INFO = (
     "final_state",
     "_final_obs",
     "success",
-    "episode",
-    "_episode",
+    "episode_stats",
+    "_episode_stats",
     "reset_mask",
     "nonfinite",
 )
@@ -71,8 +72,9 @@ class DiffAeroParallelEnv(ParallelEnv):
     ``infos[agent]["final_obs"]`` (mask ``infos[agent]["_final_obs"]``, with gradient). Each
     ``infos[agent]`` also has ``diff_reward`` ``[N]`` (the differentiable reward, graph-connected
     through the shared dynamics) and ``reward_terms``; the world-level ``team_reward``,
-    ``team_diff_reward``, ``state``, ``final_state``, ``success``, ``episode``, ``reset_mask``
-    and ``nonfinite`` are the same objects in every agent's info. ``state()`` is ``[N, S]``.
+    ``team_diff_reward``, ``state``, ``final_state``, ``success``, ``episode_stats`` (mask
+    ``_episode_stats``), ``reset_mask`` and ``nonfinite`` are the same objects in every agent's
+    info. ``state()`` is ``[N, S]``.
     ``reset(seed, options={"reset_mask": m})`` resets the masked worlds only (other option keys
     are ignored, as in the one-world view). ``render_mode="human"`` is refused: the envs are
     headless, so PettingZoo's ``render_test`` (it asks for ``"human"`` first) does not apply.
@@ -297,6 +299,7 @@ class DiffAeroParallelEnv(ParallelEnv):
     def _batched_out(self, obs: Tensor, reward: Tensor, term: Tensor, trunc: Tensor, info: dict):
         """Per-agent views of the batched step (tensors with a leading env axis)."""
         agents = self.possible_agents
+        rename_episode_stats(info)  # the vector env's names (no clash with Gymnasium's)
         shared = {k: info[k] for k in _SHARED_INFO}
         final_obs = _per_agent(info["final_obs"])
         diff = info["diff_reward"].unbind(1)

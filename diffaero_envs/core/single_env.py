@@ -15,6 +15,7 @@ from diffaero_envs.core.spaces import (
     single_observation_space,
     single_state_space,
 )
+from diffaero_envs.core.vector_env import reject_frameskip
 from diffaero_envs.tasks.base import Task
 
 _FORCED = {"num_envs": 1, "device": "cpu", "autoreset": False}
@@ -38,6 +39,7 @@ class DiffAeroEnv(gym.Env):
     def __init__(
         self, task_cls: type[Task], env_id: str = "", render_mode: str | None = None, **kwargs: Any
     ) -> None:
+        reject_frameskip(kwargs)  # TorchRL's GymEnv passes it and then skips frames itself
         for key, value in _FORCED.items():
             if key in kwargs and kwargs[key] != value:
                 raise ValueError(

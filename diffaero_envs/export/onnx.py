@@ -906,10 +906,10 @@ def evaluate_onnx(
         feed["state"] = state
         out = dict(zip(names, policy.run(None, policy_inputs(env, feed, hidden)), strict=True))
         obs, _, _, _, info = env.step_physical(world_to_action_frame(env, out["action"]))
-        done = info["_episode"].cpu().numpy()
+        done = info["_episode_stats"].cpu().numpy()
         take = done & (counts < rounds)
         for k in sums:
-            sums[k] += np.where(take, info["episode"][k].double().cpu().numpy(), 0.0)
+            sums[k] += np.where(take, info["episode_stats"][k].double().cpu().numpy(), 0.0)
         counts += done
         if hidden is not None:
             reset = info["reset_mask"].cpu().numpy()

@@ -515,8 +515,8 @@ class Learner:
                 k = f"{prefix}/{name}"
                 v = value.detach().float().mean()
                 sums[k] = v if k not in sums else sums[k] + v
-        if "episode" in info:
-            self._acc.add_episodes(info["episode"], info["_episode"])
+        if "episode_stats" in info:
+            self._acc.add_episodes(info["episode_stats"], info["_episode_stats"])
 
     # -- update helpers ---------------------------------------------------------------------
     def _actor_step(self, loss: Tensor) -> Tensor:

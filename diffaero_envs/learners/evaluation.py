@@ -38,12 +38,12 @@ def evaluate_policy(
     max_steps = int(getattr(env, "max_episode_steps", 10_000) or 10_000)
     for step in range(rounds * max_steps + 1):
         obs, _, _, _, info = env.step(policy(obs))
-        take = info["_episode"] & (counts < rounds)
+        take = info["_episode_stats"] & (counts < rounds)
         for k in sums:
-            value = info["episode"][k].float()
+            value = info["episode_stats"][k].float()
             value = value.sum(-1) if value.ndim > 1 else value
             sums[k] += torch.where(take, value, torch.zeros_like(value))
-        counts += info["_episode"].long()
+        counts += info["_episode_stats"].long()
         for net in nets:
             net.reset_hidden(info["reset_mask"])
         if step % 16 == 15 and bool((counts >= rounds).all()):  # host sync every 16 steps

@@ -38,7 +38,7 @@ class StepOutcome:
     success: Tensor  # [N] bool
     task_state: Any  # the task state after this step's events (e.g. arrival time)
     cache: Any = None  # values of this state that ``observe(..., cache=)`` may reuse
-    # task statistics of the episode so far, name -> [N] (merged into info["episode"])
+    # task statistics of the episode so far, name -> [N] (merged into info["episode_stats"])
     episode_stats: dict[str, Tensor] | None = None
 
     @classmethod

@@ -41,7 +41,8 @@ Starting state: target gate ~ U{0..G−1}, hover 1 m (``start_distance``) before
 Episode end: terminated on a gate collision; truncated at the time limit (40 s = 1200 steps)
 or out of bounds (``|p_x| > 5``, ``|p_y| > 5`` or ``p_z > 7``; no floor, parity; the depth
 variant terminates on ``p_z − 0.1 < 0``, the rendered ground). Success =
-reached the time limit. ``info["episode"]`` adds ``n_passed_gates`` and ``lap_time`` (time of the
+reached the time limit.
+``info["episode_stats"]`` adds ``n_passed_gates`` and ``lap_time`` (time of the
 G-th pass, i.e. every gate passed once; 0 = no full lap).
 
 Gradient notes: the pass/collision test and the target switch are discrete and detached;

@@ -128,8 +128,8 @@ class PointReachEnv(VectorEnv):
             "final_obs": final_obs,
             "_final_obs": done,
             "final_state": final_state,
-            "episode": {"return": episode_return, "length": t, "success": success},
-            "_episode": done,
+            "episode_stats": {"return": episode_return, "length": t, "success": success},
+            "_episode_stats": done,
             "reset_mask": done,
         }
         if self.multi_agent:

@@ -283,10 +283,12 @@ def _check_same_step(
         f"{where}: envs {_rows(done & same)} reset but the returned obs equals final_obs "
         f"(the new episode must start from a new observation)",
     )
-    episode = info.get("episode")
+    episode = info.get("episode_stats")
     if isinstance(episode, dict):
-        emask = info.get("_episode", done)
-        _require(torch.equal(emask, done), f"{where}: info['_episode'] differs from the done mask")
+        emask = info.get("_episode_stats", done)
+        _require(
+            torch.equal(emask, done), f"{where}: info['_episode_stats'] differs from the done mask"
+        )
         if "length" in episode:
             length = episode["length"].to(device)
             bad = done & (length.to(torch.long) != count)

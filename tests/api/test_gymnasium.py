@@ -148,7 +148,8 @@ class _Broken(VectorEnv):
         elif self.flaw == "float_flags":
             truncated = truncated.float()
         elif self.flaw == "length":
-            info["episode"] = dict(info["episode"], length=info["episode"]["length"] + 1)
+            stats = info["episode_stats"]
+            info["episode_stats"] = dict(stats, length=stats["length"] + 1)
         return obs, reward, terminated, truncated, info
 
 
@@ -248,7 +249,7 @@ def test_to_numpy_vector_env_returns_numpy_equal_to_the_torch_env():
         assert isinstance(got, np.ndarray)
         np.testing.assert_array_equal(got, want.detach().numpy())
     assert isinstance(out_np[4]["diff_reward"], np.ndarray)
-    assert isinstance(out_np[4]["episode"]["return"], np.ndarray)
+    assert isinstance(out_np[4]["episode_stats"]["return"], np.ndarray)
     with pytest.raises(TypeError, match="to_numpy"):
         gym.make_vec("DiffAero/PositionControl-v0", num_envs=1, to_numpy="yes")
 

@@ -859,7 +859,7 @@ def test_arrival_truncates_with_success_and_height_bound():
             break
     # first arrival at t = 1 (dt); truncation when t dt > dt + 0.21 s: t = 8
     assert flags == [False] * 7 + [True]
-    assert info["success"].all() and info["episode"]["success"].all()
+    assert info["success"].all() and info["episode_stats"]["success"].all()
     env.reset(seed=5)
     H = core.task.spec.height_scale * core.task_state.half_size
     place(env, torch.stack([torch.zeros(2), torch.zeros(2), H + 0.1], -1))

@@ -363,8 +363,8 @@ def _success_count(env, act, steps: int) -> tuple[int, int]:
     obs, _ = env.reset(seed=11)
     for _ in range(steps):
         obs, _, _, _, info = act(obs)
-        done = info["_episode"]
-        successes += int((info["episode"]["success"] & done).sum())
+        done = info["_episode_stats"]
+        successes += int((info["episode_stats"]["success"] & done).sum())
         episodes += int(done.sum())
     return successes, episodes
 

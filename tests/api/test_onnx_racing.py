@@ -190,8 +190,8 @@ def _episodes(env, act, steps: int) -> list[tuple[bool, int, int]]:
     obs, _ = env.reset(seed=11)
     for _ in range(steps):
         obs, _, _, _, info = act(obs)
-        ep = info["episode"]
-        for i in torch.nonzero(info["_episode"]).flatten().tolist():
+        ep = info["episode_stats"]
+        for i in torch.nonzero(info["_episode_stats"]).flatten().tolist():
             out.append((bool(ep["success"][i]), int(ep["n_passed_gates"][i]), int(ep["length"][i])))
     return out
 

@@ -55,8 +55,8 @@ def test_slots_match_the_parallel_env():
                 trunc["drone_0"][w] and not term["drone_0"][w]
             )
             assert infos[k]["episode"]["r"] == pytest.approx(float(returns[w, i]), abs=1e-3)
-            assert infos[k]["episode"]["l"] == int(agent_info["episode"]["length"][w])
-            assert infos[k]["is_success"] == bool(agent_info["episode"]["success"][w])
+            assert infos[k]["episode"]["l"] == int(agent_info["episode_stats"]["length"][w])
+            assert infos[k]["is_success"] == bool(agent_info["episode_stats"]["success"][w])
             finished["terminated" if term["drone_0"][w] else "truncated"] += 1
         world_done = term["drone_0"] | trunc["drone_0"]
         returns[world_done] = 0.0

@@ -145,9 +145,9 @@ def test_episode_statistics_report_gates_and_lap_time():
             _, _, terminated, truncated, info = env.step(gate_controller(env.core))
             if (terminated | truncated).any():
                 break
-    episode, ts = info["episode"], env.core.task_state
+    episode, ts = info["episode_stats"], env.core.task_state
     assert set(episode) == {"return", "length", "success", "n_passed_gates", "lap_time"}
-    assert torch.all(info["_episode"]) and torch.all(episode["length"] == 400)
+    assert torch.all(info["_episode_stats"]) and torch.all(episode["length"] == 400)
     assert torch.all(episode["success"])  # reached the time limit without a collision
     assert torch.equal(episode["n_passed_gates"], ts.n_passed[:, 0])
     assert torch.equal(episode["lap_time"], ts.lap_time)

@@ -72,8 +72,9 @@ def test_step_time_outs_and_post_reset_observations():
         if done.any():
             log = extras["log"]
             assert set(log) == {"return", "success"}  # rsl_rl counts the length itself
-            torch.testing.assert_close(log["return"], info["episode"]["return"][done])
-            torch.testing.assert_close(log["success"], info["episode"]["success"][done].float())
+            torch.testing.assert_close(log["return"], info["episode_stats"]["return"][done])
+            success = info["episode_stats"]["success"][done].float()
+            torch.testing.assert_close(log["success"], success)
         else:
             assert "log" not in extras
         seen["terminated"] += int(term.sum())

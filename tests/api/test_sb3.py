@@ -67,9 +67,9 @@ def test_step_matches_raw_env_and_terminal_obs_is_pre_reset(dict_obs):
             row = {k: v[i] for k, v in final.items()} if dict_obs else final[i]
             _assert_obs_close(item["terminal_observation"], row)
             assert item["TimeLimit.truncated"] == bool(trunc[i] and not term[i])
-            assert item["episode"]["l"] == int(info["episode"]["length"][i])
-            assert item["episode"]["r"] == pytest.approx(float(info["episode"]["return"][i]))
-            assert item["is_success"] == bool(info["episode"]["success"][i])
+            assert item["episode"]["l"] == int(info["episode_stats"]["length"][i])
+            assert item["episode"]["r"] == pytest.approx(float(info["episode_stats"]["return"][i]))
+            assert item["is_success"] == bool(info["episode_stats"]["success"][i])
             seen["terminated" if term[i] else "truncated"] += 1
         # The terminal observation is the pre-reset one, not the returned reset observation.
         done_rows = np.flatnonzero(dones)
@@ -112,9 +112,10 @@ def test_vec_monitor_on_top_is_quiet_and_counts_the_env_episodes():
         _, _, dones, infos = env.step(actions.numpy())
         *_, info = raw.step(actions)
         for i in np.flatnonzero(dones):
-            assert infos[i]["episode"]["l"] == int(info["episode"]["length"][i])
-            assert infos[i]["episode"]["r"] == pytest.approx(float(info["episode"]["return"][i]))
-            assert infos[i]["is_success"] == bool(info["episode"]["success"][i])
+            assert infos[i]["episode"]["l"] == int(info["episode_stats"]["length"][i])
+            ret = float(info["episode_stats"]["return"][i])
+            assert infos[i]["episode"]["r"] == pytest.approx(ret)
+            assert infos[i]["is_success"] == bool(info["episode_stats"]["success"][i])
             episodes += 1
     assert episodes > 6
 

@@ -26,7 +26,7 @@ def rollout(env, seed: int, action_seed: int = 99, steps: int = STEPS) -> list[t
     for _ in range(steps):
         obs, reward, terminated, truncated, info = env.step(random_actions(env, gen))
         out += [obs, reward, terminated, truncated, info["state"], info["final_obs"].detach()]
-        out += [info["diff_reward"].detach(), info["episode"]["return"]]
+        out += [info["diff_reward"].detach(), info["episode_stats"]["return"]]
         torch.randn(3)  # the global RNG must not matter
     return [x.clone() for x in out]
 

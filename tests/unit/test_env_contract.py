@@ -78,8 +78,8 @@ def test_info_keys_and_shapes(dynamics, generator):
         "final_obs",
         "_final_obs",
         "final_state",
-        "episode",
-        "_episode",
+        "episode_stats",
+        "_episode_stats",
         "final_info",
         "_final_info",
         "reset_mask",
@@ -88,10 +88,10 @@ def test_info_keys_and_shapes(dynamics, generator):
     assert info["diff_reward"].shape == (N,)
     assert info["state"].shape == info["final_state"].shape == (N, 13)
     assert info["final_obs"].shape == (N, d)
-    for key in ("_final_obs", "_episode", "_final_info", "reset_mask", "success"):
+    for key in ("_final_obs", "_episode_stats", "_final_info", "reset_mask", "success"):
         assert info[key].shape == (N,) and info[key].dtype == torch.bool, key
-    assert set(info["episode"]) >= {"return", "length", "success"}
-    for value in info["episode"].values():
+    assert set(info["episode_stats"]) >= {"return", "length", "success"}
+    for value in info["episode_stats"].values():
         assert value.shape == (N,)
     term_names = set(LOSS_WEIGHTS[family(dynamics)])
     assert set(info["reward_terms"]) == set(info["diff_reward_terms"]) == term_names
@@ -130,7 +130,7 @@ def test_time_limit_truncates_at_exactly_max_steps(dynamics):
         assert bool(truncated.all()) if boundary else not bool(truncated.any()), t
         assert torch.equal(info["_final_obs"], truncated)
         if boundary:
-            assert torch.equal(info["episode"]["length"], torch.full((N,), 5))
+            assert torch.equal(info["episode_stats"]["length"], torch.full((N,), 5))
             assert torch.equal(env.core.step_count, torch.zeros(N, dtype=torch.long))
         else:
             assert torch.equal(env.core.step_count, torch.full((N,), t % 5))
@@ -166,7 +166,7 @@ def test_free_fall_terminates_out_of_the_box_and_resets(dynamics):
             new_p = -info["state"][rows, 0:3]
             assert (new_p.abs() <= half - 0.5).all()  # a fresh start in the box
             assert torch.equal(info["state"][rows, 7:10], torch.zeros_like(new_p))  # at rest
-            assert torch.equal(info["episode"]["length"][rows], count[rows])
+            assert torch.equal(info["episode_stats"]["length"][rows], count[rows])
             assert torch.equal(env.core.step_count[rows], torch.zeros_like(count[rows]))
             count = torch.where(terminated, 0, count)
             ended |= terminated
@@ -212,8 +212,8 @@ def test_arrival_truncates_with_success(dynamics):
             assert not truncated.any() and not info["success"].any(), t
             assert (info["state"][:, 0:3].norm(dim=-1) < 0.5).all()  # still at the target
     assert truncated.all() and info["success"].all()
-    assert info["episode"]["success"].all() and info["final_info"]["success"].all()
-    assert torch.equal(info["episode"]["length"], torch.full((4,), 9))
+    assert info["episode_stats"]["success"].all() and info["final_info"]["success"].all()
+    assert torch.equal(info["episode_stats"]["length"], torch.full((4,), 9))
     # The new episodes start far from the target again, without success.
     _, _, _, truncated, info = env.step(hover)
     assert not truncated.any() and not info["success"].any()
@@ -230,12 +230,12 @@ def test_episode_statistics(dynamics, generator):
         _, reward, terminated, truncated, info = env.step(random_actions(env, generator))
         done = terminated | truncated
         total, length = total + reward, length + 1
-        assert torch.equal(info["_episode"], done)
+        assert torch.equal(info["_episode_stats"], done)
         assert not (info["success"] & ~truncated).any()  # success implies truncated
-        assert torch.equal(info["episode"]["success"], info["success"])
+        assert torch.equal(info["episode_stats"]["success"], info["success"])
         if done.any():
-            torch.testing.assert_close(info["episode"]["return"][done], total[done])
-            assert torch.equal(info["episode"]["length"][done], length[done])
+            torch.testing.assert_close(info["episode_stats"]["return"][done], total[done])
+            assert torch.equal(info["episode_stats"]["length"][done], length[done])
             finished += int(done.sum())
         total = torch.where(done, 0.0, total)
         length = torch.where(done, 0, length)

@@ -56,7 +56,7 @@ def test_a_huge_body_rate_through_step_physical_never_leaks_nan():
             bad = info["nonfinite"]
             assert bad.shape == (N,) and bad.dtype == torch.bool
             assert finite(
-                obs, reward, info["state"], info["diff_reward"], info["episode"]["return"]
+                obs, reward, info["state"], info["diff_reward"], info["episode_stats"]["return"]
             )
             assert bool((terminated[bad]).all()) and not bool(truncated[bad].any())
             assert bool(info["reset_mask"][bad].all())
