@@ -43,10 +43,10 @@ ENV_ID = "DiffAero/ObstacleAvoidance-v0"
 def _env_kwargs(sensor: str, height: int, width: int, obstacles: int | None) -> dict:
     kw: dict = {"sensor": sensor}
     if sensor == "camera":
-        kw.update(camera_height=height, camera_width=width)
+        kw.update(camera={"height": height, "width": width})
     if obstacles is not None:  # keep the preset's sphere share (floor(0.33 n) spheres)
         n_sph = int(obstacles * 0.33 + 1e-9)
-        kw.update(n_spheres=n_sph, n_boxes=obstacles - n_sph)
+        kw.update(scene={"n_spheres": n_sph, "n_boxes": obstacles - n_sph})
     return kw
 
 

@@ -54,17 +54,94 @@ def validate_seed(seed: Any) -> int | None:
 
 
 def build_config(cls: type[C], overrides: Mapping[str, Any], env_id: str = "") -> C:
-    """Build ``cls`` from keyword overrides, rejecting unknown keys with a suggestion."""
+    """Build ``cls`` from keyword overrides, rejecting unknown keys with a suggestion.
+
+    A sub-config key (a field whose type is a config dataclass, e.g. ``camera``) takes a dict,
+    merged onto that field's default, or an instance; its keys get the same check, named by
+    their path (``camera.hieght``).
+    """
+    check_keys(cls, overrides, env_id=env_id)
+    return cls(**overrides)
+
+
+def check_keys(cls: type, overrides: Mapping[str, Any], path: str = "", env_id: str = "") -> None:
+    """Raise ``TypeError`` for a key of ``overrides`` that ``cls`` lacks, naming the closest one.
+
+    Sub-config dicts are checked recursively; ``path`` is the dotted prefix of ``cls``'s keys.
+    """
     valid = [f.name for f in dataclasses.fields(cls)]
-    for key in overrides:
+    subs = sub_config_types(cls)
+    for key, value in overrides.items():
         if key not in valid:
-            close = difflib.get_close_matches(key, valid, n=1, cutoff=0.5)
+            close = difflib.get_close_matches(str(key), valid, n=1, cutoff=0.5)
             hint = f" Did you mean {close[0]!r}?" if close else ""
             where = f" for {env_id}" if env_id else ""
             raise TypeError(
-                f"unknown config key {key!r}{where}.{hint} Valid keys: {', '.join(sorted(valid))}"
+                f"unknown config key {path + str(key)!r}{where}.{hint} Valid keys"
+                f"{' of ' + path[:-1] if path else ''}: {', '.join(sorted(valid))}"
             )
-    return cls(**overrides)
+        if key in subs and isinstance(value, Mapping):
+            check_keys(subs[key], value, f"{path}{key}.", env_id)
+
+
+def is_config_type(tp: Any) -> bool:
+    """Whether the annotation ``tp`` is a config dataclass (a sub-config field's type)."""
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+@functools.cache
+def sub_config_types(cls: type) -> dict[str, type]:
+    """The sub-config fields of a config class: name -> config dataclass type."""
+    hints = _type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls) if is_config_type(hints[f.name])}
+
+
+def merge_sub_configs(cfg: Any) -> None:
+    """Replace every sub-config dict of ``cfg`` by that field's default with the dict merged on.
+
+    Called first in ``__post_init__``, so a config built directly takes dicts too. A config
+    instance is kept as it is; anything else raises ``TypeError``. The sub-config's own errors
+    come back naming the key by its path (``camera.height must be ...``).
+    """
+    for name, tp in sub_config_types(type(cfg)).items():
+        value = getattr(cfg, name)
+        if isinstance(value, tp):
+            continue
+        if not isinstance(value, Mapping):
+            raise TypeError(
+                f"{name} must be a dict of {tp.__name__} options (e.g. {name}={{...}}) or a "
+                f"{tp.__name__}, got {value!r} of type {type(value).__name__}"
+            )
+        check_keys(tp, value, f"{name}.")
+        field = next(f for f in dataclasses.fields(cfg) if f.name == name)
+        default = field.default if field.default_factory is dataclasses.MISSING else None
+        base = default if isinstance(default, tp) else tp()
+        try:
+            merged = dataclasses.replace(base, **value)
+        except (TypeError, ValueError) as err:
+            raise type(err)(qualify(name, str(err), tp)) from None
+        object.__setattr__(cfg, name, merged)
+
+
+def qualify(name: str, message: str, cls: type) -> str:
+    """``message`` of sub-config ``name`` with the key it starts with named by its path.
+
+    ``"height must be ..."`` -> ``"camera.height must be ..."``; other messages get the
+    sub-config's name in front (``"camera: ..."``).
+    """
+    head = message.split(" ", 1)[0].split("[", 1)[0].split("=", 1)[0]
+    if head in {f.name for f in dataclasses.fields(cls)}:
+        return f"{name}.{message}"
+    return f"{name}: {message}"
+
+
+def sub_config_dict(cfg: Any) -> dict[str, Any]:
+    """A config as a dict, its sub-configs as nested dicts (what ``build_config`` takes)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        out[f.name] = sub_config_dict(value) if is_config_type(type(value)) else value
+    return out
 
 
 # Keys whose type has its own rule with a key-naming message (the seed rule, torch.device's

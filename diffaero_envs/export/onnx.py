@@ -24,7 +24,6 @@ running simulator, for tests and software-in-the-loop evaluation.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import math
@@ -38,6 +37,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from diffaero_envs.config import sub_config_dict
 from diffaero_envs.dynamics.base import GRAVITY
 from diffaero_envs.dynamics.point_mass import point_mass_attitude
 from diffaero_envs.export import racing
@@ -108,8 +108,8 @@ def _jsonable(x: Any) -> Any:
 
 
 def _config_dict(config: Any) -> dict[str, Any]:
-    values = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
-    return _jsonable(values)
+    """The config as JSON, sub-configs nested as they are spelled (``{"camera": {...}}``)."""
+    return _jsonable(sub_config_dict(config))
 
 
 def _check_supported(core: Any) -> None:

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from diffaero_envs.config import check_field_types
 from diffaero_envs.scene.obstacles import Scene, rotation_zyx
 from diffaero_envs.sensors.raycast import RayCaster, RayPattern, default_tile, tile_rays
 
@@ -38,20 +39,24 @@ def check_number(name: str, value: object, low: float, high: float, closed: bool
         raise ValueError(f"{name} must be in {lo_br}{low}, {high}), got {value!r}")
 
 
-def check_mount(prefix: str, pos: object, rpy: object, rand: object) -> None:
+def check_mount(pos: object, rpy: object, rand: object) -> None:
     """Validate a sensor mount: position (3), nominal rpy (3, deg), randomization (3, deg >= 0)."""
     for name, value in (("pos", pos), ("rpy_deg", rpy), ("randomization_deg", rand)):
         if not (isinstance(value, (tuple, list)) and len(value) == 3):
-            raise TypeError(f"{prefix}_mount_{name} must be a 3-tuple, got {value!r}")
+            raise TypeError(f"mount_{name} must be a 3-tuple, got {value!r}")
         if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in value):
-            raise ValueError(f"{prefix}_mount_{name} must hold finite numbers, got {value!r}")
+            raise ValueError(f"mount_{name} must hold finite numbers, got {value!r}")
     if any(v < 0 for v in rand):
-        raise ValueError(f"{prefix}_mount_randomization_deg must be >= 0, got {rand!r}")
+        raise ValueError(f"mount_randomization_deg must be >= 0, got {rand!r}")
 
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """Depth camera options (the ``camera_*`` keys of the task config, SPEC.md 5.3, 4.1)."""
+    """Depth camera options (the ``camera`` sub-config of a task config, SPEC.md 5.3, 4.1).
+
+    Error messages name the keys as written here; a task config names them by their path
+    (``camera.height``).
+    """
 
     height: int = 9  # H [pixels]
     width: int = 16  # W [pixels]
@@ -69,25 +74,22 @@ class CameraConfig:
     strategy: str = "auto"  # ray caster strategy: "auto" | "ragged" | "dense"
 
     def __post_init__(self) -> None:
-        check_int("camera_height", self.height)
-        check_int("camera_width", self.width)
-        check_number("camera_hfov_deg", self.hfov_deg, 0.0, 180.0, closed=False)
-        check_number("camera_max_range", self.max_range, 0.0, math.inf, closed=False)
+        check_int("height", self.height)
+        check_int("width", self.width)
+        check_number("hfov_deg", self.hfov_deg, 0.0, 180.0, closed=False)
+        check_number("max_range", self.max_range, 0.0, math.inf, closed=False)
         if self.depth_mode not in DEPTH_MODES:
-            raise ValueError(
-                f"camera_depth_mode must be one of {DEPTH_MODES}, got {self.depth_mode!r}"
-            )
-        check_number("camera_noise_std", self.noise_std, 0.0, math.inf, closed=True)
-        check_number(
-            "camera_noise_std_quadratic", self.noise_std_quadratic, 0.0, math.inf, closed=True
-        )
-        check_number("camera_dropout", self.dropout, 0.0, 1.0, closed=True)
-        check_mount("camera", self.mount_pos, self.mount_rpy_deg, self.mount_randomization_deg)
+            raise ValueError(f"depth_mode must be one of {DEPTH_MODES}, got {self.depth_mode!r}")
+        check_number("noise_std", self.noise_std, 0.0, math.inf, closed=True)
+        check_number("noise_std_quadratic", self.noise_std_quadratic, 0.0, math.inf, closed=True)
+        check_number("dropout", self.dropout, 0.0, 1.0, closed=True)
+        check_mount(self.mount_pos, self.mount_rpy_deg, self.mount_randomization_deg)
+        check_field_types(self)  # the remaining keys: flags, strategy, tile
         if self.tile is not None:
             th, tw = self.tile
             if self.height % th or self.width % tw:
                 raise ValueError(
-                    f"camera_tile {self.tile} must divide the image ({self.height}, {self.width})"
+                    f"tile {self.tile} must divide the image ({self.height}, {self.width})"
                 )
 
     @property

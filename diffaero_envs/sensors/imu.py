@@ -11,7 +11,6 @@ random draws come in as arguments (drawn eagerly from the env's generator).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -19,6 +18,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from diffaero_envs.config import check_field_types
 from diffaero_envs.dynamics.base import GRAVITY
 from diffaero_envs.math.rotations import (
     quat_conj,
@@ -35,7 +35,7 @@ GYRO_BOUND = 1e2  # finite observation bound of the gyroscope [rad/s]
 
 @dataclass(frozen=True)
 class ImuConfig:
-    """IMU options (the ``imu_*`` keys of every task config; defaults are the original's)."""
+    """IMU options (the ``imu`` sub-config of every task config; defaults are the original's)."""
 
     noise: bool = True  # white measurement noise
     bias_walk: bool = True  # bias random walk
@@ -55,15 +55,10 @@ class ImuConfig:
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise TypeError(f"imu_{name} must be a number, got {value!r}")
+                raise TypeError(f"{name} must be a number, got {value!r}")
             if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"imu_{name} must be a finite number >= 0, got {value!r}")
-
-    @classmethod
-    def from_env(cls, config: object) -> ImuConfig:
-        """The IMU options of an env config's flat ``imu_*`` keys."""
-        names = [f.name for f in dataclasses.fields(cls)]
-        return cls(**{n: getattr(config, f"imu_{n}") for n in names})
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        check_field_types(self)  # the flags
 
     @property
     def draws_per_step(self) -> int:

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from diffaero_envs.config import check_field_types
 from diffaero_envs.scene.obstacles import Scene
 from diffaero_envs.sensors.camera import check_int, check_mount, check_number, mount_rotation
 from diffaero_envs.sensors.camera import sensor_pose as _sensor_pose
@@ -22,7 +23,7 @@ from diffaero_envs.sensors.raycast import RayCaster, RayPattern, tile_rays
 
 @dataclass(frozen=True)
 class LidarConfig:
-    """LiDAR options (the ``lidar_*`` keys of the task config, SPEC.md 5.4, 4.1)."""
+    """LiDAR options (the ``lidar`` sub-config of a task config, SPEC.md 5.4, 4.1)."""
 
     height: int = 5  # beams per column (elevations)
     width: int = 36  # columns (azimuths), evenly spaced over 360°
@@ -36,17 +37,18 @@ class LidarConfig:
     strategy: str = "auto"  # ray caster strategy
 
     def __post_init__(self) -> None:
-        check_int("lidar_height", self.height)
-        check_int("lidar_width", self.width)
-        check_number("lidar_max_range", self.max_range, 0.0, math.inf, closed=False)
+        check_int("height", self.height)
+        check_int("width", self.width)
+        check_number("max_range", self.max_range, 0.0, math.inf, closed=False)
         for name in ("elevation_max_deg", "elevation_min_deg"):
-            check_number(f"lidar_{name}", getattr(self, name), -90.0, 90.0, closed=False)
+            check_number(name, getattr(self, name), -90.0, 90.0, closed=False)
         if self.elevation_min_deg > self.elevation_max_deg:
             raise ValueError(
-                f"lidar_elevation_min_deg ({self.elevation_min_deg}) must be <= "
-                f"lidar_elevation_max_deg ({self.elevation_max_deg})"
+                f"elevation_min_deg ({self.elevation_min_deg}) must be <= "
+                f"elevation_max_deg ({self.elevation_max_deg})"
             )
-        check_mount("lidar", self.mount_pos, self.mount_rpy_deg, self.mount_randomization_deg)
+        check_mount(self.mount_pos, self.mount_rpy_deg, self.mount_randomization_deg)
+        check_field_types(self)  # the remaining keys: flags, strategy, tile
 
 
 def lidar_pattern(cfg: LidarConfig) -> RayPattern:

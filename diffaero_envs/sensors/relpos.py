@@ -8,12 +8,32 @@ last and read as zero vectors.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor
 
 from diffaero_envs.math.rotations import rotate_z_cs
 
 RELPOS_BOUND = 1e3  # finite observation bound [m]
+
+
+@dataclass(frozen=True)
+class RelposConfig:
+    """Relative-position sensor options (the ``relpos`` sub-config of a task config).
+
+    The task bounds ``k`` by what its scene holds (obstacles, and other drones in the
+    multi-agent task).
+    """
+
+    k: int | None = None  # nearest obstacles reported (None: all of them)
+
+    def __post_init__(self) -> None:
+        k = self.k
+        if k is not None and (isinstance(k, bool) or not isinstance(k, int)):
+            raise TypeError(f"k must be an integer >= 1 or None, got {k!r}")
+        if k is not None and k < 1:
+            raise ValueError(f"k must be an integer >= 1 or None, got {k}")
 
 
 def relative_positions(

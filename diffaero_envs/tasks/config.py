@@ -23,6 +23,7 @@ from diffaero_envs.config import (
     check_positive,
     check_time_limit,
     check_weights,
+    merge_sub_configs,
     validate_seed,
 )
 from diffaero_envs.dynamics.base import DynamicsConfig
@@ -36,6 +37,10 @@ DTYPES = {"float32": torch.float32, "float64": torch.float64}
 @dataclass(frozen=True)
 class EnvConfig:
     """Options shared by every task (SPEC.md section 8, constructor kwargs).
+
+    Options of one concern are sub-configs (``imu``; a task adds its sensors, scene, ...): a
+    dict merges onto the sub-config's defaults (``imu={"noise": False}``), an instance is taken
+    as it is, and their keys are named by their path in errors (``imu.noise``).
 
     Dynamics options (``integrator`` ... ``rate_tau``) are documented on
     :class:`diffaero_envs.dynamics.base.DynamicsConfig`.
@@ -72,15 +77,10 @@ class EnvConfig:
     max_episode_steps: int | None = None  # None: the task's max_time / dt
     # IMU (SPEC.md 5.6; simulated only when the observation reads it, see tasks/with_imu.py)
     imu_in_obs: bool = False  # append [acc (3), gyro (3)] to the (state) observation
-    imu_noise: bool = True  # white measurement noise
-    imu_bias_walk: bool = True  # bias random walk
-    imu_acc_noise_std: float = 0.15691  # σ_n [m/s² √s]
-    imu_acc_bias_walk_std: float = 0.13565  # σ_bw [m/s² / √s]
-    imu_gyro_noise_std: float = 0.024435  # σ_n [rad/s √s]
-    imu_gyro_bias_walk_std: float = 1.4353e-3  # σ_bw [rad/s / √s]
-    imu_mount_error_deg: float = 2.0  # mounting roll, pitch, yaw ~ U[±this] per episode
+    imu: ImuConfig = ImuConfig()  # noise, bias walk, mounting error (sensors/imu.py)
 
     def __post_init__(self) -> None:
+        merge_sub_configs(self)  # sub-config dicts onto their defaults, first: types below
         check_field_types(self)
         check_flags(self)
         check_int(self, "num_envs", 1)
@@ -100,7 +100,6 @@ class EnvConfig:
         else:
             check_time_limit(self)
         object.__setattr__(self, "seed", validate_seed(self.seed))  # the one seed rule
-        ImuConfig.from_env(self)  # validates the imu_* values
         check_weights(self, "loss_weights")
         if self.dynamics_params is not None and not isinstance(self.dynamics_params, Mapping):
             raise TypeError("dynamics_params must be a dict: parameter name -> value or (min, max)")

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from diffaero_envs.config import check_positive
+from diffaero_envs.config import check_positive, merge_sub_configs
 from diffaero_envs.dynamics.base import DynamicsModel
 from diffaero_envs.math.rotations import rotate_z_cs, stack_last
 from diffaero_envs.scene.obstacles import (
@@ -38,7 +38,7 @@ from diffaero_envs.scene.obstacles import (
     scene_noise_from_key,
     start_from_noise,
 )
-from diffaero_envs.sensors.relpos import relative_positions
+from diffaero_envs.sensors.relpos import RelposConfig, relative_positions
 from diffaero_envs.tasks.base import safe_norm
 from diffaero_envs.tasks.obstacle_avoidance import (
     VEL_BOUND,
@@ -55,7 +55,7 @@ POS_BOUND = 1e4  # finite observation bound for relative positions [m]
 class MultiAgentObstacleAvoidanceConfig(ObstacleAvoidanceConfig):
     """Multi-agent Obstacle Avoidance options (SPEC.md 7.5); OA options on the parent class.
 
-    ``relpos_k`` may count the other drones too: it lies in ``[1, M + n − 1]`` (default all).
+    ``relpos.k`` may count the other drones too: it lies in ``[1, M + n − 1]`` (default all).
     """
 
     n_agents: int = 4  # drones per world (>= 2)
@@ -63,10 +63,12 @@ class MultiAgentObstacleAvoidanceConfig(ObstacleAvoidanceConfig):
     formation_edge: float = 1.2  # edge of the regular n-gon of starts and targets [m]
 
     def __post_init__(self) -> None:
-        k = self.relpos_k  # the parent bounds relpos_k by M; here the other drones count too
-        object.__setattr__(self, "relpos_k", None)
+        merge_sub_configs(self)  # relpos may still be a dict
+        relpos = self.relpos  # the parent bounds relpos.k by M; here the other drones count too
+        object.__setattr__(self, "relpos", RelposConfig())
         super().__post_init__()
-        object.__setattr__(self, "relpos_k", k)
+        object.__setattr__(self, "relpos", relpos)
+        k = relpos.k
         n = self.n_agents
         if isinstance(n, bool) or not isinstance(n, int):
             raise TypeError(f"n_agents must be an integer >= 2, got {n!r}")
@@ -90,17 +92,12 @@ class MultiAgentObstacleAvoidanceConfig(ObstacleAvoidanceConfig):
                 f"{self.formation_radius:.3f} m and does not fit in the scene (half size "
                 f"{spec.half_size[0]} m); use fewer agents or a smaller formation_edge"
             )
-        if k is not None:
-            if isinstance(k, bool) or not isinstance(k, int):
-                raise TypeError(
-                    f"relpos_k must be an integer or None, got {k!r} of type {type(k).__name__}"
-                )
-            limit = spec.n_obstacles + n - 1
-            if not 1 <= k <= limit:
-                raise ValueError(
-                    f"relpos_k must be in [1, {limit}] (the obstacles of this scene and the "
-                    f"other drones), got {k}"
-                )
+        limit = spec.n_obstacles + n - 1
+        if k is not None and k > limit:
+            raise ValueError(
+                f"relpos.k must be in [1, {limit}] (the obstacles of this scene and the "
+                f"other drones), got {k}"
+            )
 
     @property
     def formation_radius(self) -> float:
@@ -285,7 +282,7 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
 
     Description:
         ``n_agents`` drones per world fly in formation from a start to a far target through
-        the Obstacle Avoidance scene (``scene="outdoor"`` default, ``"room"``,
+        the Obstacle Avoidance scene (``scene={"preset": "outdoor"}`` default, ``"room"``,
         ``"outdoor_mixed"``), avoiding obstacles, the ground (and ceiling) and each other.
         Every dynamics model and sensor works; each agent has its own sensor, and the other
         drones are visible to it as spheres of radius ``r_drone``.
@@ -356,10 +353,11 @@ class MultiAgentObstacleAvoidance(ObstacleAvoidance):
         if self.sensor is not None:  # the other drones appear in every sensor image
             self.sensor.caster = DroneAwareCaster(self.sensor.caster, self.r_drone, self.pairs)
         else:
-            self.relpos_k = config.relpos_k or self.n_obstacles + n - 1
+            self.relpos_k = config.relpos.k or self.n_obstacles + n - 1
             self.perception_shape = (self.relpos_k, 3)
         self.obs_dim = self.state_width + 6 * (n - 1)
         self.state_dim = 16 * n + (3 * self.n_obstacles + int(self.sorted_privileged)) * n
+        self._placeholder = self._placeholder_row()  # with n agents
 
     # -- spaces ---------------------------------------------------------------------------
     def observation_bounds(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:

@@ -38,7 +38,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from diffaero_envs.config import check_positive, check_range
+from diffaero_envs.config import (
+    check_choice,
+    check_field_types,
+    check_positive,
+    check_range,
+    is_number,
+)
 from diffaero_envs.dynamics.base import DynamicsModel, tree_cat, tree_map, tree_where
 from diffaero_envs.math.rotations import quat_to_rotmat, stack_last
 from diffaero_envs.math.splitmix import draw_keys
@@ -47,7 +53,6 @@ from diffaero_envs.scene.obstacles import (
     Scene,
     SceneSpec,
     build_scene,
-    derive_keys,
     hash_uniform,
     nearest_offsets,
     sample_episode,
@@ -56,7 +61,12 @@ from diffaero_envs.scene.obstacles import (
 )
 from diffaero_envs.sensors.camera import CameraConfig, DepthCamera
 from diffaero_envs.sensors.lidar import Lidar, LidarConfig
-from diffaero_envs.sensors.relpos import RELPOS_BOUND, nearest_offsets_first, relative_positions
+from diffaero_envs.sensors.relpos import (
+    RELPOS_BOUND,
+    RelposConfig,
+    nearest_offsets_first,
+    relative_positions,
+)
 from diffaero_envs.tasks.base import (
     StepOutcome,
     Task,
@@ -81,55 +91,58 @@ SCENE_DEFAULTS = {  # r_drone [m], v_max range [m/s] (SPEC.md 7.3)
 }
 
 
-def _prefixed(cls: type, prefix: str) -> list[tuple[str, str]]:
-    return [(f"{prefix}_{f.name}", f.name) for f in dataclasses.fields(cls)]
+@dataclass(frozen=True)
+class SceneConfig:
+    """Obstacle scene options (the ``scene`` sub-config): a preset and its overrides.
+
+    ``None`` values take the preset's (SPEC.md 7.3's table, ``scene/obstacles.py``).
+    """
+
+    preset: str = "outdoor"  # "outdoor" | "room" | "outdoor_mixed" (10 of each primitive)
+    n_spheres: int | None = None  # obstacle counts (None: the preset's)
+    n_boxes: int | None = None  # random boxes (room walls come on top)
+    n_cylinders: int | None = None
+    half_size: float | tuple[float, float] | None = None  # L [m], fixed or (min, max)
+
+    def __post_init__(self) -> None:
+        check_field_types(self)
+        check_choice(self, "preset", SCENES)
+        self.spec()  # the scene distribution validates the counts and sizes
+
+    def spec(self) -> SceneSpec:
+        """The scene distribution: the preset with this config's overrides."""
+        spec = PRESETS[self.preset]
+        changes: dict[str, Any] = {}
+        for name in ("n_spheres", "n_boxes", "n_cylinders"):
+            if getattr(self, name) is not None:
+                changes[name] = getattr(self, name)
+        if self.half_size is not None:
+            hs = self.half_size
+            changes["half_size"] = (float(hs), float(hs)) if is_number(hs) else tuple(hs)
+        return dataclasses.replace(spec, **changes) if changes else spec
 
 
 @dataclass(frozen=True)
 class ObstacleAvoidanceConfig(EnvConfig):
     """Obstacle Avoidance options (SPEC.md 7.3); shared options are on :class:`EnvConfig`.
 
-    Sensor options are flat keys named after their sensor (``camera_*``, ``lidar_*``,
-    ``relpos_k``), documented on :class:`~diffaero_envs.sensors.camera.CameraConfig` and
-    :class:`~diffaero_envs.sensors.lidar.LidarConfig`. ``None`` scene values take the preset's.
+    ``sensor`` picks the perception; each sensor's options are its sub-config (``camera``,
+    ``lidar``, ``relpos``: :class:`~diffaero_envs.sensors.camera.CameraConfig`,
+    :class:`~diffaero_envs.sensors.lidar.LidarConfig`,
+    :class:`~diffaero_envs.sensors.relpos.RelposConfig`), the obstacles are ``scene``
+    (:class:`SceneConfig`). ``None`` values of ``r_drone`` and ``v_max_range`` take the scene's.
     """
 
-    scene: str = "outdoor"  # "outdoor" | "room" | "outdoor_mixed" (10 of each primitive)
+    scene: SceneConfig = SceneConfig()  # obstacle preset and counts
     sensor: str = "camera"  # "camera" | "lidar" | "relpos"
-    n_spheres: int | None = None  # obstacle counts (None: the preset's)
-    n_boxes: int | None = None  # random boxes (room walls come on top)
-    n_cylinders: int | None = None
-    half_size: float | tuple[float, float] | None = None  # L [m], fixed or (min, max)
+    camera: CameraConfig = CameraConfig()  # sensor="camera": 9 x 16 depth image
+    lidar: LidarConfig = LidarConfig()  # sensor="lidar": 5 x 36 range image
+    relpos: RelposConfig = RelposConfig()  # sensor="relpos": K nearest obstacle vectors
     r_drone: float | None = None  # drone radius for collisions [m] (0.2 outdoor, 0.14 room)
     v_max_range: tuple[float, float] | None = None  # speed cap of target_vel [m/s]
     max_time: float = 30.0  # episode time limit [s] (900 steps)
     arrive_radius: float = 0.5  # arrival when ‖p − p*‖ < this [m]
     wait_before_truncate: float = 5.0  # truncate this long after the first arrival [s]
-    camera_height: int = 9
-    camera_width: int = 16
-    camera_hfov_deg: float = 86.0
-    camera_max_range: float = 5.0
-    camera_depth_mode: str = "range"
-    camera_normalize: bool = True
-    camera_mount_pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    camera_mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    camera_mount_randomization_deg: tuple[float, float, float] = (3.0, 5.0, 3.0)
-    camera_noise_std: float = 0.0
-    camera_noise_std_quadratic: float = 0.0
-    camera_dropout: float = 0.0
-    camera_tile: tuple[int, int] | None = None
-    camera_strategy: str = "auto"
-    lidar_height: int = 5
-    lidar_width: int = 36
-    lidar_elevation_max_deg: float = 20.0
-    lidar_elevation_min_deg: float = -20.0
-    lidar_max_range: float = 20.0
-    lidar_normalize: bool = True
-    lidar_mount_pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    lidar_mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    lidar_mount_randomization_deg: tuple[float, float, float] = (3.0, 3.0, 10.0)
-    lidar_strategy: str = "auto"
-    relpos_k: int | None = None  # nearest obstacles reported (None: all M)
     # Privileged state's obstacle block: "storage" (SPEC.md 7.3, the original's layout) or
     # "sorted" (offsets nearest first, disabled ones zero, then the height above the ground).
     privileged_layout: str = "storage"
@@ -149,8 +162,6 @@ class ObstacleAvoidanceConfig(EnvConfig):
         super().__post_init__()
         if self.sensor not in SENSORS:
             raise ValueError(f"unknown sensor {self.sensor!r}: choose one of {SENSORS}")
-        if self.scene not in SCENES:
-            raise ValueError(f"unknown scene {self.scene!r}: choose one of {SCENES}")
         if self.privileged_layout not in PRIVILEGED_LAYOUTS:
             raise ValueError(
                 f"unknown privileged_layout {self.privileged_layout!r}: choose one of "
@@ -163,37 +174,17 @@ class ObstacleAvoidanceConfig(EnvConfig):
             check_positive(self, "r_drone")
         if self.v_max_range is not None:
             check_range(self, "v_max_range", 1e-3, 1e3)
-        self.camera_config()  # the sensor configs validate their own keys
-        self.lidar_config()
         spec = self.scene_spec()
-        if self.relpos_k is not None:
-            if isinstance(self.relpos_k, bool) or not isinstance(self.relpos_k, int):
-                raise TypeError(f"relpos_k must be an integer or None, got {self.relpos_k!r}")
-            if not 1 <= self.relpos_k <= spec.n_obstacles:
-                raise ValueError(
-                    f"relpos_k must be in [1, {spec.n_obstacles}] (the obstacles of this "
-                    f"scene), got {self.relpos_k}"
-                )
-
-    def camera_config(self) -> CameraConfig:
-        """The camera options of the ``camera_*`` keys."""
-        return CameraConfig(**{n: getattr(self, k) for k, n in _prefixed(CameraConfig, "camera")})
-
-    def lidar_config(self) -> LidarConfig:
-        """The LiDAR options of the ``lidar_*`` keys."""
-        return LidarConfig(**{n: getattr(self, k) for k, n in _prefixed(LidarConfig, "lidar")})
+        k = self.relpos.k
+        if k is not None and k > spec.n_obstacles:
+            raise ValueError(
+                f"relpos.k must be in [1, {spec.n_obstacles}] (the obstacles of this scene), "
+                f"got {k}"
+            )
 
     def scene_spec(self) -> SceneSpec:
-        """The scene distribution: the preset with this config's overrides."""
-        spec = PRESETS[self.scene]
-        changes: dict[str, Any] = {}
-        for name in ("n_spheres", "n_boxes", "n_cylinders"):
-            if getattr(self, name) is not None:
-                changes[name] = getattr(self, name)
-        if self.half_size is not None:
-            hs = self.half_size
-            changes["half_size"] = (float(hs), float(hs)) if isinstance(hs, (int, float)) else hs
-        return dataclasses.replace(spec, **changes) if changes else spec
+        """The scene distribution: the preset with the ``scene`` overrides."""
+        return self.scene.spec()
 
 
 @dataclass(frozen=True)
@@ -213,7 +204,6 @@ class ObstacleAvoidanceState:
     pending: Tensor  # [N] int64 key of the episode's draws (target, obstacles: after_reset)
 
 
-EPISODE_BLOCK = 256  # episode keys drawn, and episodes built, together in eager mode
 SHARED_CAST_MAX_PIXELS = 1024  # largest image rendered in one cast with the reset rows' images
 
 
@@ -237,25 +227,6 @@ class StartRows:
 
     start: Tensor
     state: ObstacleAvoidanceState
-
-
-@dataclass
-class EpisodeBlock:
-    """Episode keys made together and handed out in order (eager resets).
-
-    An eager autoreset starts a few episodes per step, and building them costs about the same
-    ~350 small ops whatever their number (a per-call cost, not a per-row one); so keys come in
-    blocks whose episodes (start rows, targets, scenes, start geometry)
-    are built in one batch when first needed. A block holds the keys of the request that
-    opened it (drawn from the env's generator) and keys derived from them
-    (:func:`derive_keys`). Mutable: the cursor advances with every hand-out.
-    """
-
-    keys: Tensor  # [P] int64
-    cursor: int = 0  # keys handed out so far
-    last: tuple[int, int] = (0, 0)  # (first, count) of the latest hand-out
-    built: dict[str, Any] = dataclasses.field(default_factory=dict)  # products of all P keys
-    filled: tuple[int, int] | None = None  # a hand-out whose start rows carry their episodes
 
 
 # (loss weights, reward weights, reward constant C) of SPEC.md 7.3 by (family, room, preset).
@@ -371,9 +342,9 @@ class ObstacleAvoidance(Task):
         self.sensor_kind = config.sensor
         self.sensor: DepthCamera | Lidar | None = None
         if config.sensor == "camera":
-            self.sensor = DepthCamera(config.camera_config(), device, dtype, config.compile)
+            self.sensor = DepthCamera(config.camera, device, dtype, config.compile)
         elif config.sensor == "lidar":
-            self.sensor = Lidar(config.lidar_config(), device, dtype, config.compile)
+            self.sensor = Lidar(config.lidar, device, dtype, config.compile)
         if config.compile:
             # The ragged ray caster and the reset-row rebuild call ``nonzero``: let dynamo
             # capture data-dependent shapes so that the compiled step stays one graph (instead
@@ -382,7 +353,7 @@ class ObstacleAvoidance(Task):
             torch._dynamo.config.capture_dynamic_output_shape_ops = True
             if hasattr(model, "gravity"):  # fill the model's constant cache before tracing, or
                 model.gravity(torch.zeros(3, device=device, dtype=dtype))  # it recompiles once
-        self.relpos_k = config.relpos_k or self.n_obstacles
+        self.relpos_k = config.relpos.k or self.n_obstacles
         if self.sensor is not None:
             self.perception_shape: tuple[int, ...] = (1, *self.sensor.shape)
         else:
@@ -400,9 +371,7 @@ class ObstacleAvoidance(Task):
         self.defers_render = (
             self.sensor is not None and math.prod(self.sensor.shape) <= SHARED_CAST_MAX_PIXELS
         )
-        # compiled steps draw keys for every row at every step: nothing to amortize there
-        self.block_size = 0 if config.compile else EPISODE_BLOCK
-        self._block: EpisodeBlock | None = None
+        self._placeholder = self._placeholder_row()  # constant: what reset rows start from
 
     # -- spaces ---------------------------------------------------------------------------
     def observation_bounds(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -427,79 +396,21 @@ class ObstacleAvoidance(Task):
     def episode_noise(self, generator: torch.Generator, num_envs: int) -> Tensor:
         """One 62-bit key per env ``[N]`` (int64): every draw of the episode derives from it.
 
-        The scene needs about 190 numbers per env; drawing them all for every row at every
-        reset (and storing them until the rows are built) cost more than the rest of a reset,
-        so the generator draws a key and :func:`~diffaero_envs.scene.obstacles.hash_uniform`
-        expands it, for the reset rows only (SPEC.md 4.2: the same seed and N give the same
-        trajectories). Eager keys come from an :class:`EpisodeBlock` (its episodes are built
-        together); compiled ones are drawn directly.
+        The scene needs about 190 numbers per env; the key is expanded
+        (:func:`~diffaero_envs.scene.obstacles.hash_uniform`) for the reset rows only, and the
+        target and obstacles only once the start is merged (:meth:`after_reset`).
         """
-        if not self.block_size or num_envs == 0:
-            return draw_keys(generator, num_envs, self.device)
-        block = self._block
-        if block is None or block.cursor + num_envs > block.keys.shape[0]:
-            # The request's keys are a direct draw and the keys ahead derive from them: opening
-            # a block advances the generator exactly as a direct draw, so the first reset after
-            # a seed (parameter draws included) equals the compiled path's.
-            own = draw_keys(generator, num_envs, self.device)
-            ahead = derive_keys(own[-1:], max(self.block_size - num_envs, 0))
-            block = self._block = EpisodeBlock(torch.cat((own, ahead)))  # old block dropped
-        first = block.cursor
-        block.cursor, block.last = first + num_envs, (first, num_envs)
-        return block.keys[first : first + num_envs]
-
-    def on_reseed(self) -> None:
-        """Drop the keys drawn ahead (the env's generator was re-seeded)."""
-        self._block = None
-
-    def episodes_of(self, keys: Tensor) -> Episodes:
-        """:meth:`build_episodes` of ``keys``, served from the current block when possible.
-
-        Eager resets hand out block keys (:meth:`episode_noise`); other keys are built now.
-        """
-        if self._handed_out(keys):
-            return self._handed_out_rows("episodes", self.build_episodes)
-        return self.build_episodes(keys)
-
-    def _handed_out(self, keys: Tensor) -> bool:
-        """Whether ``keys`` are the current block's latest hand-out (eager resets only).
-
-        Checked key by key (a host sync of the eager reset path).
-        """
-        block = self._block
-        if block is None or torch.compiler.is_compiling():
-            return False
-        first, count = block.last
-        if count == 0 or keys.shape[0] != count:
-            return False
-        return torch.equal(keys, block.keys[first : first + count])  # host sync
-
-    def _handed_out_rows(self, name: str, build: Any) -> Any:
-        """The latest hand-out's rows of ``build(block keys)`` (the caller checked the keys).
-
-        ``build`` maps keys ``[R]`` to a dataclass of ``[R, ...]`` tensors, row by row; it runs
-        once per block, on all of its keys, and each hand-out takes its rows.
-        """
-        block = self._block
-        if name not in block.built:
-            block.built[name] = build(block.keys)
-        first, count = block.last
-        return tree_map(lambda x: x[first : first + count], block.built[name])
+        return draw_keys(generator, num_envs, self.device)
 
     def episode_changes(
-        self, ts: ObstacleAvoidanceState, rows: Tensor | None, pick: Any, put: Any, need: bool
-    ) -> tuple[dict[str, Any], Episodes | None]:
-        """The fields ``after_reset`` sets in ``rows`` and (if ``need``) the rows' episodes.
+        self, ts: ObstacleAvoidanceState, rows: Tensor | None, put: Any
+    ) -> tuple[dict[str, Any], Episodes]:
+        """The fields ``after_reset`` sets in ``rows`` (target, scene, geometry) and the episodes.
 
-        The fields are target, scene and geometry; none when :meth:`episodes_from_noise`
-        already filled them in from the block (the episodes are then ``None`` unless needed).
-        ``pick`` gathers the rows of a batch tensor, ``put(old, new)`` writes them back.
+        ``put(old, new)`` writes the rows' values into a batch tensor.
         """
-        keys = pick(ts.pending)
-        block = self._block
-        if block is not None and block.filled == block.last and self._handed_out(keys):
-            return {}, self._handed_out_rows("episodes", self.build_episodes) if need else None
-        new = self.episodes_of(keys)
+        keys = ts.pending if rows is None else ts.pending.index_select(0, rows)
+        new = self.build_episodes(keys)
         changes = {
             "target": put(ts.target, new.target),
             "scene": new.scene if rows is None else ts.scene.put(rows, new.scene, inplace=True),
@@ -526,18 +437,10 @@ class ObstacleAvoidance(Task):
 
         Target and obstacles depend on the start and are the expensive part, so the rows
         keep their keys (``pending``) and :meth:`after_reset` builds them for the reset rows
-        only: the returned state holds placeholders there. Eager resets take the rows from
-        the current :class:`EpisodeBlock`, episodes included (targets, scenes and start
-        geometry; :meth:`after_reset` then only renders).
+        only: the returned state holds placeholders there.
         """
-        if not self._handed_out(keys):
-            rows = self.episode_starts(keys)
-            return rows.start, rows.state
-        rows = self._handed_out_rows("starts", self.episode_starts)
-        new = self._handed_out_rows("episodes", self.build_episodes)
-        self._block.filled = self._block.last
-        fields = {"target": new.target, "scene": new.scene, "nearest": new.nearest}
-        return rows.start, dataclasses.replace(rows.state, dist=new.dist, **fields)
+        rows = self.episode_starts(keys)
+        return rows.start, rows.state
 
     def episode_starts(self, keys: Tensor) -> StartRows:
         """The rows of :meth:`episodes_from_noise` for ``keys``, computed now (pure)."""
@@ -568,44 +471,37 @@ class ObstacleAvoidance(Task):
         return StartRows(start, state)
 
     def _blank(self, n: int, like: Tensor) -> ObstacleAvoidanceState:
-        """Placeholder rows (shapes only): one cached row expanded to ``n`` (any reset size).
+        """Placeholder rows (shapes only): the placeholder row expanded to ``n`` (any reset size).
 
         Never written in place (the merge into the batch copies it).
         """
-        key = (like.device, like.dtype)
-        cached = getattr(self, "_blank_cache", {})
-        if key not in cached:
-            a, m = self.n_agents, self.n_obstacles
-            S, B, C = (
-                self.spec.n_spheres,
-                self.spec.n_boxes + self.spec.n_walls,
-                self.spec.n_cylinders,
-            )
-            kw = {"device": like.device, "dtype": like.dtype}
+        return tree_map(lambda x: x.expand(n, *x.shape[1:]), self._placeholder)
 
-            def z(*shape: int) -> Tensor:
-                return torch.zeros(*shape, **kw)
+    def _placeholder_row(self) -> ObstacleAvoidanceState:
+        """One row of zeros (identity rotations) with the layout of a task-state row."""
+        a, m = self.n_agents, self.n_obstacles
+        S, B, C = self.spec.n_spheres, self.spec.n_boxes + self.spec.n_walls, self.spec.n_cylinders
+        kw = {"device": self.device, "dtype": self.dtype}
 
-            eye = torch.eye(3, **kw).expand(1, B, 3, 3)
-            scene = build_scene(z(1, S, 3), z(1, S), z(1, B, 3), z(1, B, 3), eye, z(1, C, 3),
-                                z(1, C), z(1, C), z(1), z(1))  # fmt: skip
-            image = z(1, a, *self.sensor.shape) if self.sensor is not None else None
-            noise = z(1, a, 2, *self.sensor.shape) if self.camera_noise else None
-            cached[key] = ObstacleAvoidanceState(
-                target=z(1, a, 3),
-                v_max=z(1, a),
-                arrive_time=z(1),
-                half_size=z(1),
-                scene=scene,
-                mount=torch.eye(3, **kw).expand(1, a, 3, 3),
-                nearest=z(1, a, m, 3),
-                dist=z(1, a, m),
-                perception=image,
-                noise=noise,
-                pending=torch.zeros(1, dtype=torch.int64, device=like.device),
-            )
-            self._blank_cache = cached
-        return tree_map(lambda x: x.expand(n, *x.shape[1:]), cached[key])
+        def z(*shape: int) -> Tensor:
+            return torch.zeros(*shape, **kw)
+
+        eye = torch.eye(3, **kw).expand(1, B, 3, 3)
+        scene = build_scene(z(1, S, 3), z(1, S), z(1, B, 3), z(1, B, 3), eye, z(1, C, 3),
+                            z(1, C), z(1, C), z(1), z(1))  # fmt: skip
+        return ObstacleAvoidanceState(
+            target=z(1, a, 3),
+            v_max=z(1, a),
+            arrive_time=z(1),
+            half_size=z(1),
+            scene=scene,
+            mount=torch.eye(3, **kw).expand(1, a, 3, 3),
+            nearest=z(1, a, m, 3),
+            dist=z(1, a, m),
+            perception=z(1, a, *self.sensor.shape) if self.sensor is not None else None,
+            noise=z(1, a, 2, *self.sensor.shape) if self.camera_noise else None,
+            pending=torch.zeros(1, dtype=torch.int64, device=self.device),
+        )
 
     @property
     def draws_per_step(self) -> bool:
@@ -958,7 +854,7 @@ def _refresh_rows(
             return new.contiguous() if rows is None else old.index_copy_(0, rows, new)
 
         rendering = task.sensor is not None and render
-        changes, new = task.episode_changes(ts, rows, pick, put, rendering)  # hover at the starts
+        changes, new = task.episode_changes(ts, rows, put)  # hover at the starts
         if rendering:
             position, quat = pick(state.position), pick(state.quat)
             image = task.render(new.scene, position, quat, pick(ts.mount), None)  # noise-free
@@ -973,9 +869,12 @@ def _refresh_rows(
 
 @dataclass(frozen=True)
 class ObstacleAvoidanceRoomConfig(ObstacleAvoidanceConfig):
-    """:class:`ObstacleAvoidanceConfig` with ``scene="room"`` (``…ObstacleAvoidanceRoom-v0``)."""
+    """:class:`ObstacleAvoidanceConfig` in the room (``…ObstacleAvoidanceRoom-v0``).
 
-    scene: str = "room"
+    A ``scene`` dict merges onto the room preset (``scene={"n_boxes": 4}`` stays indoors).
+    """
+
+    scene: SceneConfig = SceneConfig(preset="room")
 
 
 class ObstacleAvoidanceRoom(ObstacleAvoidance):

@@ -76,8 +76,11 @@ from diffaero_envs.scene.gates import (
     random_course,
     row_index,
     validate_gate_poses,
+    world_to_gate,
 )
+from diffaero_envs.sensors.camera import CameraConfig
 from diffaero_envs.tasks.base import (
+    NORM_EPS_SQ,
     StepOutcome,
     Task,
     capped_velocity,
@@ -90,6 +93,7 @@ from diffaero_envs.tasks.base import (
 from diffaero_envs.tasks.config import EnvConfig
 
 OBSERVATIONS = ("state", "depth")
+OBJECTIVES = ("gates", "parity")
 
 
 @dataclass(frozen=True)
@@ -109,13 +113,12 @@ class RacingConfig(EnvConfig):
     random_course: bool = False  # perturb every gate pose per episode (domain randomization)
     gate_pos_jitter: float = 0.3  # random course: position offset ~ U[±this]³ per gate [m]
     gate_yaw_jitter_deg: float = 15.0  # random course: yaw offset ~ U[±this] per gate [deg]
-    camera_height: int = 9  # depth observation: image rows H
-    camera_width: int = 16  # depth observation: image columns W
-    camera_hfov_deg: float = 86.0  # depth observation: horizontal field of view [deg]
-    camera_max_range: float = 10.0  # depth observation: range [m]
-    camera_mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # nominal mount [deg]
-    camera_mount_randomization_deg: tuple[float, float, float] = (3.0, 5.0, 3.0)  # ± [deg]
-    camera_strategy: str = "auto"  # ray caster: "auto" | "ragged" | "dense" (static shapes)
+    objective: str = "gates"  # loss channel: "gates" (SPEC.md 7.4 gate-frame terms) | "parity"
+    crossing_width: float = 0.5  # σ of the gate-plane proximity weight exp(−(x_g/σ)²) [m]
+    margin_start: float = 0.5  # margin term: penalize (|y_g| + |z_g|)/opening above this [1]
+    finish_laps: int = 0  # truncate (with success) after this many laps; 0: fly to the time limit
+    # The depth observation's camera (observation="depth"): 9 x 16 pixels, 10 m range.
+    camera: CameraConfig = CameraConfig(max_range=10.0)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -126,8 +129,22 @@ class RacingConfig(EnvConfig):
                 "Racing observations are expressed in the target gate's frame; obs_frame does "
                 f"not apply (got obs_frame={self.obs_frame!r})"
             )
-        for name in ("max_time", "opening", "start_distance", "bound_xy", "ceiling"):
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
+        for name in (
+            "max_time",
+            "opening",
+            "start_distance",
+            "bound_xy",
+            "ceiling",
+            "crossing_width",
+        ):
             check_positive(self, name)
+        if not (isinstance(self.margin_start, (int, float)) and 0 <= self.margin_start < 1):
+            raise ValueError(f"margin_start must be in [0, 1), got {self.margin_start!r}")
+        laps = self.finish_laps
+        if isinstance(laps, bool) or not isinstance(laps, int) or laps < 0:
+            raise ValueError(f"finish_laps must be an integer >= 0, got {laps!r}")
         check_range(self, "v_max_range", 1e-3, 1e3)
         if not isinstance(self.random_course, bool):
             raise TypeError(f"random_course must be True or False, got {self.random_course!r}")
@@ -138,22 +155,11 @@ class RacingConfig(EnvConfig):
         gates = figure_eight() if self.gates is None else validate_gate_poses(self.gates)
         object.__setattr__(self, "gates", gates)
         self._check_course_in_bounds(gates)
-        if self.observation == "depth":
-            self.camera_config()  # validates the camera_* options
-
-    def camera_config(self) -> Any:
-        """The depth camera's ``diffaero_envs.sensors.camera.CameraConfig``."""
-        from diffaero_envs.sensors.camera import CameraConfig
-
-        return CameraConfig(
-            height=self.camera_height,
-            width=self.camera_width,
-            hfov_deg=self.camera_hfov_deg,
-            max_range=self.camera_max_range,
-            mount_rpy_deg=self.camera_mount_rpy_deg,
-            mount_randomization_deg=self.camera_mount_randomization_deg,
-            strategy=self.camera_strategy,
-        )
+        if self.camera.has_noise:  # the gate images are rendered noise-free (racing_depth.py)
+            raise ValueError(
+                "Racing's depth camera has no noise model: camera.noise_std, "
+                "camera.noise_std_quadratic and camera.dropout must be 0"
+            )
 
     def _check_course_in_bounds(self, gates: tuple[tuple[float, ...], ...]) -> None:
         """Every gate (with its jitter) and every start point must lie inside the bounds."""
@@ -181,7 +187,9 @@ class RacingState:
     ahead: Tensor
     v_max: Tensor  # [N, A] m/s, speed cap of the target velocity
     n_passed: Tensor  # [N, A] long, gates passed in this episode
-    lap_time: Tensor  # [N] s, time of the G-th pass (0 = no full lap yet)
+    lap_time: Tensor  # [N] s, time of the G-th pass: the first lap (0 = no full lap yet)
+    lap_end: Tensor  # [N] s, time of the latest lap's last pass (0 = none yet)
+    best_lap: Tensor  # [N] s, shortest lap of the episode so far (0 = no full lap yet)
     mount: Tensor | None = None  # [N, A, 3, 3] camera mount rotation (depth observation)
     depth: Tensor | None = None  # [N, A, H, W] depth image of the current state (depth obs)
 
@@ -191,7 +199,7 @@ def fields(ahead: Tensor) -> Tensor:
     return ahead.permute(2, 3, 0, 1)
 
 
-# Weights of SPEC.md 7.4: (loss weights, reward weights, reward constant C).
+# Weights of SPEC.md 7.4: (loss weights of objective="parity", reward weights, reward constant C).
 WEIGHTS = {
     "point_mass": (
         {"vel": 0.5, "jerk": 2e-6, "progress": 0.0},
@@ -204,6 +212,39 @@ WEIGHTS = {
         0.0,
     ),
 }
+# objective="gates" (SPEC.md 7.4): the parity terms plus the gate-frame ones. ``progress`` pulls
+# toward the target's centre, ``margin`` and ``align`` shape the crossing (only near the plane),
+# ``handover`` starts the turn toward the next gate before the pass switches the target.
+GATE_TERMS = ("margin", "align", "handover")
+GATES_LOSS = {
+    "point_mass": {
+        "vel": 0.5,
+        "jerk": 2e-6,
+        "progress": 1.0,
+        "margin": 2.0,
+        "align": 0.5,
+        "handover": 0.5,
+    },
+    "quadrotor": {
+        "vel": 1.0,
+        "jerk": 0.001,
+        "pos": 3.0,
+        "att": 0.1,
+        "progress": 1.0,
+        "margin": 2.0,
+        "align": 0.5,
+        "handover": 0.5,
+    },
+}
+# reward_preset="rl": the progress reward of Kaufmann et al. (Nature 2023, Methods), r =
+# (d⁻ − d) + 0.02·exp(−10 δ⁴) − λ·jerk − 5·[crash], written as r = −Σ w·term with
+# perc = −exp(−10 δ⁴). Their command terms map onto each family's jerk term: the body rate ‖ω‖
+# of quads (λ₄ = 2e-4) and the command change ‖u − a'‖² of point masses (λ₅ = 1e-4).
+RL_WEIGHTS = {
+    "point_mass": {"progress": 1.0, "perc": 0.02, "jerk": 1e-4, "crash": 5.0},
+    "quadrotor": {"progress": 1.0, "perc": 0.02, "jerk": 2e-4, "crash": 5.0},
+}
+PERC_SHARPNESS = 10.0  # λ₃ of the perception term exp(−λ₃ δ⁴), δ in rad
 
 DRONE_RADIUS = 0.1  # m: the depth variant's ground collision is p_z − r_drone < 0
 # m/s^2, above |thrust + g| of every model and preset with randomization (largest: 5 g of
@@ -228,6 +269,12 @@ class Racing(Task):
         self.max_time = config.max_time
         self.point_mass = model.family == "point_mass"
         self.loss_weights, self.reward_weights, self.reward_constant = WEIGHTS[model.family]
+        self.gate_objective = config.objective == "gates"
+        if self.gate_objective:
+            self.loss_weights = dict(GATES_LOSS[model.family])
+        self.rl_reward = config.reward_preset == "rl"
+        if self.rl_reward:
+            self.reward_weights, self.reward_constant = dict(RL_WEIGHTS[model.family]), 0.0
         self.act_dim = model.action_dim
         self.base_course = torch.tensor(config.gates, device=device, dtype=dtype)  # [G, 4]
         self.perception = None
@@ -237,7 +284,7 @@ class Racing(Task):
             from diffaero_envs.tasks.racing_depth import GatePerception
 
             self.perception = GatePerception(
-                config.camera_config(),
+                config.camera,
                 self.base_course,
                 config.opening,
                 config.num_envs,
@@ -346,7 +393,7 @@ class Racing(Task):
         zeros = torch.zeros_like(target)
         lap = torch.zeros(target.shape[0], device=v_max.device, dtype=v_max.dtype)
         ahead = self.gates_ahead(course, target)
-        return RacingState(course, target, ahead, v_max, zeros, lap)
+        return RacingState(course, target, ahead, v_max, zeros, lap, lap, lap)
 
     def gates_ahead(self, course: Tensor | None, target: Tensor) -> Tensor:
         """:attr:`RacingState.ahead` for target gates ``[N, A]`` (one ``index_select``)."""
@@ -410,23 +457,18 @@ class Racing(Task):
         return torch.cat([out, task_state.depth[:, 0].flatten(-2)], dim=-1)
 
     # -- rewards and events -----------------------------------------------------------------
-    def terms(
-        self,
-        state: Any,
-        dist_g: Tensor,
-        prev_dist: Tensor,
-        tvel: Tensor,
-        collided: Tensor,
-    ) -> dict[str, Tensor]:
+    def terms(self, state: Any, geometry: dict[str, Tensor], collided: Tensor) -> dict[str, Tensor]:
         """Unweighted terms ``[N, A]`` (graph-carrying except ``coll``) of SPEC.md 7.1 / 7.4.
 
-        ``dist_g = ‖p − g‖`` carries the graph; ``prev_dist`` is the
-        pre-step distance ``‖sg(p⁻) − g‖`` and ``tvel`` the detached target velocity.
+        ``geometry`` holds :meth:`geometry`'s values: ``dist`` ``‖p − g‖`` (graph), ``prev_dist``
+        ``‖sg(p⁻) − g‖``, the detached target velocity ``tvel`` and, for ``objective="gates"``,
+        the gate-frame offset and velocity, the plane weight and the next gate's distances.
         """
+        dist_g = geometry["dist"]
         ebar = state.vel_ema if self.point_mass else state.velocity
         terms = {
-            "vel": smooth_l1_of_norm(ebar - tvel),
-            "progress": dist_g - prev_dist,
+            "vel": smooth_l1_of_norm(ebar - geometry["tvel"]),
+            "progress": dist_g - geometry["prev_dist"],
             "coll": collided.to(dist_g.dtype),
         }
         if self.point_mass:
@@ -436,7 +478,51 @@ class Racing(Task):
             terms["pos"] = 1.0 - torch.exp(-dist_g)
             roll, pitch, _, _ = attitude_parts(state.quat)
             terms["att"] = roll * roll + pitch * pitch
+        if self.gate_objective:
+            _, y_g, z_g = geometry["offset_g"]
+            weight = geometry["plane_weight"]
+            terms["margin"] = margin_term(
+                y_g, z_g, weight, self.config.opening, self.config.margin_start
+            )
+            terms["align"] = align_term(geometry["vel_g"], weight)
+            inside = geometry["lateral"] < 1.0
+            terms["handover"] = handover_term(
+                geometry["next_dist"], geometry["prev_next_dist"], weight * inside
+            )
         return terms
+
+    def geometry(self, prev_p: Tensor, state: Any, task_state: RacingState) -> dict[str, Tensor]:
+        """Distances and gate-frame quantities of the target gate ``g`` (after the pass update).
+
+        Graph-carrying: ``dist``, ``offset_g`` (``R_wg (p − g)``, 3 x ``[N, A]``), ``vel_g``
+        (``R_wg v``), ``next_dist`` (``‖p − g_next‖``); detached: ``prev_dist``,
+        ``prev_next_dist`` (from ``p⁻``), ``tvel`` ``[N, A, 3]``, ``plane_weight``
+        ``exp(−(x_g/σ)²)`` and ``lateral`` ``(|y_g| + |z_g|)/opening``.
+        """
+        rows = fields(task_state.ahead)  # [9, 3, N, A]
+        gate = stack_last(rows[:3, 0].unbind(0))
+        offset = state.position - gate  # graph-carrying, shared by every term
+        dist = safe_norm(offset)
+        out = {
+            "dist": dist,
+            "prev_dist": safe_norm(prev_p - gate),
+            # toward the gate (SPEC.md 7.1)
+            "tvel": capped_velocity(-offset.detach(), dist.detach(), task_state.v_max),
+        }
+        if self.gate_objective:
+            c, s = rows[3, 0], rows[4, 0]
+            offset_g = world_to_gate(offset, c, s)
+            x_g, y_g, z_g = (x.detach() for x in offset_g)
+            nxt = stack_last(rows[:3, 1].unbind(0))
+            out.update(
+                offset_g=offset_g,
+                vel_g=world_to_gate(state.velocity, c, s),
+                plane_weight=crossing_weight(x_g, self.config.crossing_width),
+                lateral=(y_g.abs() + z_g.abs()) / self.config.opening,
+                next_dist=safe_norm(state.position - nxt),
+                prev_next_dist=safe_norm(prev_p - nxt),
+            )
+        return out
 
     def gate_events(
         self, prev_position: Tensor, position: Tensor, task_state: RacingState
@@ -467,42 +553,113 @@ class Racing(Task):
     def evaluate(
         self, prev_state: Any, state: Any, task_state: RacingState, step_count: Tensor
     ) -> StepOutcome:
-        """Gate events, termination (collision), truncation (time, bounds), both rewards."""
+        """Gate events, laps, termination (collision), truncation (time, bounds), both rewards."""
         prev_p = prev_state.position.detach()
         p_det = state.position.detach()
         passed, collided, ts = self.gate_events(prev_p, p_det, task_state)
-        gate = stack_last(fields(ts.ahead)[:3, 0].unbind(0))  # the target after the pass update
-        offset = state.position - gate  # graph-carrying, shared by every term
-        dist_g = safe_norm(offset)
-        dist = dist_g.detach()
-        prev_dist = safe_norm(prev_p - gate)
-        tvel = capped_velocity(-offset.detach(), dist, ts.v_max)  # toward the gate (SPEC.md 7.1)
+        geometry = self.geometry(prev_p, state, ts)
 
         px, py, pz = p_det.unbind(-1)
         bound = self.config.bound_xy
         out = (torch.maximum(px.abs(), py.abs()) > bound) | (pz > self.config.ceiling)
         if self.perception is not None:  # the ground is solid in the depth variant
             collided = collided | (pz - DRONE_RADIUS < 0)
+        ts, laps = self.lap_update(task_state, ts, step_count)
         terminated = collided.any(-1)
         timeout = step_count >= self.max_steps
         out_of_bounds = out.any(-1)
-        truncated = (timeout | out_of_bounds) & ~terminated
-        success = timeout & ~terminated & ~out_of_bounds
-        lapped = (ts.n_passed >= self.n_gates).all(-1) & (ts.lap_time <= 0)
-        now = step_count.to(self.dtype) * self.dt
-        lap_time = torch.where(lapped, now, ts.lap_time)
-        depth = ts.depth
+        finished = laps >= self.config.finish_laps if self.config.finish_laps > 0 else timeout
+        truncated = (timeout | out_of_bounds | finished) & ~terminated
+        # A lap is flown without a collision (one terminates the episode), and a later crash
+        # does not undo it: success depends on the first lap only, not on the episode length.
+        success = (terminated | truncated) & (laps >= 1)
         if self.perception is not None:
             depth = self.perception.render(p_det, state.quat, ts.course, ts.mount)
-        ts = dataclasses.replace(ts, lap_time=lap_time, depth=depth)
+            ts = dataclasses.replace(ts, depth=depth)
 
-        terms = self.terms(state, dist_g, prev_dist, tvel, collided)
+        terms = self.terms(state, geometry, collided)
         loss = weighted_sum(terms, self.loss_weights)
         detached = {k: v.detach() for k, v in terms.items()}
+        if self.rl_reward:
+            to_gate = stack_last(fields(ts.ahead)[:3, 0].unbind(0)) - p_det
+            detached["perc"] = perception_term(state.quat.detach(), to_gate)
+            detached["crash"] = (collided | out).to(loss.dtype)
         reward = self.reward_constant - weighted_sum(detached, self.reward_weights)
         return StepOutcome.of(
             (loss, reward, terms, detached),
             (terminated, truncated, success),
             ts,
-            episode_stats={"n_passed_gates": ts.n_passed.sum(-1), "lap_time": lap_time},
+            episode_stats={
+                "n_passed_gates": ts.n_passed.sum(-1),
+                "laps": laps,
+                "lap_time": ts.lap_time,
+                "best_lap_time": ts.best_lap,
+            },
         )
+
+    def lap_update(
+        self, before: RacingState, after: RacingState, step_count: Tensor
+    ) -> tuple[RacingState, Tensor]:
+        """Lap times after this step's passes, and the completed laps ``[N]`` (long).
+
+        A lap is ``G`` consecutive passes (the target only advances on a pass, so they are in
+        track order); lap ``k`` ends at the ``kG``-th pass and lasts from the end of lap
+        ``k − 1`` (the episode start for the first).
+        """
+        g = self.n_gates
+        laps = (after.n_passed // g).amin(-1)
+        done = laps > (before.n_passed // g).amin(-1)
+        now = step_count.to(self.dtype) * self.dt
+        duration = now - after.lap_end
+        best = torch.where(after.best_lap > 0, torch.minimum(after.best_lap, duration), duration)
+        new_state = dataclasses.replace(
+            after,
+            lap_time=torch.where(done & (after.lap_time <= 0), now, after.lap_time),
+            lap_end=torch.where(done, now, after.lap_end),
+            best_lap=torch.where(done, best, after.best_lap),
+        )
+        return new_state, laps
+
+
+def crossing_weight(x_g: Tensor, width: float) -> Tensor:
+    """``exp(−(x_g/σ)²)``: 1 on the gate's plane, ``e⁻¹`` at ``|x_g| = σ`` (SPEC.md 7.4)."""
+    return torch.exp(-((x_g / width) ** 2))
+
+
+def margin_term(y_g: Tensor, z_g: Tensor, weight: Tensor, opening: float, start: float) -> Tensor:
+    """Gate-frame collision margin ``w·max(m − m₀, 0)²``, ``m = (|y_g| + |z_g|)/opening``.
+
+    ``m = 1`` is the edge of the diamond opening; the term grows from ``m₀`` (``start``) on,
+    near the plane (``weight``), and its gradient points the lateral offset back to the centre.
+    """
+    m = (y_g.abs() + z_g.abs()) / opening
+    excess = (m - start).clamp_min(0.0)
+    return weight * excess * excess
+
+
+def align_term(vel_g: tuple[Tensor, Tensor, Tensor], weight: Tensor) -> Tensor:
+    """Crossing alignment ``w·(‖v‖ − v_x)``: the speed not along the gate's normal (``≥ 0``)."""
+    vx, vy, vz = vel_g
+    speed = (vx * vx + vy * vy + vz * vz).clamp_min(NORM_EPS_SQ).sqrt()
+    return weight * (speed - vx)
+
+
+def handover_term(next_dist: Tensor, prev_next_dist: Tensor, weight: Tensor) -> Tensor:
+    """Hand-over ``w·(‖p − g_next‖ − ‖sg(p⁻) − g_next‖)``: progress to the gate after the target.
+
+    Active near the target's plane and inside its opening (``weight``), so the turn toward the
+    next gate starts before the pass switches the target.
+    """
+    return weight * (next_dist - prev_next_dist)
+
+
+def perception_term(quat: Tensor, to_gate: Tensor) -> Tensor:
+    """``−exp(−10 δ⁴)``, δ the angle between the body x axis and ``to_gate`` (detached).
+
+    Kaufmann et al.'s perception reward, as a penalty term (−1 with the gate dead ahead).
+    """
+    w, x, y, z = quat.unbind(-1)
+    axis = stack_last((1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)))
+    cos = (axis * to_gate).sum(-1) / safe_norm(to_gate)
+    delta = torch.acos(cos.clamp(-1.0, 1.0))
+    return -torch.exp(-PERC_SHARPNESS * delta**4)

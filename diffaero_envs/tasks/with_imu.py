@@ -53,7 +53,7 @@ class WithImu(Task):
 
     def __init__(self, inner: Task) -> None:
         self.inner = inner
-        self.imu_cfg = ImuConfig.from_env(inner.config)
+        self.imu_cfg: ImuConfig = inner.config.imu
         for name in ("config", "model", "device", "dtype", "dt", "n_agents", "max_time"):
             setattr(self, name, getattr(inner, name))
         self.multi_agent = getattr(inner, "multi_agent", False)

@@ -69,10 +69,10 @@ def test_check_vector_env(sensor):
 def test_shapes_and_layouts():
     cases = [
         (OA, {}, (1, 9, 16), 247, 9),
-        (OA, {"camera_height": 64, "camera_width": 64}, (1, 64, 64), 4199, 9),
+        (OA, {"camera": {"height": 64, "width": 64}}, (1, 64, 64), 4199, 9),
         (ROOM, {}, (1, 9, 16), 208, 9),
         (OA, {"sensor": "lidar", "dynamics": "quad"}, (1, 5, 36), 13 + 180 + 90, 10),
-        (OA, {"sensor": "relpos", "relpos_k": 5}, (5, 3), 13 + 15 + 90, 9),
+        (OA, {"sensor": "relpos", "relpos": {"k": 5}}, (5, 3), 13 + 15 + 90, 9),
         (OA, {"imu_in_obs": True, "obs_frame": "world"}, (1, 9, 16), 247, 16),
         (OA, {"privileged_layout": "sorted"}, (1, 9, 16), 248, 9),
         (ROOM, {"privileged_layout": "sorted"}, (1, 9, 16), 209, 9),
@@ -102,7 +102,7 @@ def test_privileged_state_layout():
 
 @pytest.mark.parametrize("env_id", [OA, ROOM])
 def test_sorted_privileged_layout_is_the_storage_layout_nearest_first(env_id):
-    kw = {"n_spheres": 2, "n_boxes": 3} if env_id == OA else {}
+    kw = {"scene": {"n_spheres": 2, "n_boxes": 3}} if env_id == OA else {}
     storage, sorted_ = (
         make(env_id, n=4, privileged_layout=lay, **kw) for lay in ("storage", "sorted")
     )
@@ -136,7 +136,7 @@ def test_sorted_privileged_layout_is_the_storage_layout_nearest_first(env_id):
 @pytest.mark.parametrize("layout", ["storage", "sorted"])
 @pytest.mark.parametrize("env_id", [OA, ROOM])
 def test_privileged_grad_keeps_the_values_and_gives_the_offsets_the_gradient_of_p(env_id, layout):
-    kw = {"n_spheres": 2, "n_boxes": 3} if env_id == OA else {}
+    kw = {"scene": {"n_spheres": 2, "n_boxes": 3}} if env_id == OA else {}
     envs = [
         make(env_id, n=3, dtype="float64", privileged_layout=layout, privileged_grad=g, **kw)
         for g in (False, True)
@@ -192,7 +192,7 @@ def fresh_render(core, rows):
 
 @pytest.mark.parametrize("sensor", ["camera", "lidar"])
 def test_first_observation_shows_the_new_scene(sensor):
-    env = make(n=6, sensor=sensor, max_episode_steps=3, seed=4, camera_max_range=25.0)
+    env = make(n=6, sensor=sensor, max_episode_steps=3, seed=4, camera={"max_range": 25.0})
     obs, _ = env.reset(seed=4)
     core = env.unwrapped.core
     all_rows = torch.arange(6)
@@ -240,7 +240,7 @@ def test_episode_blocks_serve_every_reset_and_restart_with_the_seed(env_id):
     every row's target and scene must be those of its own key, across block refills, and
     ``reset(seed)`` must drop the keys drawn ahead (equal seeds, equal rollouts)."""
     multi = env_id != OA
-    kw = {"n_agents": 2, "camera_height": 4, "camera_width": 6} if multi else {}
+    kw = {"n_agents": 2, "camera": {"height": 4, "width": 6}} if multi else {}
     env = make(env_id, n=4, seed=7, max_episode_steps=3, **kw).unwrapped
     core = env.core
     core.task.block_size = 6  # small blocks: a refill every one or two resets
@@ -393,7 +393,7 @@ def test_oa_ground_and_top_add_the_planes_to_the_avoidance_term(plane, enabled):
     from 1 m away; ``oa`` sees that plane iff ``oa_ground`` (``oa_top``) is on, penalizing the
     approach speed beyond the target velocity's."""
     flags = {"oa_ground": enabled and plane == "ground", "oa_top": enabled and plane == "top"}
-    env = make(n=2, seed=4, n_spheres=0, n_boxes=0, dtype="float64", **flags)
+    env = make(n=2, seed=4, scene={"n_spheres": 0, "n_boxes": 0}, dtype="float64", **flags)
     env.reset(seed=4)
     core = env.unwrapped.core
     ts = core.task_state
@@ -494,19 +494,21 @@ def test_rgb_array_frames():
     "kw, error, match",
     [
         ({"sensor": "sonar"}, ValueError, "unknown sensor"),
-        ({"scene": "forest"}, ValueError, "unknown scene"),
-        ({"camera_height": 0}, ValueError, "camera_height"),
-        ({"camera_width": 0}, ValueError, "camera_width"),
-        ({"camera_hfov_deg": 180.0}, ValueError, "camera_hfov_deg"),
-        ({"camera_max_range": -1.0}, ValueError, "camera_max_range"),
-        ({"lidar_max_range": -2.0}, ValueError, "lidar_max_range"),
-        ({"lidar_width": 0}, ValueError, "lidar_width"),
-        ({"n_boxes": 100000}, ValueError, "more obstacles than fit"),
-        ({"relpos_k": 31}, ValueError, "relpos_k"),
+        ({"scene": {"preset": "forest"}}, ValueError, r"scene.preset must be one of"),
+        ({"scene": "room"}, TypeError, r"scene must be a dict of SceneConfig options"),
+        ({"camera": {"height": 0}}, ValueError, r"camera.height must be"),
+        ({"camera": {"width": 0}}, ValueError, r"camera.width must be"),
+        ({"camera": {"hfov_deg": 180.0}}, ValueError, r"camera.hfov_deg must be"),
+        ({"camera": {"max_range": -1.0}}, ValueError, r"camera.max_range must be"),
+        ({"lidar": {"max_range": -2.0}}, ValueError, r"lidar.max_range must be"),
+        ({"lidar": {"width": 0}}, ValueError, r"lidar.width must be"),
+        ({"scene": {"n_boxes": 100000}}, ValueError, "more obstacles than fit"),
+        ({"relpos": {"k": 31}}, ValueError, r"relpos.k must be in \[1, 30\]"),
         ({"privileged_layout": "nearest"}, ValueError, "privileged_layout"),
         ({"r_drone": -0.1}, ValueError, "r_drone"),
-        ({"camera_heigth": 9}, TypeError, "camera_height"),
-        ({"imu_acc_noise_std": -1.0}, ValueError, "imu_acc_noise_std"),
+        ({"camera": {"heigth": 9}}, TypeError, "'camera.heigth'.*Did you mean 'height'"),
+        ({"camera_height": 9}, TypeError, "unknown config key 'camera_height'"),
+        ({"imu": {"acc_noise_std": -1.0}}, ValueError, r"imu.acc_noise_std must be"),
         ({"privileged_grad": "false"}, TypeError, "privileged_grad must be True or False"),
         ({"randomize": 0}, TypeError, "randomize must be True or False"),
         ({"drag": "yes"}, TypeError, "drag must be True, False or None"),
@@ -521,9 +523,9 @@ def test_bad_configs_raise_clear_errors(kw, error, match):
 
 
 def test_scene_presets_and_counts():
-    env = make(n=2, scene="outdoor_mixed")
+    env = make(n=2, scene={"preset": "outdoor_mixed"})
     assert env.unwrapped.core.task_state.scene.counts == (10, 10, 10)
-    env = make(n=2, n_spheres=3, n_boxes=4, n_cylinders=2)
+    env = make(n=2, scene={"n_spheres": 3, "n_boxes": 4, "n_cylinders": 2})
     env.reset(seed=0)
     assert env.unwrapped.core.task_state.scene.counts == (3, 4, 2)
     assert env.single_state_space.shape == (13 + 144 + 27,)
@@ -543,8 +545,8 @@ def test_every_returned_image_shows_the_current_state_across_resets(compile):
     """After each step every row's image is a fresh render of its current pose and scene: the
     post-step pose for running rows, the start pose in the new scene for reset rows (one cast
     serves both, ``Task.render_images``)."""
-    env = make(n=8, seed=4, compile=compile, max_episode_steps=3, camera_height=6,
-               camera_width=8).unwrapped  # fmt: skip
+    env = make(n=8, seed=4, compile=compile, max_episode_steps=3,
+               camera={"height": 6, "width": 8}).unwrapped  # fmt: skip
     env.reset(seed=4)
     core = env.core
     core.step_count = torch.tensor([0, 1, 2, 0, 1, 2, 0, 1])
@@ -656,7 +658,7 @@ def _oa_term(offsets, d, v, r_drone):
 def test_reward_terms_and_weights_follow_the_spec(case):
     dynamics, scene, preset = case
     n = 5
-    env = make(n=n, dynamics=dynamics, scene=scene, reward_preset=preset, seed=8,
+    env = make(n=n, dynamics=dynamics, scene={"preset": scene}, reward_preset=preset, seed=8,
                dtype="float64", sensor="relpos")  # fmt: skip
     env.reset(seed=8)
     core = env.unwrapped.core
@@ -745,7 +747,7 @@ def test_collisions_against_brute_force(scene):
     """Collision = surface distance < r_drone (any obstacle, wall or ceiling) or below the ground
     + r_drone, checked at points scattered around the obstacles of every env."""
     n = 16
-    env = make(n=n, scene=scene, sensor="relpos", dtype="float64", seed=12)
+    env = make(n=n, scene={"preset": scene}, sensor="relpos", dtype="float64", seed=12)
     env.reset(seed=12)
     core = env.unwrapped.core
     ts = core.task_state
@@ -811,7 +813,8 @@ def test_relpos_is_the_k_nearest_surface_points_in_the_local_frame(scene):
     """SPEC.md 5.5: vectors to the nearest surface points of the K nearest obstacles (walls and
     the room's ceiling included, ground excluded), ascending distance, in the local frame."""
     k, n = 6, 5
-    env = make(n=n, scene=scene, sensor="relpos", relpos_k=k, dtype="float64", seed=9)
+    env = make(n=n, scene={"preset": scene}, sensor="relpos", relpos={"k": k}, dtype="float64",
+               seed=9)  # fmt: skip
     env.reset(seed=9)
     core = env.unwrapped.core
     gen = torch.Generator().manual_seed(3)
@@ -875,14 +878,14 @@ def test_arrival_truncates_with_success_and_height_bound():
 @pytest.mark.parametrize(
     "options",
     [
-        {"camera_depth_mode": "z", "camera_height": 16, "camera_width": 16},
-        {"camera_noise_std": 0.05, "camera_dropout": 0.1},
-        {"camera_normalize": False, "camera_max_range": 8.0},
+        {"camera": {"depth_mode": "z", "height": 16, "width": 16}},
+        {"camera": {"noise_std": 0.05, "dropout": 0.1}},
+        {"camera": {"normalize": False, "max_range": 8.0}},
     ],
     ids=["z", "noise", "metric"],
 )
 def test_check_env_camera_variants(options):
-    """The issue's flat camera overrides: observations stay inside their spaces (no-return pixels
+    """The issue's camera overrides: observations stay inside their spaces (no-return pixels
     of normalized z-mode / noisy images used to read −1e−8, below the Box(0, 1) bound)."""
     env = gym.make(OA, sensor="camera", **options)
     with warnings.catch_warnings(record=True) as caught:
@@ -903,7 +906,7 @@ def test_reset_seed_replays_noisy_sensors_and_autoresets():
     noise and autoreset scenes come from the env's generator, whatever the construction seed."""
 
     def rollout(ctor_seed, seed):
-        env = make(n=4, seed=ctor_seed, camera_noise_std=0.05, camera_dropout=0.1,
+        env = make(n=4, seed=ctor_seed, camera={"noise_std": 0.05, "dropout": 0.1},
                    imu_in_obs=True, max_episode_steps=4)  # fmt: skip
         obs, _ = env.reset(seed=seed)
         out = [obs["perception"].clone(), obs["state"].clone()]

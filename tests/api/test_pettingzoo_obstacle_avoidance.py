@@ -22,7 +22,7 @@ from diffaero_envs.dynamics.base import tree_map
 from diffaero_envs.pettingzoo import obstacle_avoidance_v0
 
 MA_OA = "DiffAero/MultiAgentObstacleAvoidance-v0"
-SMALL = {"camera_height": 3, "camera_width": 4}  # small images: the checks stay fast
+SMALL = {"camera": {"height": 3, "width": 4}}  # small images: the checks stay fast
 
 
 def _no_warnings(fn, *args, **kwargs) -> None:
@@ -45,7 +45,7 @@ def test_pettingzoo_official_tests(dynamics):
 
 @pytest.mark.parametrize("sensor", ["lidar", "relpos"])
 def test_parallel_api_with_other_sensors_and_the_room(sensor):
-    env = diffaero_envs.parallel_env(MA_OA, n_agents=2, sensor=sensor, scene="room")
+    env = diffaero_envs.parallel_env(MA_OA, n_agents=2, sensor=sensor, scene={"preset": "room"})
     _no_warnings(parallel_api_test, env, num_cycles=300)
     space = env.observation_space("drone_1")
     assert isinstance(space, spaces.Dict) and set(space) == {"state", "perception"}

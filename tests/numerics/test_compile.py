@@ -193,7 +193,7 @@ def test_compiled_resets_follow_the_seed():
         (ENV_ID, {"check_actions": False}, False),
         (ENV_ID, {"imu_in_obs": True}, False),  # IMU noise is drawn before the step
         ("DiffAero/ObstacleAvoidance-v0", {}, True),
-        ("DiffAero/ObstacleAvoidance-v0", {"camera_noise_std": 0.05}, False),
+        ("DiffAero/ObstacleAvoidance-v0", {"camera": {"noise_std": 0.05}}, False),
     ],
 )
 def test_the_finiteness_check_moves_into_the_graph_only_without_per_step_draws(

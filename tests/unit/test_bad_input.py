@@ -260,7 +260,8 @@ def test_configs_are_frozen():
     )
     for config, field in (
         (env.core.config, "dt"),
-        (oa.unwrapped.core.config, "camera_height"),
+        (oa.unwrapped.core.config, "camera"),
+        (oa.unwrapped.core.config.camera, "height"),
         (DynamicsConfig(), "alpha"),
         (CameraConfig(), "max_range"),
         (OUTDOOR, "n_boxes"),

@@ -20,7 +20,7 @@ from diffaero_envs.tasks.multi_agent_obstacle_avoidance import DroneAwareCaster
 from diffaero_envs.testing import check_vector_env
 
 MA_OA = "DiffAero/MultiAgentObstacleAvoidance-v0"
-EMPTY = {"n_spheres": 0, "n_boxes": 0, "n_cylinders": 0}  # a scene without obstacles
+EMPTY = {"scene": {"n_spheres": 0, "n_boxes": 0, "n_cylinders": 0}}  # a scene without obstacles
 
 
 def make(num_envs: int = 4, n_agents: int = 3, dynamics: str = "pmc", **kwargs):
@@ -76,7 +76,7 @@ def test_every_dynamics_model_constructs_and_steps(dynamics):
     ("sensor", "shape"), [("camera", (1, 4, 6)), ("lidar", (1, 5, 36)), ("relpos", (17 + 2, 3))]
 )
 def test_sensors_room_and_vector_env_checker(sensor, shape):
-    env = make(3, 3, "quad", scene="room", sensor=sensor, camera_height=4, camera_width=6)
+    env = make(3, 3, "quad", scene={"preset": "room"}, sensor=sensor, camera={"height": 4, "width": 6})
     assert env.single_observation_space["perception"].shape == (3, *shape)
     check_vector_env(env, seed=0, steps=6)
 
@@ -107,7 +107,7 @@ def test_a_drone_in_front_of_the_camera_lowers_the_depth_at_the_image_centre():
 def test_images_equal_the_plain_sensor_on_a_scene_with_the_other_drones(sensor):
     """Each agent's image = the sensor alone on obstacles + the other drones as spheres."""
     n, a = 3, 4
-    env = make(n, a, "pmc", dtype="float64", sensor=sensor, seed=1, scene="room")
+    env = make(n, a, "pmc", dtype="float64", sensor=sensor, seed=1, scene={"preset": "room"})
     env.reset(seed=1)
     task, ts = env.core.task, env.core.task_state
     gen = torch.Generator().manual_seed(3)
@@ -187,7 +187,7 @@ def test_oa_ground_makes_the_ground_count_in_the_avoidance_term():
 @pytest.mark.parametrize("scene", ["outdoor", "room"])
 def test_formation_starts_targets_and_clear_obstacles(scene):
     n, a = 32, 4
-    env = make(n, a, "pmc", dtype="float64", scene=scene, seed=2)
+    env = make(n, a, "pmc", dtype="float64", scene={"preset": scene}, seed=2)
     env.reset(seed=2)
     core, ts = env.core, env.core.task_state
     start, target = core.state.position, ts.target
@@ -320,7 +320,7 @@ def test_inter_agent_and_obstacle_collisions_terminate_and_count_in_both_channel
 @pytest.mark.parametrize("dynamics", DYNAMICS)
 def test_agent_diff_reward_reaches_its_own_earlier_actions_only(dynamics):
     n, a = 2, 3
-    env = make(n, a, dynamics, dtype="float64", seed=0, camera_height=3, camera_width=4)
+    env = make(n, a, dynamics, dtype="float64", seed=0, camera={"height": 3, "width": 4})
     env.reset(seed=0)
     gen = torch.Generator().manual_seed(0)
     a0 = torch.rand(env.action_space.shape, generator=gen, dtype=torch.float64) * 0.2
@@ -343,14 +343,14 @@ def test_bad_configuration_raises():
     with pytest.raises(TypeError, match="n_agents must be an integer"):
         make(2, 2.0)
     with pytest.raises(ValueError, match="does not fit in the scene"):
-        make(2, 16, scene="room")
-    with pytest.raises(ValueError, match=r"relpos_k must be in \[1, 32\]"):
-        make(2, 3, sensor="relpos", relpos_k=33)
+        make(2, 16, scene={"preset": "room"})
+    with pytest.raises(ValueError, match=r"relpos.k must be in \[1, 32\]"):
+        make(2, 3, sensor="relpos", relpos={"k": 33})
     with pytest.raises(ValueError, match="must exceed collision_radius"):
         make(2, 3, formation_edge=0.2)
     with pytest.raises(ValueError, match="no one-world gym.make view"):
         gym.make(MA_OA)
-    assert make(2, 3, sensor="relpos", relpos_k=32).single_observation_space[
+    assert make(2, 3, sensor="relpos", relpos={"k": 32}).single_observation_space[
         "perception"
     ].shape == (
         3,

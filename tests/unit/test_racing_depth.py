@@ -156,7 +156,9 @@ def test_racing_with_observation_depth_is_racing_depth():
 
 
 def test_bad_camera_options_raise():
-    with pytest.raises(ValueError, match="camera_max_range"):
-        RacingDepthConfig(camera_max_range=-1.0)
-    with pytest.raises(ValueError, match="camera_hfov_deg"):
-        gym.make("DiffAero/RacingDepth-v0", camera_hfov_deg=190.0)
+    with pytest.raises(ValueError, match="camera.max_range must be"):
+        RacingDepthConfig(camera={"max_range": -1.0})
+    with pytest.raises(ValueError, match="camera.hfov_deg must be"):
+        gym.make("DiffAero/RacingDepth-v0", camera={"hfov_deg": 190.0})
+    with pytest.raises(ValueError, match="no noise model"):
+        RacingDepthConfig(camera={"noise_std": 0.1})

@@ -29,7 +29,7 @@ CASES = {
     "ma_pc_pmd": ("DiffAero/MultiAgentPositionControl-v0", {"dynamics": "pmd", "n_agents": 3}),
     "oa_camera": (
         "DiffAero/ObstacleAvoidance-v0",
-        {"dynamics": "simple_quad", "camera_height": 6, "camera_width": 8},
+        {"dynamics": "simple_quad", "camera": {"height": 6, "width": 8}},
     ),
     "ma_oa_lidar": (
         "DiffAero/MultiAgentObstacleAvoidance-v0",
@@ -41,7 +41,7 @@ CASES = {
     "oa_room_imu": ("DiffAero/ObstacleAvoidanceRoom-v0", {"sensor": "relpos", "imu_in_obs": True}),
     "ma_oa_camera": (
         "DiffAero/MultiAgentObstacleAvoidance-v0",
-        {"n_agents": 2, "camera_height": 4, "camera_width": 6},
+        {"n_agents": 2, "camera": {"height": 4, "width": 6}},
     ),
 }
 
@@ -143,10 +143,7 @@ DEFERRED = {
     "oa_camera_noise_imu": (
         "DiffAero/ObstacleAvoidance-v0",
         {
-            "camera_height": 6,
-            "camera_width": 8,
-            "camera_noise_std": 0.05,
-            "camera_dropout": 0.2,
+            "camera": {"height": 6, "width": 8, "noise_std": 0.05, "dropout": 0.2},
             "imu_in_obs": True,
         },
     ),  # fmt: skip

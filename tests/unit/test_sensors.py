@@ -166,14 +166,15 @@ def test_depth_noise_and_dropout():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        ({"height": 0}, "camera_height"),
-        ({"width": 0}, "camera_width"),
-        ({"hfov_deg": 180.0}, "camera_hfov_deg"),
-        ({"hfov_deg": 0.0}, "camera_hfov_deg"),
-        ({"max_range": -1.0}, "camera_max_range"),
-        ({"depth_mode": "disparity"}, "camera_depth_mode"),
-        ({"dropout": 1.0}, "camera_dropout"),
-        ({"tile": (4, 4)}, "camera_tile"),
+        ({"height": 0}, "^height must be"),
+        ({"width": 0}, "^width must be"),
+        ({"hfov_deg": 180.0}, "^hfov_deg must be"),
+        ({"hfov_deg": 0.0}, "^hfov_deg must be"),
+        ({"max_range": -1.0}, "^max_range must be"),
+        ({"depth_mode": "disparity"}, "^depth_mode must be"),
+        ({"dropout": 1.0}, "^dropout must be"),
+        ({"tile": (4, 4)}, "^tile"),
+        ({"normalize": "yes"}, "^normalize must be True or False"),
         ({"mount_randomization_deg": (-1, 0, 0)}, "randomization"),
     ],
 )
@@ -184,9 +185,9 @@ def test_bad_camera_configs(kwargs, match):
 
 def test_bad_lidar_configs():
     for kwargs, match in (
-        ({"height": 0}, "lidar_height"),
-        ({"max_range": -5.0}, "lidar_max_range"),
-        ({"elevation_min_deg": 30.0}, "lidar_elevation_min_deg"),
+        ({"height": 0}, "^height must be"),
+        ({"max_range": -5.0}, "^max_range must be"),
+        ({"elevation_min_deg": 30.0}, "^elevation_min_deg"),
     ):
         with pytest.raises((ValueError, TypeError), match=match):
             LidarConfig(**kwargs)
@@ -218,7 +219,7 @@ def test_imu_defaults_per_step():
     assert cfg.acc_bias_walk_std * math.sqrt(dt) == pytest.approx(0.02477, abs=1e-5)
     assert cfg.gyro_noise_std / math.sqrt(dt) == pytest.approx(0.13384, abs=1e-5)
     assert cfg.gyro_bias_walk_std * math.sqrt(dt) == pytest.approx(2.620e-4, abs=1e-7)
-    with pytest.raises(ValueError, match="imu_acc_noise_std"):
+    with pytest.raises(ValueError, match="^acc_noise_std must be"):
         ImuConfig(acc_noise_std=-1.0)
 
 
@@ -230,9 +231,7 @@ def test_imu_reads_specific_force_at_hover(dynamics):
         dynamics=dynamics,
         randomize=False,
         imu_in_obs=True,
-        imu_noise=False,
-        imu_bias_walk=False,
-        imu_mount_error_deg=0.0,
+        imu={"noise": False, "bias_walk": False, "mount_error_deg": 0.0},
     )
     obs, _ = env.reset(seed=0)
     assert obs.shape[-1] == env.unwrapped.core.task.inner.obs_dim + 6
@@ -276,9 +275,7 @@ def test_point_mass_gyro_is_the_attitude_rate(dynamics):
         num_envs=2,
         dynamics=dynamics,
         imu_in_obs=True,
-        imu_noise=False,
-        imu_bias_walk=False,
-        imu_mount_error_deg=0.0,
+        imu={"noise": False, "bias_walk": False, "mount_error_deg": 0.0},
     )
     env.reset(seed=1)
     core = env.unwrapped.core
@@ -423,7 +420,7 @@ def test_imu_biases_restart_at_zero_in_reset_rows_only():
         "DiffAero/PositionControl-v0",
         num_envs=4,
         imu_in_obs=True,
-        imu_noise=False,
+        imu={"noise": False},
         autoreset=False,
         dtype="float64",
     )
@@ -473,9 +470,7 @@ def test_env_imu_reads_the_model_acceleration(dynamics):
         dynamics=dynamics,
         dtype="float64",
         imu_in_obs=True,
-        imu_noise=False,
-        imu_bias_walk=False,
-        imu_mount_error_deg=0.0,
+        imu={"noise": False, "bias_walk": False, "mount_error_deg": 0.0},
     )
     env.reset(seed=2)
     core = env.unwrapped.core
