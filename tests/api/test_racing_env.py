@@ -146,15 +146,20 @@ def test_episode_statistics_report_gates_and_lap_time():
             if (terminated | truncated).any():
                 break
     episode, ts = info["episode_stats"], env.core.task_state
-    assert set(episode) == {"return", "length", "success", "n_passed_gates", "lap_time"}
+    keys = {"return", "length", "success", "n_passed_gates", "laps", "lap_time", "best_lap_time"}
+    assert set(episode) == keys
     assert torch.all(info["_episode_stats"]) and torch.all(episode["length"] == 400)
-    assert torch.all(episode["success"])  # reached the time limit without a collision
+    assert torch.all(episode["success"])  # at least one lap, no collision
     assert torch.equal(episode["n_passed_gates"], ts.n_passed[:, 0])
+    assert torch.equal(episode["laps"], ts.n_passed[:, 0] // 8)
     assert torch.equal(episode["lap_time"], ts.lap_time)
+    assert torch.equal(episode["best_lap_time"], ts.best_lap)
     assert torch.all(ts.n_passed >= 8) and torch.all(ts.lap_time > 0)
-    # lap_time is the time of the 8th pass: a multiple of dt within the episode.
+    # lap_time is the time of the 8th pass: a multiple of dt within the episode; the best lap
+    # is no longer than the first (the first also includes the climb from the hover start).
     steps = ts.lap_time * 30
     assert torch.allclose(steps, steps.round(), atol=1e-3) and torch.all(steps < 400)
+    assert torch.all((ts.best_lap > 0) & (ts.best_lap <= ts.lap_time))
     env.reset(options={"reset_mask": torch.tensor([True, False, True, False])})
     ts = env.core.task_state
     assert ts.n_passed[:, 0].tolist()[::2] == [0, 0] and ts.lap_time[::2].tolist() == [0, 0]
@@ -234,3 +239,29 @@ def test_depth_variant_with_obs_with_grad_conforms():
         obs_with_grad=True, max_episode_steps=5,
     )  # fmt: skip
     check_vector_env(venv, seed=0, steps=8)
+
+
+def test_a_scripted_lap_succeeds_and_a_hover_does_not():
+    """Success is a completed lap (SPEC.md 7.4); ``finish_laps=1`` ends the episode there."""
+    kw = {"randomize": False, "action_frame": "world", "autoreset": False}
+    env = make_vec("pmc", num_envs=4, finish_laps=1, **kw)
+    env.reset(seed=0)
+    with torch.no_grad():
+        for _ in range(900):
+            _, _, terminated, truncated, info = env.step(gate_controller(env.core))
+            if (terminated | truncated).all():
+                break
+    episode = info["episode_stats"]
+    assert not terminated.any() and torch.all(truncated) and torch.all(episode["success"])
+    assert torch.all(episode["laps"] == 1) and torch.all(episode["n_passed_gates"] == 8)
+    # The episode ends on the lap's last pass: its length is the lap time.
+    torch.testing.assert_close(episode["lap_time"], episode["length"].to(episode["lap_time"]) / 30)
+    # A hover (speed 0 toward the gate) reaches the time limit without a lap: no success.
+    env = make_vec("pmc", num_envs=4, max_episode_steps=45, **kw)
+    env.reset(seed=0)
+    with torch.no_grad():
+        for _ in range(45):
+            _, _, terminated, truncated, info = env.step(gate_controller(env.core, speed=0.0))
+    episode = info["episode_stats"]
+    assert torch.all(truncated) and not terminated.any()
+    assert not episode["success"].any() and torch.all(episode["laps"] == 0)

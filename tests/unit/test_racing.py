@@ -46,7 +46,9 @@ REWARD_WEIGHTS = {
 
 
 def make_core(dynamics: str = "pmc", num_envs: int = 1, **kwargs) -> BatchedEnv:
+    """A core with the parity loss (the gate-frame objective: test_racing_objective.py)."""
     kwargs.setdefault("dtype", "float64")
+    kwargs.setdefault("objective", "parity")
     return BatchedEnv(Racing, RacingConfig(num_envs=num_envs, dynamics=dynamics, seed=0, **kwargs))
 
 
@@ -358,12 +360,13 @@ def test_out_of_bounds_truncates(position, truncated):
     assert not out.terminated.item() and not out.success.item()
 
 
-def test_time_limit_truncates_with_success():
+def test_time_limit_truncates_and_success_needs_a_lap():
     core = make_core()
     aim(core, 0)
     far = gate_point(0, -0.5)
     out = move(core, far, far, step=1200)
-    assert out.truncated.item() and out.success.item() and not out.terminated.item()
+    # Reaching the time limit without a lap (a hover) is no success.
+    assert out.truncated.item() and not out.success.item() and not out.terminated.item()
     out = move(core, far, far, step=1199)
     assert not out.truncated.item()
     # A collision on the last step terminates: no truncation, no success.
