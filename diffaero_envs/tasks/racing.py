@@ -78,6 +78,7 @@ from diffaero_envs.scene.gates import (
     validate_gate_poses,
     world_to_gate,
 )
+from diffaero_envs.sensors.camera import CameraConfig
 from diffaero_envs.tasks.base import (
     NORM_EPS_SQ,
     StepOutcome,
@@ -116,13 +117,8 @@ class RacingConfig(EnvConfig):
     crossing_width: float = 0.5  # σ of the gate-plane proximity weight exp(−(x_g/σ)²) [m]
     margin_start: float = 0.5  # margin term: penalize (|y_g| + |z_g|)/opening above this [1]
     finish_laps: int = 0  # truncate (with success) after this many laps; 0: fly to the time limit
-    camera_height: int = 9  # depth observation: image rows H
-    camera_width: int = 16  # depth observation: image columns W
-    camera_hfov_deg: float = 86.0  # depth observation: horizontal field of view [deg]
-    camera_max_range: float = 10.0  # depth observation: range [m]
-    camera_mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # nominal mount [deg]
-    camera_mount_randomization_deg: tuple[float, float, float] = (3.0, 5.0, 3.0)  # ± [deg]
-    camera_strategy: str = "auto"  # ray caster: "auto" | "ragged" | "dense" (static shapes)
+    # The depth observation's camera (observation="depth"): 9 x 16 pixels, 10 m range.
+    camera: CameraConfig = CameraConfig(max_range=10.0)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -159,22 +155,11 @@ class RacingConfig(EnvConfig):
         gates = figure_eight() if self.gates is None else validate_gate_poses(self.gates)
         object.__setattr__(self, "gates", gates)
         self._check_course_in_bounds(gates)
-        if self.observation == "depth":
-            self.camera_config()  # validates the camera_* options
-
-    def camera_config(self) -> Any:
-        """The depth camera's ``diffaero_envs.sensors.camera.CameraConfig``."""
-        from diffaero_envs.sensors.camera import CameraConfig
-
-        return CameraConfig(
-            height=self.camera_height,
-            width=self.camera_width,
-            hfov_deg=self.camera_hfov_deg,
-            max_range=self.camera_max_range,
-            mount_rpy_deg=self.camera_mount_rpy_deg,
-            mount_randomization_deg=self.camera_mount_randomization_deg,
-            strategy=self.camera_strategy,
-        )
+        if self.camera.has_noise:  # the gate images are rendered noise-free (racing_depth.py)
+            raise ValueError(
+                "Racing's depth camera has no noise model: camera.noise_std, "
+                "camera.noise_std_quadratic and camera.dropout must be 0"
+            )
 
     def _check_course_in_bounds(self, gates: tuple[tuple[float, ...], ...]) -> None:
         """Every gate (with its jitter) and every start point must lie inside the bounds."""
@@ -299,7 +284,7 @@ class Racing(Task):
             from diffaero_envs.tasks.racing_depth import GatePerception
 
             self.perception = GatePerception(
-                config.camera_config(),
+                config.camera,
                 self.base_course,
                 config.opening,
                 config.num_envs,
