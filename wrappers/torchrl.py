@@ -32,8 +32,18 @@ require grad, so ``"diff_reward"`` (and the observations, if the env was built w
 ``env.detach()`` between rollouts.
 
 Multi-agent tasks: :class:`MultiAgentTorchRLEnv` (built by :func:`make_torchrl_marl_env`) lays the
-batched PettingZoo env out as VMAS and BenchMARL do: the group ``"agents"`` (``batch_size [N, A]``)
-holds observations, actions and rewards, done flags and the global ``"state"`` sit at the root.
+batched PettingZoo env out as TorchRL's PettingZoo wrapper and BenchMARL do: ``group_map =
+{"agents": ["drone_0", ...]}``, the group ``"agents"`` (``batch_size [N, A]``) holds observations,
+actions, rewards and the per-agent ``done``/``terminated``/``truncated`` that TorchRL's
+multi-agent losses and value estimators read (``loss.set_keys(done=("agents", "done"),
+terminated=("agents", "terminated"))``); the world's done flags and the global ``"state"`` sit at
+the root.
+
+TorchRL's own wrappers work too: ``torchrl.envs.GymEnv("DiffAero/...")`` (the one-world numpy
+env; the env refuses ``frameskip`` with the ``TypeError`` TorchRL looks for, so
+``GymEnv(..., frame_skip=k)`` repeats actions in TorchRL's wrapper) and ``GymWrapper`` over
+``gym.make_vec(id, num_envs=N, autoreset_mode=AutoresetMode.DISABLED)`` (TorchRL's preferred
+mode; it resets finished envs with ``reset_mask``).
 
 Install the library with ``pip install "diffaero-envs[torchrl]"``.
 """
@@ -59,6 +69,8 @@ TensorDict = _tensordict.TensorDict
 TensorDictBase = _tensordict.TensorDictBase
 
 __all__ = ["MultiAgentTorchRLEnv", "TorchRLEnv", "make_torchrl_env", "make_torchrl_marl_env"]
+
+_DONE_KEYS = ("done", "terminated", "truncated")
 
 
 def _box_spec(
@@ -187,7 +199,10 @@ class MultiAgentTorchRLEnv(_envs.EnvBase):
     ``("agents", "action")`` ``[N, A, act_dim]``, ``("agents", "reward")`` ``[N, A, 1]``. At the
     root: ``"state"`` ``[N, S]`` (the global state, for centralized critics), ``"success"``
     ``[N, 1]``, and ``"done"``/``"terminated"``/``"truncated"`` ``[N, 1]`` (the agents of a world
-    finish together). Resets and seeding behave as in :class:`TorchRLEnv`.
+    finish together), repeated per agent as ``("agents", "done")`` etc. ``[N, A, 1]`` for the
+    multi-agent losses. :attr:`group_map` is ``{"agents": possible_agents}``. Resets (by the root
+    ``"_reset"`` or, without it, any agent's ``("agents", "_reset")``) and seeding behave as in
+    :class:`TorchRLEnv`.
 
     Args:
         env: ``diffaero_envs.parallel_env(id, n_agents=A, num_envs=N, autoreset=False)``.
@@ -218,6 +233,11 @@ class MultiAgentTorchRLEnv(_envs.EnvBase):
         self._dtype = env.core.dtype
         self._make_specs()
 
+    @property
+    def group_map(self) -> dict[str, list[str]]:
+        """The agent groups (TorchRL's and BenchMARL's ``env.group_map``): one, ``"agents"``."""
+        return {"agents": list(self.agents)}
+
     def _make_specs(self) -> None:
         n, a, dev, dt = self.num_envs, self.n_agents, self.device, self._dtype
         space = self.env.observation_space(self.agents[0])
@@ -243,8 +263,17 @@ class MultiAgentTorchRLEnv(_envs.EnvBase):
         self.full_reward_spec = _data.Composite(
             agents=_data.Composite(rewards, shape=(n, a), device=dev), shape=(n,), device=dev
         )
-        dones = {k: _bool_spec(n, dev) for k in ("done", "terminated", "truncated")}
-        self.full_done_spec = _data.Composite(dones, shape=(n,), device=dev)
+        dones = {k: _bool_spec(n, dev) for k in _DONE_KEYS}
+        group_dones = {
+            k: _data.Categorical(2, shape=(n, a, 1), dtype=torch.bool, device=dev)
+            for k in _DONE_KEYS
+        }
+        self.full_done_spec = _data.Composite(
+            dones,
+            agents=_data.Composite(group_dones, shape=(n, a), device=dev),
+            shape=(n,),
+            device=dev,
+        )
 
     def _stack(self, per_agent: dict[str, Any]) -> Any:
         """``{agent: [N, ...]}`` -> ``[N, A, ...]`` (dict observations: per key)."""
@@ -274,32 +303,43 @@ class MultiAgentTorchRLEnv(_envs.EnvBase):
                 {a: infos[a]["diff_reward"] for a in self.agents}
             ).unsqueeze(-1)
         term, trunc = terminated[first], truncated[first]
+        flags = {"terminated": term, "truncated": trunc, "done": term | trunc}
         out = {
-            "agents": self._group(group),
             "state": infos[first]["state"],
             "success": infos[first]["success"].reshape(n, 1),
-            "terminated": term.reshape(n, 1),
-            "truncated": trunc.reshape(n, 1),
-            "done": (term | trunc).reshape(n, 1),
+            **{k: v.reshape(n, 1) for k, v in flags.items()},
         }
+        group.update(self._agent_flags(flags))
+        out["agents"] = self._group(group)
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
+    def _agent_flags(self, flags: dict[str, Tensor]) -> dict[str, Tensor]:
+        """World flags ``[N]`` repeated per agent ``[N, A, 1]`` (a world's agents end together)."""
+        n, a = self.num_envs, self.n_agents
+        return {k: v.reshape(n, 1, 1).expand(n, a, 1).clone() for k, v in flags.items()}
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
-        mask = None if tensordict is None else tensordict.get("_reset", None)
+        mask = None
+        if tensordict is not None:
+            mask = tensordict.get("_reset", None)
+            if mask is None and ("agents", "_reset") in tensordict.keys(True):
+                # only the per-agent flags: a world restarts when any of its agents asks
+                mask = tensordict.get(("agents", "_reset")).reshape(self.num_envs, -1).any(-1)
         options = None
         if mask is not None:
             options = {"reset_mask": mask.reshape(self.num_envs).to(torch.bool)}
         with torch.no_grad():
             obs, _ = self.env.reset(options=options)
         n = self.num_envs
-        false = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
+        false = torch.zeros(n, dtype=torch.bool, device=self.device)
+        flags = dict.fromkeys(_DONE_KEYS, false)
+        group = self._observation_group(obs)
+        group.update(self._agent_flags(flags))
         out = {
-            "agents": self._group(self._observation_group(obs)),
+            "agents": self._group(group),
             "state": self.env.state(),
-            "success": false.clone(),
-            "done": false.clone(),
-            "terminated": false.clone(),
-            "truncated": false.clone(),
+            "success": false.reshape(n, 1).clone(),
+            **{k: v.reshape(n, 1).clone() for k, v in flags.items()},
         }
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
 

@@ -160,7 +160,11 @@ def test_multi_agent_specs_keys_and_shapes(differentiable):
     assert env.action_keys == [("agents", "action")]
     rewards = [("agents", "reward")] + ([("agents", "diff_reward")] if differentiable else [])
     assert sorted(env.reward_keys) == sorted(rewards)
-    assert sorted(env.done_keys) == ["done", "terminated", "truncated"]
+    flags = ["done", "terminated", "truncated"]
+    assert sorted(k for k in env.done_keys if isinstance(k, str)) == flags
+    assert sorted(k for k in env.done_keys if not isinstance(k, str)) == [
+        ("agents", k) for k in flags
+    ]
     td = env.reset()
     assert td["agents"].batch_size == torch.Size([4, 3])
     assert td["agents", "observation"].shape[:2] == (4, 3)
