@@ -31,7 +31,7 @@ import torch
 from torch import Tensor
 
 import diffaero_envs  # noqa: F401  (registers the ids)
-from diffaero_envs.learners import ALGORITHMS, Learner
+from diffaero_envs.learners import ALGORITHMS
 from diffaero_envs.math.rotations import cross, quat_body_z, quat_rotate_inverse, quat_yaw
 
 LEARNERS = (*ALGORITHMS, "ppo", "scripted")
@@ -63,6 +63,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--eval-episodes", type=int, default=1024)
+    p.add_argument(
+        "--eval-every-s",
+        type=float,
+        default=0.0,
+        help="evaluate --curve-episodes every this many training seconds (0: off)",
+    )
+    p.add_argument("--curve-episodes", type=int, default=256)
     p.add_argument("--save", default=None, help="checkpoint path (default: next to --out)")
     p.add_argument("--out", default="runs/racing/summary.json", help="JSON summary path")
     p.add_argument("--no-progress", action="store_true")
@@ -77,7 +84,8 @@ def env_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     if args.learner == "ppo":
         kw["reward_preset"] = "rl"
     if args.dynamics in ("pmc", "pmd") and args.learner == "scripted":
-        kw["action_frame"] = "world"  # the controller commands world-frame accelerations
+        # the controller commands world-frame accelerations
+        kw["point_mass"] = {"action_frame": "world"}
     for item in args.env_set:
         key, _, value = item.partition("=")
         kw[key] = json.loads(value)
@@ -94,7 +102,7 @@ def evaluate_laps(
     """Fly the first episode of ``episodes`` envs until their first lap; lap statistics.
 
     ``act(obs, env)`` gives the normalized actions. Returns ``lap_success`` (fraction of
-    episodes with a lap), ``mean_lap_time_s`` (over those; NaN without any),
+    episodes with a lap), ``mean_lap_time_s`` (over those; ``None`` without any),
     ``gates_per_second`` (all gates passed over all flight time), ``mean_gates`` and
     ``episodes``.
     """
@@ -122,7 +130,7 @@ def evaluate_laps(
     laps = stats["lap_time"][success]
     return {
         "lap_success": success.float().mean().item(),
-        "mean_lap_time_s": laps.mean().item() if laps.numel() else math.nan,
+        "mean_lap_time_s": laps.mean().item() if laps.numel() else None,
         "gates_per_second": (stats["gates"].sum() / (stats["length"].sum() * dt)).item(),
         "mean_gates": stats["gates"].mean().item(),
         "episodes": float(episodes),
@@ -157,6 +165,36 @@ def gate_controller(core: Any, speed: float = 2.5, kv: float = 3.0, kr: float = 
 # ----------------------------------------------------------------------------------------------
 # training
 # ----------------------------------------------------------------------------------------------
+class Clock:
+    """Training seconds (evaluations excluded), the learning curve and the time budget."""
+
+    def __init__(self, args: argparse.Namespace, act: Callable, evaluate: Callable) -> None:
+        self.args, self.act, self.evaluate = args, act, evaluate
+        self.curve: list[dict[str, float]] = []
+        self.train_s = 0.0
+        self.since = time.perf_counter()
+        self.next_eval = args.eval_every_s or math.inf
+
+    def tick(self, env_steps: int) -> bool:
+        """Record a curve point when due; ``False`` once the time budget is spent."""
+        now = time.perf_counter()
+        self.train_s += now - self.since
+        self.since = now
+        if self.train_s >= self.next_eval:
+            point = self.evaluate(self.act, self.args.curve_episodes)
+            self.curve.append({"env_steps": int(env_steps), "train_s": self.train_s, **point})
+            if self.args.no_progress:
+                print(
+                    f"{env_steps:>10d} steps {self.train_s:6.0f} s: lap success "
+                    f"{point['lap_success']:.3f}, {point['gates_per_second']:.2f} gates/s",
+                    flush=True,
+                )
+            self.next_eval += self.args.eval_every_s
+            self.since = time.perf_counter()  # the evaluation is off the clock
+        budget = self.args.time_budget
+        return budget is None or self.train_s < budget
+
+
 def train_differentiable(args: argparse.Namespace, kw: dict[str, Any], evaluate: Callable):
     """BPTT / SHAC / SHA2C; returns (result fields, checkpoint path)."""
     env = gym.make_vec(args.env, num_envs=args.num_envs, seed=args.seed, **kw)
@@ -172,20 +210,19 @@ def train_differentiable(args: argparse.Namespace, kw: dict[str, Any], evaluate:
     if args.lr is not None:
         overrides["actor_lr"] = args.lr
     learner = cls(env, cls.config_cls(**overrides))
-    before = evaluate(lambda obs, _env: learner.policy(obs))
-    start = time.perf_counter()
 
-    def stop(lrn: Learner, _log: Any) -> bool:
-        budget = args.time_budget
-        return budget is None or time.perf_counter() - start < budget
+    def act(obs: Any, _env: Any) -> Tensor:
+        return learner.policy(obs)
 
-    learner.learn(int(args.steps), callback=stop)
-    seconds = time.perf_counter() - start
-    after = evaluate(lambda obs, _env: learner.policy(obs))
+    before = evaluate(act)
+    clock = Clock(args, act, evaluate)
+    learner.learn(int(args.steps), callback=lambda lrn, _log: clock.tick(lrn.env_steps))
+    clock.tick(learner.env_steps)
+    after = evaluate(act)
     path = Path(args.save or Path(args.out).with_name(f"{args.learner}_{args.dynamics}.pt"))
     path.parent.mkdir(parents=True, exist_ok=True)
     learner.save(path)
-    return learner.env_steps, seconds, before, after, str(path)
+    return learner.env_steps, clock, before, after, str(path)
 
 
 def train_ppo(args: argparse.Namespace, kw: dict[str, Any], evaluate: Callable):
@@ -222,21 +259,20 @@ def train_ppo(args: argparse.Namespace, kw: dict[str, Any], evaluate: Callable):
         return torch.as_tensor(model.predict(scaled, deterministic=True)[0], dtype=obs.dtype)
 
     before = evaluate(act)
-    start = time.perf_counter()
+    clock = Clock(args, act, evaluate)
 
     class Budget(BaseCallback):
         def _on_step(self) -> bool:
-            budget = args.time_budget
-            return budget is None or time.perf_counter() - start < budget
+            return clock.tick(self.model.num_timesteps)
 
     model.learn(int(args.steps), callback=Budget())
-    seconds = time.perf_counter() - start
+    clock.tick(model.num_timesteps)
     after = evaluate(act)
     path = Path(args.save or Path(args.out).with_name("ppo_model.zip"))
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save(path)
     venv.save(str(path.with_name("vecnormalize.pkl")))
-    return int(model.num_timesteps), seconds, before, after, str(path)
+    return int(model.num_timesteps), clock, before, after, str(path)
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -249,16 +285,16 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     eval_kw = {k: v for k, v in kw.items() if k != "reward_preset"}
     seed = 10_000 + args.seed  # never a training seed
 
-    def evaluate(act: Callable) -> dict[str, float]:
-        return evaluate_laps(act, args.env, args.eval_episodes, seed, **eval_kw)
+    def evaluate(act: Callable, episodes: int | None = None) -> dict[str, float]:
+        return evaluate_laps(act, args.env, episodes or args.eval_episodes, seed, **eval_kw)
 
     if args.learner == "scripted":
-        steps, seconds, checkpoint = 0, 0.0, None
+        steps, curve, seconds, checkpoint = 0, [], 0.0, None
         before = after = evaluate(lambda _obs, env: gate_controller(env.core))
-    elif args.learner == "ppo":
-        steps, seconds, before, after, checkpoint = train_ppo(args, kw, evaluate)
     else:
-        steps, seconds, before, after, checkpoint = train_differentiable(args, kw, evaluate)
+        train = train_ppo if args.learner == "ppo" else train_differentiable
+        steps, clock, before, after, checkpoint = train(args, kw, evaluate)
+        curve, seconds = clock.curve, clock.train_s
     result = {
         "learner": args.learner,
         "env_id": args.env,
@@ -267,6 +303,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "train_seconds": round(seconds, 1),
         **after,
         "untrained": before,
+        "curve": curve,
         "eval_seed": seed,
         "checkpoint": checkpoint,
     }
