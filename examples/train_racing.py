@@ -313,7 +313,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     print(
         f"{args.learner}: {steps} env steps in {seconds:.0f} s; lap success "
         f"{before['lap_success']:.3f} -> {after['lap_success']:.3f}, mean lap "
-        f"{after['mean_lap_time_s']:.2f} s, {after['gates_per_second']:.2f} gates/s "
+        f"{after['mean_lap_time_s'] or math.nan:.2f} s, {after['gates_per_second']:.2f} gates/s "
         f"(untrained {before['gates_per_second']:.2f}); summary {out}"
     )
     return result
