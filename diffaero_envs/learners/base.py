@@ -107,6 +107,11 @@ class LearnerConfig:
             applied as a zero gradient (and counted in the log as ``nonfinite_updates``);
             K such updates in a row raise :class:`NonFiniteGradientError`. Checked every
             K iterations and at log lines (one small host read each).
+        compile: the fast training step: every network's forward runs as one
+            ``torch.compile`` d graph with an AOTAutograd backward (one autograd node per
+            call), and Adam is the fused kernel. The same updates as eager, up to the rounding
+            of fused kernels; the first iterations pay the compilation (tens of seconds on a
+            CPU). Pair it with the env's own ``compile=True`` for a compiled transition.
 
     """
 
@@ -129,6 +134,7 @@ class LearnerConfig:
     log_interval: int = 10
     progress: bool = True
     nonfinite_patience: int = 5
+    compile: bool = False
 
     def __post_init__(self) -> None:
         for name in ("rollout_steps", "rnn_hidden", "log_interval", "nonfinite_patience"):
@@ -221,6 +227,9 @@ class Learner:
         self._build(init)
         for module in self.modules().values():
             self.dist.broadcast_module(module)
+        if self.config.compile:
+            for net in _networks(*self.modules().values()):
+                net.compile_step()
         self._obs: Obs | None = None
         self._critic_state: Tensor | None = None
         self._acc = MetricAccumulator()
@@ -250,7 +259,9 @@ class Learner:
 
     def _adam(self, params: Any, lr: float) -> torch.optim.Adam:
         c = self.config
-        optim = torch.optim.Adam(params, lr=lr, betas=c.adam_betas, eps=c.adam_eps)
+        # fused: one kernel over all parameters instead of ~10 ops each (same arithmetic)
+        fused = True if c.compile else None
+        optim = torch.optim.Adam(params, lr=lr, betas=c.adam_betas, eps=c.adam_eps, fused=fused)
         for group in optim.param_groups:
             group["base_lr"] = lr  # the scheduled rate is base_lr · lr_factor()
         return optim
@@ -455,8 +466,17 @@ class Learner:
         """Advance recurrent critics on the step's input; returns the critic's prior hidden."""
         return None
 
-    def _terminal(self, info: dict[str, Any]) -> tuple[Tensor | None, Tensor | None]:
-        """``(value added to the actor loss (graph), V⁺ for the targets (detached))``."""
+    def _terminal_input(self, info: dict[str, Any]) -> tuple[Obs, Tensor | None] | None:
+        """What the bootstrap critic reads after a step: ``(final input, its hidden)``.
+
+        ``None``: no critic. Gathered at every step, evaluated once by :meth:`_terminal`.
+        """
+        return None
+
+    def _terminal(
+        self, finals: list[tuple[Obs, Tensor | None]]
+    ) -> tuple[Tensor | None, Tensor | None]:
+        """``[T, *U]`` ``(value added to the actor loss (graph), V⁺ for the targets)``."""
         return None, None
 
     def _reset_hidden(self, mask: Tensor) -> None:
@@ -470,7 +490,7 @@ class Learner:
         self.env.detach()
         for net in recurrent_networks(*self.modules().values()):
             net.detach_hidden()
-        losses, rewards, terms, truncs, ents, tvals, nvals = [], [], [], [], [], [], []
+        losses, rewards, terms, truncs, ents, finals = [], [], [], [], [], []
         inputs, hiddens, states = [], [], []
         term_sums: dict[str, Tensor] = {}
         for _ in range(self.config.rollout_steps):
@@ -487,22 +507,23 @@ class Learner:
             truncs.append(truncated)
             if entropy is not None:
                 ents.append(self._units(entropy))
-            value, v_plus = self._terminal(info)
-            tvals.append(value)
-            nvals.append(v_plus)
+            finals.append(self._terminal_input(info))
             self._accumulate_step(info, term_sums)
             self._obs = obs
             self._critic_state = critic_state(info, final=False)
             self._reset_hidden(info["reset_mask"])
         self._acc.add({k: v / self.config.rollout_steps for k, v in term_sums.items()})
+        # The bootstrap critic's parameters are fixed during the rollout, so its T calls are
+        # one [T·N] call: the same values and gradients, T times fewer ops and autograd nodes.
+        tvals, nvals = (None, None) if finals[0] is None else self._terminal(finals)
         return Rollout(
             torch.stack(losses),
             torch.stack(rewards),
             torch.stack(terms),
             torch.stack(truncs),
             torch.stack(ents) if ents else None,
-            torch.stack(tvals) if tvals[0] is not None else None,
-            torch.stack(nvals) if nvals[0] is not None else None,
+            tvals,
+            nvals,
             inputs,
             hiddens,
             states,
@@ -682,6 +703,16 @@ class Learner:
 # ----------------------------------------------------------------------------------------------
 # free functions
 # ----------------------------------------------------------------------------------------------
+def _networks(*modules: nn.Module) -> list[Network]:
+    """The :class:`Network` s inside ``modules``, each once."""
+    seen: dict[int, Network] = {}
+    for module in modules:
+        for m in module.modules():
+            if isinstance(m, Network):
+                seen.setdefault(id(m), m)
+    return list(seen.values())
+
+
 def _seed_of(seed: int, rank: int, iteration: int) -> int:
     """A collision-free 63-bit seed from (seed, rank, iteration)."""
     return int(np.random.SeedSequence([seed, rank, iteration]).generate_state(2, np.uint64)[0] >> 1)

@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Iterator, Sequence
+import types
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import torch
@@ -314,17 +315,51 @@ class Network(nn.Module):
         self.normalizer = normalizer
         self.out_dim = out_dim
         self.hidden: Tensor | None = None  # [*lead, rnn_hidden] for recurrent encoders
+        self._compiled: Callable[..., tuple[Tensor, Tensor | None]] | None = None
 
     @property
     def recurrent(self) -> bool:
         """Whether this network has a hidden state."""
         return self.encoder.recurrent
 
+    @property
+    def compiled(self) -> bool:
+        """Whether :meth:`step` runs the graph of :meth:`compile_step`."""
+        return self._compiled is not None
+
+    def compile_step(self) -> None:
+        """Run :meth:`step` (and so ``forward``) as one ``torch.compile`` d graph.
+
+        The forward is one fused graph and its backward one AOTAutograd graph: a single
+        autograd node per call instead of one per layer op. Dynamo caches graphs per code
+        object, so every network compiles a private copy of the step's closure: the actor,
+        the critic and the target critic (same class, same code) each get their own cache and
+        never evict each other's graphs (about one graph per batch shape and grad mode).
+        Copies of the module (``copy.deepcopy``, pickling) run eagerly.
+        """
+
+        def pure_step(obs: Obs, hidden: Tensor | None) -> tuple[Tensor, Tensor | None]:
+            return self._step(obs, hidden)
+
+        code = pure_step.__code__.replace()  # a new code object: a cache of its own
+        private = types.FunctionType(code, pure_step.__globals__, "pure_step", None,
+                                     pure_step.__closure__)  # fmt: skip
+        self._compiled = torch.compile(private, dynamic=False)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = super().__getstate__()
+        return {**state, "_compiled": None}  # a compiled closure belongs to this instance
+
     def step(self, obs: Obs, hidden: Tensor | None) -> tuple[Tensor, Tensor | None]:
         """Pure form: ``(obs [*lead, ...], hidden [*lead, H] | None)`` -> ``(out, hidden')``.
 
         ``hidden=None`` means zeros (the start of an episode).
         """
+        if self._compiled is not None:
+            return self._compiled(obs, hidden)
+        return self._step(obs, hidden)
+
+    def _step(self, obs: Obs, hidden: Tensor | None) -> tuple[Tensor, Tensor | None]:
         state, image, lead = self.layout.split(obs)
         if self.normalizer is not None:
             state = self.normalizer(state)

@@ -189,10 +189,20 @@ class SHAC(Learner):
                 self.target_critic(critic_input)
         return prior
 
-    def _terminal(self, info: dict[str, Any]) -> tuple[Tensor, Tensor]:
+    def _terminal_input(self, info: dict[str, Any]) -> tuple[Obs, Tensor | None]:
+        """The pre-reset ``final_obs`` / ``final_state`` (graph) and the critic's hidden."""
         final = critic_state(info, final=True) if self.critic_on_state else info["final_obs"]
-        critic = self.bootstrap_critic
-        value = critic.step(final, critic.net.current_hidden(final))[0]
+        return final, self.bootstrap_critic.net.current_hidden(final)
+
+    def _terminal(self, finals: list[tuple[Obs, Tensor | None]]) -> tuple[Tensor, Tensor]:
+        """``±V(final_t)/s`` for the actor loss and ``V(final_t)`` for the targets, ``[T, *U]``.
+
+        One call of the bootstrap critic on all T steps (``Network.step`` is pure, so a
+        recurrent critic takes the hidden state it held at each step).
+        """
+        obs = stack_obs([final for final, _ in finals])
+        hidden = None if finals[0][1] is None else torch.stack([h for _, h in finals])
+        value = self.bootstrap_critic.step(obs, hidden)[0]
         sign = -1.0 if self.asymmetric else 1.0
         return sign * value / self.config.value_scale, value.detach()
 
