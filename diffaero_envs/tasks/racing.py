@@ -33,17 +33,23 @@ Reward terms (SPEC.md 7.4 table): ``vel`` (ρ of the velocity error to the targe
 toward the gate; ``ē = vel_ema`` for point masses, ``v`` for quads), ``jerk`` (SPEC.md 7.1),
 ``pos`` (``1 − exp(−‖p − g‖)``, quads), ``att`` (``φ² + θ²``, quads), ``progress``
 (``‖p − g‖ − ‖sg(p⁻) − g‖``, g the target after the pass update) and ``coll`` (gate
-collision). ``loss = Σ wᴸ term`` (graph-carrying), ``reward = sg(−Σ wᴿ term)``.
+collision). ``objective="gates"`` (default) adds the gate-frame terms ``margin`` (lateral
+offset toward the opening's edge), ``align`` (speed off the gate normal), both near the plane,
+and ``handover`` (progress toward the next gate near the plane), and weights ``progress``;
+``objective="parity"`` keeps the original loss. ``loss = Σ wᴸ term`` (graph-carrying),
+``reward = sg(−Σ wᴿ term)``; ``reward_preset="rl"`` is Kaufmann et al.'s progress reward
+(``progress``, ``perc``, ``jerk``, ``crash``).
 
 Starting state: target gate ~ U{0..G−1}, hover 1 m (``start_distance``) before it on its axis;
 ``v_max ~ U[5, 10]`` m/s.
 
-Episode end: terminated on a gate collision; truncated at the time limit (40 s = 1200 steps)
-or out of bounds (``|p_x| > 5``, ``|p_y| > 5`` or ``p_z > 7``; no floor, parity; the depth
-variant terminates on ``p_z − 0.1 < 0``, the rendered ground). Success =
-reached the time limit.
-``info["episode_stats"]`` adds ``n_passed_gates`` and ``lap_time`` (time of the
-G-th pass, i.e. every gate passed once; 0 = no full lap).
+Episode end: terminated on a gate collision; truncated at the time limit (40 s = 1200 steps),
+out of bounds (``|p_x| > 5``, ``|p_y| > 5`` or ``p_z > 7``; no floor, parity; the depth
+variant terminates on ``p_z − 0.1 < 0``, the rendered ground) or after ``finish_laps`` laps
+(if > 0). Success = the episode ended with at least one lap (every gate passed once, in
+order; a collision would have ended it first). ``info["episode_stats"]`` adds
+``n_passed_gates``, ``laps``, ``lap_time`` (the first lap: time of the G-th pass; 0 = none)
+and ``best_lap_time`` (the shortest lap; 0 = none).
 
 Gradient notes: the pass/collision test and the target switch are discrete and detached;
 ``pos_g``, ``vel_g``, the loss terms and the progress term carry the graph through p and v.
