@@ -54,6 +54,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--rollout-steps", type=int, default=32, help="T (differentiable learners)")
     p.add_argument("--lr", type=float, default=None, help="actor (PPO: model) learning rate")
     p.add_argument(
+        "--lr-decay",
+        action="store_true",
+        help="differentiable learners: decay the learning rates linearly to 0.1x over --steps",
+    )
+    p.add_argument(
         "--env-set",
         nargs="*",
         default=[],
@@ -209,6 +214,10 @@ def train_differentiable(args: argparse.Namespace, kw: dict[str, Any], evaluate:
         overrides["encoder"] = "cnn"
     if args.lr is not None:
         overrides["actor_lr"] = args.lr
+    if args.lr_decay:
+        overrides.update(
+            lr_schedule="linear", lr_schedule_steps=int(args.steps), lr_final_ratio=0.1
+        )
     learner = cls(env, cls.config_cls(**overrides))
 
     def act(obs: Any, _env: Any) -> Tensor:

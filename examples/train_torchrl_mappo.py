@@ -82,8 +82,9 @@ def yaw_frame(obs: torch.Tensor, n_agents: int) -> torch.Tensor:
     """The observation ``[..., 12 n + 1 (+ A)]`` with every 3-vector in the agent's yaw frame.
 
     The multi-agent observation is in the world frame (SPEC.md 7.5), but the point-mass action
-    is a thrust acceleration in the drone's yaw frame (``action_frame="local"``, yaw following
-    ``vel_ema``): with world-frame inputs the actor would have to learn that rotation from q.
+    is a thrust acceleration in the drone's yaw frame (``point_mass={"action_frame": "local"}``,
+    yaw following ``vel_ema``): with world-frame inputs the actor would have to learn that
+    rotation from q.
     ``Rz(ψ)ᵀ`` (ψ the yaw of the observed q) is applied to the target velocities, own velocity,
     relative positions and velocities and target offsets, so the inputs are in the frame the
     action is read in, as in single-agent Position Control (``obs_frame="local"``).

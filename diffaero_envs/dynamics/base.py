@@ -16,7 +16,7 @@ from typing import Any, ClassVar, TypeVar
 import torch
 from torch import Tensor
 
-from diffaero_envs.config import check_field_types, is_number
+from diffaero_envs.config import check_choice, check_field_types, is_number, merge_sub_configs
 from diffaero_envs.dynamics.stability import StiffMode, check_stiffness
 
 GRAVITY = 9.81  # m/s^2, world z-up: gravity vector (0, 0, -GRAVITY)
@@ -311,13 +311,66 @@ INTEGRATORS: dict[str, Callable[[Derivative, State, float], State]] = {
 }
 
 
+ACTION_FRAMES = ("local", "world")
+ALIGN_YAW_MODES = ("vel_ema", "velocity", "target")
+CONTROLLER_PARAMS = ("nominal", "true")
+
+
+@dataclass(frozen=True)
+class PointMassOptions:
+    """Options of the point-mass models ``pmc`` and ``pmd`` (the ``point_mass`` sub-config)."""
+
+    action_frame: str = "local"  # "local": the action in the yaw frame | "world"
+    align_yaw: str = "vel_ema"  # attitude's yaw follows "vel_ema" | "velocity" | "target"
+
+    def __post_init__(self) -> None:
+        check_field_types(self)
+        check_choice(self, "action_frame", ACTION_FRAMES)
+        check_choice(self, "align_yaw", ALIGN_YAW_MODES)
+
+
+@dataclass(frozen=True)
+class QuadrotorOptions:
+    """Options of the full quadrotor ``quad`` (the ``quad`` sub-config; SPEC.md 3.5).
+
+    ``None`` takes the value of the ``dynamics_preset``.
+    """
+
+    controller_params: str = "nominal"  # body-rate controller uses "nominal" | "true" params
+    rotor_limits: bool | None = None  # per-rotor thrust limits (None: the preset's)
+    motor_tau: float | None = None  # motor lag time constant [s], 0 = off (None: the preset's)
+
+    def __post_init__(self) -> None:
+        check_field_types(self)
+        check_choice(self, "controller_params", CONTROLLER_PARAMS)
+        tau = self.motor_tau
+        if tau is not None and not (math.isfinite(tau) and tau >= 0):
+            raise ValueError(f"motor_tau must be >= 0 s (0 = no motor lag), got {tau!r}")
+
+
+@dataclass(frozen=True)
+class SimpleQuadrotorOptions:
+    """Options of the simplified quadrotor ``simple_quad`` (the ``simple_quad`` sub-config)."""
+
+    drag: bool = False  # linear drag on/off
+    rate_tau: float = 0.0  # body-rate lag time constant [s], 0 = off
+
+    def __post_init__(self) -> None:
+        check_field_types(self)
+        if not (math.isfinite(self.rate_tau) and self.rate_tau >= 0):
+            raise ValueError(f"rate_tau must be >= 0 s (0 = no rate lag), got {self.rate_tau!r}")
+
+
+# The model-specific sub-configs and the models they apply to.
+MODEL_OPTIONS = {"point_mass": ("pmc", "pmd"), "quad": ("quad",), "simple_quad": ("simple_quad",)}
+
+
 @dataclass(frozen=True)
 class DynamicsConfig:
     """Options of the dynamics models (SPEC.md section 3 and section 8's constructor kwargs).
 
-    ``None`` means "the model's default". Options that belong to one model only
-    (``rotor_limits`` for ``quad``, ``rate_tau`` for ``simple_quad``, ...) raise if set for
-    another model.
+    ``None`` means "the model's default". The options of one model are its sub-config
+    (``point_mass``, ``quad``, ``simple_quad``); setting another model's raises.
     """
 
     dt: float = 1.0 / 30.0  # control period [s]
@@ -327,15 +380,12 @@ class DynamicsConfig:
     randomize: bool = True  # per-episode domain randomization of every parameter
     dynamics_preset: str = "default"  # "default" | "crazyflie2" (quadrotor family)
     dynamics_params: Mapping[str, Any] | None = None  # name -> value or (min, max)
-    action_frame: str | None = None  # point mass: "local" (default) | "world"
-    align_yaw: str | None = None  # point mass: "vel_ema" (default) | "velocity" | "target"
-    controller_params: str | None = None  # quad: "nominal" (default) | "true"
-    rotor_limits: bool | None = None  # quad: per-rotor thrust limits (preset default)
-    motor_tau: float | None = None  # quad: motor lag time constant [s], 0 = off
-    drag: bool | None = None  # simple_quad: linear drag on/off (default off)
-    rate_tau: float | None = None  # simple_quad: body-rate lag [s], 0 = off
+    point_mass: PointMassOptions = PointMassOptions()  # pmc, pmd
+    quad: QuadrotorOptions = QuadrotorOptions()
+    simple_quad: SimpleQuadrotorOptions = SimpleQuadrotorOptions()
 
     def __post_init__(self) -> None:
+        merge_sub_configs(self)
         check_field_types(self)
 
 
@@ -353,10 +403,9 @@ class DynamicsModel:
     action_dim: ClassVar[int]
     default_alpha: ClassVar[float]
     params_cls: ClassVar[type]
-    own_options: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, config: DynamicsConfig, specs: Mapping[str, ParamSpec]) -> None:
-        _check_foreign_options(self.name, config, self.own_options)
+        check_foreign_options(self.name, config)
         if config.integrator not in INTEGRATORS:
             raise ValueError(
                 f"integrator must be one of {sorted(INTEGRATORS)}, got {config.integrator!r}"
@@ -435,21 +484,21 @@ class DynamicsModel:
         return grad_decay(x, self.alpha, self.dt)
 
 
-_OPTION_OWNERS = {
-    "action_frame": ("pmc", "pmd"),
-    "align_yaw": ("pmc", "pmd"),
-    "controller_params": ("quad",),
-    "rotor_limits": ("quad",),
-    "motor_tau": ("quad",),
-    "drag": ("simple_quad",),
-    "rate_tau": ("simple_quad",),
-}
+def check_foreign_options(model: str, config: DynamicsConfig) -> None:
+    """Raise if ``config`` sets an option sub-config of a model other than ``model``.
 
-
-def _check_foreign_options(model: str, config: DynamicsConfig, own: tuple[str, ...]) -> None:
-    for option, owners in _OPTION_OWNERS.items():
-        if getattr(config, option) is not None and model not in owners:
-            raise ValueError(
-                f"option {option}={getattr(config, option)!r} applies to dynamics in {owners}, "
-                f"not to dynamics={model!r}; remove it or choose one of those models"
-            )
+    A user who sets ``quad={"motor_tau": 0.05}`` but flies ``pmc`` gets told, not ignored.
+    """
+    for key, owners in MODEL_OPTIONS.items():
+        value = getattr(config, key)
+        if model in owners or value == type(value)():
+            continue
+        changed = {
+            f.name: getattr(value, f.name)
+            for f in dataclasses.fields(value)
+            if getattr(value, f.name) != f.default
+        }
+        raise ValueError(
+            f"{key} options {changed} apply to dynamics in {owners}, not to dynamics={model!r}; "
+            "remove them or choose one of those models"
+        )

@@ -84,10 +84,6 @@ def point_mass_specs(randomize_lag: bool) -> dict[str, ParamSpec]:
     }
 
 
-ALIGN_YAW_MODES = ("vel_ema", "velocity", "target")
-ACTION_FRAMES = ("local", "world")
-
-
 class PointMassBase(DynamicsModel):
     """Common part of ``pmc`` and ``pmd``: action frame, bounds, resets, derived attitude."""
 
@@ -98,14 +94,8 @@ class PointMassBase(DynamicsModel):
 
     def __init__(self, config: DynamicsConfig, randomize_lag: bool) -> None:
         super().__init__(config, point_mass_specs(randomize_lag))
-        self.action_frame = config.action_frame or "local"
-        self.align_yaw = config.align_yaw or "vel_ema"
-        if self.action_frame not in ACTION_FRAMES:
-            raise ValueError(
-                f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}"
-            )
-        if self.align_yaw not in ALIGN_YAW_MODES:
-            raise ValueError(f"align_yaw must be one of {ALIGN_YAW_MODES}, got {self.align_yaw!r}")
+        self.action_frame = config.point_mass.action_frame  # validated by PointMassOptions
+        self.align_yaw = config.point_mass.align_yaw
         self.needs_heading = self.align_yaw == "target"
         self._gravity: dict[tuple[torch.device, torch.dtype], Tensor] = {}
 

@@ -30,7 +30,6 @@ from diffaero_envs.dynamics.presets import QuadrotorPreset, get_preset
 from diffaero_envs.dynamics.stability import StiffMode, Values, ode_growth
 from diffaero_envs.math.rotations import quat_yaw_cos_sin, soa_zeros, stack_last
 
-CONTROLLER_PARAMS = ("nominal", "true")
 F_EMA = 0.1  # velocity EMA factor of the quadrotor models (fixed, SPEC.md 3.1)
 
 
@@ -108,30 +107,19 @@ class Quadrotor(DynamicsModel):
     action_dim = 4
     default_alpha = 1.0
     params_cls = QuadrotorParams
-    own_options = ("controller_params", "rotor_limits", "motor_tau")
     needs_heading = False  # the step takes no heading vector (point masses may)
 
     def __init__(self, config: DynamicsConfig) -> None:
         self.preset: QuadrotorPreset = get_preset(config.dynamics_preset)
         super().__init__(config, self.preset.params)
         preset = self.preset
-        self.controller_params = config.controller_params or "nominal"
-        if self.controller_params not in CONTROLLER_PARAMS:
-            raise ValueError(
-                f"controller_params must be one of {CONTROLLER_PARAMS}, "
-                f"got {self.controller_params!r}"
-            )
-        rotor_limits = preset.rotor_limits if config.rotor_limits is None else config.rotor_limits
-        if not isinstance(rotor_limits, bool):
-            raise ValueError(f"rotor_limits must be True or False, got {rotor_limits!r}")
-        self.rotor_limits = rotor_limits
-        tau = config.motor_tau
+        options = config.quad  # validated by QuadrotorOptions; None takes the preset's
+        self.controller_params = options.controller_params
+        rotor_limits = preset.rotor_limits if options.rotor_limits is None else options.rotor_limits
+        self.rotor_limits = bool(rotor_limits)
+        tau = options.motor_tau
         if tau is None:
             tau = preset.motor_tau if preset.motor_lag else 0.0
-        if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not math.isfinite(tau):
-            raise ValueError(f"motor_tau must be a finite number of seconds >= 0, got {tau!r}")
-        if tau < 0:
-            raise ValueError(f"motor_tau must be >= 0 s (0 = no motor lag), got {tau!r}")
         self.motor_tau = float(tau)
         self.motor_lag = self.motor_tau > 0.0
         self.true_controller = self.controller_params == "true"

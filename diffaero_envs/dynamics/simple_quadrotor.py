@@ -9,7 +9,6 @@ translation (p, v) is integrated with RK4 or Euler, sampling the attitude at the
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -83,18 +82,11 @@ class SimpleQuadrotor(DynamicsModel):
     action_dim = 4
     default_alpha = 1.0
     params_cls = SimpleQuadrotorParams
-    own_options = ("drag", "rate_tau")
     needs_heading = False  # the step takes no heading vector (point masses may)
 
     def __init__(self, config: DynamicsConfig) -> None:
-        drag = False if config.drag is None else config.drag
-        if not isinstance(drag, bool):
-            raise ValueError(f"drag must be True or False, got {drag!r}")
-        tau = 0.0 if config.rate_tau is None else config.rate_tau
-        if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not math.isfinite(tau):
-            raise ValueError(f"rate_tau must be a finite number of seconds >= 0, got {tau!r}")
-        if tau < 0:
-            raise ValueError(f"rate_tau must be >= 0 s (0 = no rate lag), got {tau!r}")
+        drag = config.simple_quad.drag  # validated by SimpleQuadrotorOptions
+        tau = float(config.simple_quad.rate_tau)
         if config.dynamics_preset != "default":
             raise ValueError(
                 f"dynamics_preset={config.dynamics_preset!r} does not apply to "
@@ -103,8 +95,8 @@ class SimpleQuadrotor(DynamicsModel):
             )
         overrides = config.dynamics_params or {}
         for name, enabled, option in (
-            ("drag", drag, "drag=True"),
-            ("rate_tau", tau > 0, "rate_tau > 0"),
+            ("drag", drag, "simple_quad.drag=True"),
+            ("rate_tau", tau > 0, "simple_quad.rate_tau > 0"),
         ):
             if name in overrides and not enabled:
                 raise ValueError(

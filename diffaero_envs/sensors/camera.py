@@ -74,6 +74,7 @@ class CameraConfig:
     strategy: str = "auto"  # ray caster strategy: "auto" | "ragged" | "dense"
 
     def __post_init__(self) -> None:
+        check_field_types(self)  # types first: the value checks below assume them
         check_int("height", self.height)
         check_int("width", self.width)
         check_number("hfov_deg", self.hfov_deg, 0.0, 180.0, closed=False)
@@ -84,7 +85,6 @@ class CameraConfig:
         check_number("noise_std_quadratic", self.noise_std_quadratic, 0.0, math.inf, closed=True)
         check_number("dropout", self.dropout, 0.0, 1.0, closed=True)
         check_mount(self.mount_pos, self.mount_rpy_deg, self.mount_randomization_deg)
-        check_field_types(self)  # the remaining keys: flags, strategy, tile
         if self.tile is not None:
             th, tw = self.tile
             if self.height % th or self.width % tw:

@@ -46,6 +46,7 @@ class ImuConfig:
     mount_error_deg: float = 2.0  # roll, pitch, yaw mounting errors ~ U[±this] per episode
 
     def __post_init__(self) -> None:
+        check_field_types(self)
         for name in (
             "acc_noise_std",
             "acc_bias_walk_std",
@@ -58,7 +59,6 @@ class ImuConfig:
                 raise TypeError(f"{name} must be a number, got {value!r}")
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-        check_field_types(self)  # the flags
 
     @property
     def draws_per_step(self) -> int:

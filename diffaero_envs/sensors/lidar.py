@@ -37,6 +37,7 @@ class LidarConfig:
     strategy: str = "auto"  # ray caster strategy
 
     def __post_init__(self) -> None:
+        check_field_types(self)  # types first: the value checks below assume them
         check_int("height", self.height)
         check_int("width", self.width)
         check_number("max_range", self.max_range, 0.0, math.inf, closed=False)
@@ -48,7 +49,6 @@ class LidarConfig:
                 f"elevation_max_deg ({self.elevation_max_deg})"
             )
         check_mount(self.mount_pos, self.mount_rpy_deg, self.mount_randomization_deg)
-        check_field_types(self)  # the remaining keys: flags, strategy, tile
 
 
 def lidar_pattern(cfg: LidarConfig) -> RayPattern:

@@ -26,7 +26,12 @@ from diffaero_envs.config import (
     merge_sub_configs,
     validate_seed,
 )
-from diffaero_envs.dynamics.base import DynamicsConfig
+from diffaero_envs.dynamics.base import (
+    DynamicsConfig,
+    PointMassOptions,
+    QuadrotorOptions,
+    SimpleQuadrotorOptions,
+)
 from diffaero_envs.sensors.imu import ImuConfig
 
 DYNAMICS_NAMES = ("pmc", "pmd", "quad", "simple_quad")
@@ -38,11 +43,12 @@ DTYPES = {"float32": torch.float32, "float64": torch.float64}
 class EnvConfig:
     """Options shared by every task (SPEC.md section 8, constructor kwargs).
 
-    Options of one concern are sub-configs (``imu``; a task adds its sensors, scene, ...): a
+    Options of one concern are sub-configs (``imu``, and per dynamics model ``point_mass``,
+    ``quad``, ``simple_quad``; a task adds its sensors, scene, ...): a
     dict merges onto the sub-config's defaults (``imu={"noise": False}``), an instance is taken
     as it is, and their keys are named by their path in errors (``imu.noise``).
 
-    Dynamics options (``integrator`` ... ``rate_tau``) are documented on
+    Dynamics options (``integrator`` ... ``simple_quad``) are documented on
     :class:`diffaero_envs.dynamics.base.DynamicsConfig`.
     """
 
@@ -59,13 +65,10 @@ class EnvConfig:
     randomize: bool = True  # per-episode domain randomization
     dynamics_params: Mapping[str, Any] | None = None  # name -> value or (min, max)
     loss_weights: Mapping[str, float] | None = None  # loss term name -> weight (task defaults)
-    action_frame: str | None = None  # point mass: "local" | "world"
-    align_yaw: str | None = None  # point mass: "vel_ema" | "velocity" | "target"
-    controller_params: str | None = None  # quad: "nominal" | "true"
-    rotor_limits: bool | None = None  # quad: per-rotor thrust limits
-    motor_tau: float | None = None  # quad: motor lag [s]
-    drag: bool | None = None  # simple_quad: linear drag
-    rate_tau: float | None = None  # simple_quad: body-rate lag [s]
+    # The options of one dynamics model (set for another model, they raise):
+    point_mass: PointMassOptions = PointMassOptions()  # pmc, pmd: action frame, yaw alignment
+    quad: QuadrotorOptions = QuadrotorOptions()  # controller params, rotor limits, motor lag
+    simple_quad: SimpleQuadrotorOptions = SimpleQuadrotorOptions()  # drag, body-rate lag
     obs_frame: str = "local"  # "local" (yaw frame) | "world"
     reward_preset: str = "default"  # "default" | "rl"
     last_action_in_obs: bool = False  # append the last normalized action to the observation

@@ -511,7 +511,7 @@ def test_rgb_array_frames():
         ({"imu": {"acc_noise_std": -1.0}}, ValueError, r"imu.acc_noise_std must be"),
         ({"privileged_grad": "false"}, TypeError, "privileged_grad must be True or False"),
         ({"randomize": 0}, TypeError, "randomize must be True or False"),
-        ({"drag": "yes"}, TypeError, "drag must be True, False or None"),
+        ({"simple_quad": {"drag": "yes"}}, TypeError, r"simple_quad\.drag must be True or False"),
         ({"loss_weights": {"collision": 1.0}}, ValueError, "unknown term.*'collision'.*'coll'"),
         ({"loss_weights": {"oa": float("inf")}}, ValueError, r"loss_weights\['oa'\] must be"),
         ({"loss_weights": 5.0}, TypeError, "loss_weights must be a dict"),

@@ -104,8 +104,8 @@ def gate_controller(core, speed: float = 2.5, kv: float = 3.0, kr: float = 6.0) 
 @pytest.mark.parametrize(
     ("dynamics", "options"),
     [
-        ("pmc", {"action_frame": "world"}),
-        ("pmd", {"action_frame": "world"}),
+        ("pmc", {"point_mass": {"action_frame": "world"}}),
+        ("pmd", {"point_mass": {"action_frame": "world"}}),
         ("simple_quad", {}),
         # The default quad's rate loop (K = 1/s) is too slow for this simple cascade.
         ("quad", {"dynamics_preset": "crazyflie2"}),
@@ -137,7 +137,7 @@ def test_scripted_controller_completes_a_lap(dynamics, options):
 
 
 def test_episode_statistics_report_gates_and_lap_time():
-    kw = {"randomize": False, "action_frame": "world", "max_episode_steps": 400}
+    kw = {"randomize": False, "point_mass": {"action_frame": "world"}, "max_episode_steps": 400}
     env = make_vec("pmc", num_envs=4, autoreset=False, **kw)
     env.reset(seed=0)
     with torch.no_grad():
@@ -175,7 +175,8 @@ def _pixel(bound: float, size: int, x: float, y: float) -> tuple[int, int]:
 
 
 def test_rgb_array_frames_show_gates_target_and_path():
-    env = gym.make(ENV_ID, render_mode="rgb_array", dynamics="pmc", action_frame="world")
+    env = gym.make(ENV_ID, render_mode="rgb_array", dynamics="pmc",
+                   point_mass={"action_frame": "world"})  # fmt: skip
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env.unwrapped)
@@ -214,7 +215,7 @@ def test_render_mode_errors_name_the_supported_modes():
 @pytest.mark.parametrize("dynamics", DYNAMICS)
 def test_depth_variant_conforms(dynamics):
     # The default ("ragged") ray caster for pmc; the static-shape one (faster at tiny batches).
-    strategy = {"camera_strategy": "auto" if dynamics == "pmc" else "dense"}
+    strategy = {"camera": {"strategy": "auto" if dynamics == "pmc" else "dense"}}
     env = gym.make("DiffAero/RacingDepth-v0", dynamics=dynamics, **strategy)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -243,7 +244,7 @@ def test_depth_variant_with_obs_with_grad_conforms():
 
 def test_a_scripted_lap_succeeds_and_a_hover_does_not():
     """Success is a completed lap (SPEC.md 7.4); ``finish_laps=1`` ends the episode there."""
-    kw = {"randomize": False, "action_frame": "world", "autoreset": False}
+    kw = {"randomize": False, "point_mass": {"action_frame": "world"}, "autoreset": False}
     env = make_vec("pmc", num_envs=4, finish_laps=1, **kw)
     env.reset(seed=0)
     with torch.no_grad():

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from diffaero_envs.dynamics import DynamicsConfig, make_dynamics
-from diffaero_envs.dynamics.base import tree_map
+from diffaero_envs.dynamics.base import SimpleQuadrotorOptions, tree_map
 
 DT = 1.0 / 30.0
 F64 = torch.float64
@@ -22,13 +22,13 @@ F64 = torch.float64
 QUAD_CASES = [
     ("quad", {}),
     ("quad", {"integrator": "euler", "n_substeps": 2}),
-    ("quad", {"controller_params": "true"}),
+    ("quad", {"quad": {"controller_params": "true"}}),
     ("quad", {"dynamics_preset": "crazyflie2"}),
-    ("quad", {"motor_tau": 0.05}),
-    ("quad", {"dynamics_preset": "crazyflie2", "motor_tau": 0.072}),
+    ("quad", {"quad": {"motor_tau": 0.05}}),
+    ("quad", {"dynamics_preset": "crazyflie2", "quad": {"motor_tau": 0.072}}),
     ("simple_quad", {}),
-    ("simple_quad", {"rate_tau": 0.05, "drag": True}),
-    ("simple_quad", {"integrator": "euler", "rate_tau": 0.05, "n_substeps": 2}),
+    ("simple_quad", {"simple_quad": {"rate_tau": 0.05, "drag": True}}),
+    ("simple_quad", {"integrator": "euler", "simple_quad": {"rate_tau": 0.05}, "n_substeps": 2}),
 ]
 PM_CASES = [
     ("pmc", {}),
@@ -145,7 +145,7 @@ def rollout_positions(model, params, state, actions, with_velocity: bool = False
 def fd_case(name: str, kw: dict) -> dict:
     # Point masses in the world frame: the local-frame yaw comes from the derived attitude,
     # which carries no gradient by design (SPEC.md 3.4), so FD would see a path autograd skips.
-    return {"action_frame": "world", **kw} if name in ("pmc", "pmd") else kw
+    return {"point_mass": {"action_frame": "world"}, **kw} if name in ("pmc", "pmd") else kw
 
 
 @pytest.mark.parametrize("case", ALL_CASES, ids=case_id)
@@ -237,7 +237,7 @@ def test_pmd_gradient_closed_form():
             n=1,
             a=1,
             randomize=False,
-            action_frame="world",
+            point_mass={"action_frame": "world"},
             alpha=alpha,
             dynamics_params={"drag": 0.0},
         )
@@ -313,7 +313,7 @@ def test_batched_equals_single_rows(case):
 
 @pytest.mark.parametrize(
     "case",
-    ALL_CASES + [("simple_quad", {"drag": True, "rate_tau": 0.1})],
+    ALL_CASES + [("simple_quad", {"simple_quad": {"drag": True, "rate_tau": 0.1}})],
     ids=case_id,
 )
 def test_randomized_params_in_range(case):
@@ -331,7 +331,7 @@ def test_randomized_params_in_range(case):
 
 
 def test_simple_quad_rate_tau_range_follows_option():
-    model, params = build("simple_quad", n=200, a=1, rate_tau=0.05)
+    model, params = build("simple_quad", n=200, a=1, simple_quad={"rate_tau": 0.05})
     spec = model.param_specs["rate_tau"]
     assert (spec.default, spec.low, spec.high) == pytest.approx((0.05, 0.04, 0.06))
 
@@ -371,7 +371,7 @@ SPEC_RANGES = {
         "inertia_z": (2.17e-5, 1.74e-5, 2.60e-5), "drag_xy": (5.563e-3, 4.45e-3, 6.68e-3),
         "drag_z": (6.249e-3, 5.00e-3, 7.50e-3),
     },
-    ("simple_quad", (("drag", True), ("rate_tau", 0.05))): {
+    ("simple_quad", (("simple_quad", SimpleQuadrotorOptions(drag=True, rate_tau=0.05)),)): {
         "thrust_gain": (1.0, 0.833, 1.25), "drag": (0.6, 0.5, 0.7), "rate_tau": (0.05, 0.04, 0.06),
     },
 }  # fmt: skip
@@ -394,7 +394,7 @@ def test_velocity_ema_gradient_is_the_ema_of_decayed_velocity_gradients(name):
     """vel_ema does not pass through G_α itself (SPEC.md 3.1): it is the EMA of the decayed
     post-step velocities, so ∂ē_k/∂a_0 = Σ_j f (1 − f)^{k−j} e^{−α j dt} ∂v_j/∂a_0|_{α=0}."""
     k = 5
-    kw = {"action_frame": "world"} if name in ("pmc", "pmd") else {}
+    kw = {"point_mass": {"action_frame": "world"}} if name in ("pmc", "pmd") else {}
     decayed, params = build(name, randomize=False, **kw)
     plain, _ = build(name, alpha=0.0, randomize=False, **kw)
     f = 0.1  # f_ema with randomization off

@@ -6,9 +6,9 @@ with the same seed, so both see the same episodes.
 The finite-difference quantity is the velocity part (and ``a_total`` / body rates) of
 ``info["final_state"]``: positions and attitude are detached there by design, and the loss
 contains stop-gradients (target velocity, point-mass jerk reference) that finite differences
-would see. Point masses run with ``action_frame="world"``: in the local frame the command is
-rotated by the yaw of the gradient-free point-mass attitude (SPEC.md 3.4), which autograd
-treats as a constant.
+would see. Point masses run with ``point_mass={"action_frame": "world"}``: in the local frame
+the command is rotated by the yaw of the gradient-free point-mass attitude (SPEC.md 3.4), which
+autograd treats as a constant.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ GRAD_SLICE = slice(7, 13)  # final_state: v (world) and a_total (point mass) or 
 
 
 def make(dynamics: str, alpha: float = 0.0):
-    kwargs = {"action_frame": "world"} if dynamics in POINT_MASS else {}
+    kwargs = {"point_mass": {"action_frame": "world"}} if dynamics in POINT_MASS else {}
     return make_vec(
         dynamics, num_envs=N, seed=SEED, dtype="float64", alpha=alpha, randomize=False, **kwargs
     )

@@ -58,7 +58,7 @@ def rk4_factor(x: float) -> float:
 @pytest.mark.parametrize("steps", [1, 30])
 def test_free_fall_exact(name, steps):
     """pmc with RK4 and pmd are exact for free fall: z = z0 − ½ g t², v_z = −g t."""
-    model, params = build(name, dynamics_params={"drag": 0.0}, action_frame="world")
+    model, params = build(name, dynamics_params={"drag": 0.0}, point_mass={"action_frame": "world"})
     zero = torch.zeros(2, 1, 3, dtype=F64)
     state = start(model, params, z0=10.0, thrust_acc=zero.clone())
     state = run(model, state, zero, params, steps)
@@ -105,7 +105,7 @@ def test_free_fall_pmc_euler():
 @pytest.mark.parametrize("integrator", ["rk4", "euler"])
 def test_hover_equilibrium(name, frame, integrator):
     """v = 0, a = u_w = (0, 0, g): the state is unchanged after 300 steps."""
-    model, params = build(name, n=3, a=2, action_frame=frame, integrator=integrator)
+    model, params = build(name, n=3, a=2, point_mass={"action_frame": frame}, integrator=integrator)
     s0 = start(model, params, z0=1.5)
     hover = model.hover_action(params)
     assert torch.allclose(hover, const([0.0, 0.0, GRAVITY], hover))
@@ -126,7 +126,7 @@ def test_hover_equilibrium(name, frame, integrator):
 
 def test_terminal_velocity_pmc():
     """World u = (2, 0, g), D = 0.375: v -> (5.33333, 0, 0), within 1e-6 after 60 s."""
-    model, params = build("pmc", action_frame="world")
+    model, params = build("pmc", point_mass={"action_frame": "world"})
     u = const([2.0, 0.0, GRAVITY], torch.zeros(2, 1, 3))
     state = start(model, params)
     # After 1/D = 2.667 s the velocity covers ~1 − 1/e of the way (lag adds a short delay).
@@ -140,7 +140,7 @@ def test_terminal_velocity_pmc():
 
 def test_terminal_velocity_pmd():
     """World u = (10, 0, g): v -> w u_x / D = 2.213795 (drag folded into the acceleration)."""
-    model, params = build("pmd", action_frame="world")
+    model, params = build("pmd", point_mass={"action_frame": "world"})
     w = 1.0 - math.exp(-2.6 * DT)
     assert abs(w - 0.0830173) < 1e-7
     u = const([10.0, 0.0, GRAVITY], torch.zeros(2, 1, 3))
@@ -158,7 +158,7 @@ def test_terminal_velocity_pmd():
 @pytest.mark.parametrize(("integrator", "factor"), [("euler", 0.9169827), ("rk4", 0.9203353)])
 def test_lag_factor_pmc(integrator, factor):
     """Per-step factor of (a − u): Euler e^{−λ dt}, RK4 the 4th-order polynomial of k dt."""
-    model, params = build("pmc", action_frame="world", integrator=integrator)
+    model, params = build("pmc", point_mass={"action_frame": "world"}, integrator=integrator)
     k = (1 - math.exp(-2.6 * DT)) / DT
     assert abs(k - 2.490519) < 1e-6
     exact = math.exp(-2.6 * DT) if integrator == "euler" else rk4_factor(k * DT)
@@ -172,7 +172,9 @@ def test_lag_factor_pmc(integrator, factor):
 
 def test_lag_factor_pmd():
     """pmd with D = 0: (a − u) shrinks by exactly e^{−λ h} = 0.9169827 per step."""
-    model, params = build("pmd", action_frame="world", dynamics_params={"drag": 0.0})
+    model, params = build(
+        "pmd", point_mass={"action_frame": "world"}, dynamics_params={"drag": 0.0}
+    )
     exact = math.exp(-2.6 * DT)
     assert abs(exact - 0.9169827) < 1e-7
     u = const([1.0, -2.0, 3.0], torch.zeros(2, 1, 3))
@@ -223,7 +225,7 @@ def test_hover_attitude_is_heading_yaw(name, psi_deg):
 def test_velocity_ema_and_total_acceleration_readouts(name):
     """vel_ema ← vel_ema + f_ema (v' − vel_ema) with the post-step v' (f_ema randomized for point
     masses, 0.1 for quads); point masses: a_total = a' + g_vec − D v' (pmd counts drag twice)."""
-    frame = {"action_frame": "world"} if name in ("pmc", "pmd") else {}
+    frame = {"point_mass": {"action_frame": "world"}} if name in ("pmc", "pmd") else {}
     model = make_dynamics(name, DynamicsConfig(randomize=True, **frame))
     params = model.sample_params(torch.Generator().manual_seed(1), 8, 2, torch.device("cpu"), F64)
     g = torch.Generator().manual_seed(2)
@@ -250,7 +252,9 @@ def test_velocity_ema_and_total_acceleration_readouts(name):
 def test_pmc_lag_rate_uses_the_control_period(integrator, substeps):
     """k = (1 − e^{−λ dt})/dt with the control period dt, independent of M (SPEC.md 3.2): the
     per-step factor of (a − u) is the M-th power of the per-sub-step one, x = k dt / M."""
-    model, params = build("pmc", action_frame="world", integrator=integrator, n_substeps=substeps)
+    model, params = build(
+        "pmc", point_mass={"action_frame": "world"}, integrator=integrator, n_substeps=substeps
+    )
     k = (1 - math.exp(-2.6 * DT)) / DT
     x = k * DT / substeps
     per_sub = 1 - x if integrator == "euler" else rk4_factor(x)
@@ -266,7 +270,7 @@ def test_pmc_lag_rate_uses_the_control_period(integrator, substeps):
 def test_pmd_terminal_velocity_with_substeps(substeps):
     """pmd with M sub-steps: v∞ = w_h u_x / D with w_h = 1 − e^{−λ h}, h = dt/M (SPEC.md 3.3:
     the drag folding makes M > 1 lower v∞)."""
-    model, params = build("pmd", action_frame="world", n_substeps=substeps)
+    model, params = build("pmd", point_mass={"action_frame": "world"}, n_substeps=substeps)
     w = 1.0 - math.exp(-2.6 * DT / substeps)
     u = const([10.0, 0.0, GRAVITY], torch.zeros(2, 1, 3))
     state = run(model, start(model, params), u, params, 1800)

@@ -60,10 +60,10 @@ def full(params, value: float) -> torch.Tensor:
 QUAD_VARIANTS = [
     {},
     {"dynamics_preset": "crazyflie2"},
-    {"motor_tau": 0.05},
-    {"dynamics_preset": "crazyflie2", "motor_tau": 0.072},
-    {"rotor_limits": True},
-    {"controller_params": "true"},
+    {"quad": {"motor_tau": 0.05}},
+    {"dynamics_preset": "crazyflie2", "quad": {"motor_tau": 0.072}},
+    {"quad": {"rotor_limits": True}},
+    {"quad": {"controller_params": "true"}},
 ]
 
 
@@ -106,7 +106,7 @@ def test_free_fall_euler(name):
     assert torch.allclose(state.position[..., 2], full(params, expected), atol=TOL, rtol=0)
 
 
-@pytest.mark.parametrize("kw", [{}, {"rate_tau": 0.05}, {"n_substeps": 3}])
+@pytest.mark.parametrize("kw", [{}, {"simple_quad": {"rate_tau": 0.05}}, {"n_substeps": 3}])
 def test_simple_quad_free_fall_rk4_exact(kw):
     model, params = build("simple_quad", **kw)
     state = run(model, start(model, params, z0=2.0), action(params, 0.0), params, 30)
@@ -147,7 +147,12 @@ def test_quad_normalized_hover_action(preset, normalized):
 
 @pytest.mark.parametrize(
     "kw",
-    [{}, {"drag": True}, {"rate_tau": 0.05}, {"dynamics_params": {"thrust_gain": 0.8}}],
+    [
+        {},
+        {"simple_quad": {"drag": True}},
+        {"simple_quad": {"rate_tau": 0.05}},
+        {"dynamics_params": {"thrust_gain": 0.8}},
+    ],
 )
 def test_simple_quad_hover_equilibrium(kw):
     """c = 1/κ_T holds the state for 300 steps."""
@@ -179,7 +184,7 @@ def test_quad_terminal_velocity(c, v_inf):
 
 
 def test_simple_quad_terminal_velocity():
-    model, params = build("simple_quad", drag=True)
+    model, params = build("simple_quad", simple_quad={"drag": True})
     state = run(model, start(model, params), action(params, 0.0), params, 1800)
     assert torch.allclose(state.velocity[..., 2], full(params, -16.35), atol=1e-9, rtol=0)
 
@@ -193,7 +198,7 @@ def test_simple_quad_terminal_velocity():
 def test_quad_motor_lag_wrench(n_substeps):
     """Without rotor limits the wrench lags: T_k = T_c + (T_0 − T_c) φ^k, φ = RK4 poly(h/τ)."""
     tau = 0.05
-    model, params = build(motor_tau=tau, n_substeps=n_substeps)
+    model, params = build(quad={"motor_tau": tau}, n_substeps=n_substeps)
     phi = rk4_factor(DT / n_substeps / tau) ** n_substeps
     state = start(model, params)
     assert torch.allclose(
@@ -211,7 +216,7 @@ def test_quad_motor_lag_wrench(n_substeps):
 def test_quad_motor_lag_rotors():
     """With rotor limits (crazyflie2) each rotor thrust lags with the RK4 factor of h/τ_m."""
     tau = 0.072
-    model, params = build(dynamics_preset="crazyflie2", motor_tau=tau)
+    model, params = build(dynamics_preset="crazyflie2", quad={"motor_tau": tau})
     phi = rk4_factor(DT / tau)
     m = get_preset("crazyflie2").default("mass")
     f0, fc = m * GRAVITY / 4, 2.0 * m * GRAVITY / 4
@@ -228,7 +233,7 @@ def test_quad_motor_lag_rotors():
 def test_simple_quad_rate_lag_factor(n_substeps):
     """Closed-form rate lag: ω − ω_des shrinks by exactly e^{−h/τ} per sub-step."""
     tau = 0.05
-    model, params = build("simple_quad", rate_tau=tau, n_substeps=n_substeps)
+    model, params = build("simple_quad", simple_quad={"rate_tau": tau}, n_substeps=n_substeps)
     rate = (0.5, -1.0, 2.0)
     w_des = torch.tensor(rate, dtype=F64)
     state = start(model, params)
@@ -253,7 +258,7 @@ TILTED = (0.0, math.radians(30.0), math.radians(90.0))  # roll, pitch 30°, yaw 
 def test_quad_rate_step_default(rpy, randomize):
     """controller_params="true": ω_x = 1 − φ^k, φ = 0.9672161 (K = 1), at any attitude and
     for any randomized vehicle; after 30 steps ω_x = 0.63212055."""
-    model, params = build(n=4, controller_params="true", randomize=randomize)
+    model, params = build(n=4, quad={"controller_params": "true"}, randomize=randomize)
     q0 = quat_from_euler_zyx(torch.tensor(rpy, dtype=F64)).expand(4, 1, 4).clone()
     state = start(model, params, quat=q0)
     phi = rk4_factor(DT)
@@ -299,9 +304,9 @@ def test_quad_rate_step_crazyflie(axis, gain, rpy):
 
 def test_rotor_limits_match_unlimited_when_unsaturated():
     """The mixer round trip is exact: unsaturated rotor limits reproduce the plain wrench."""
-    kw = {"randomize": True, "controller_params": "true", "n": 8, "a": 2}
-    free, params = build(**kw)
-    limited, _ = build(rotor_limits=True, **kw)
+    kw = {"randomize": True, "n": 8, "a": 2}
+    free, params = build(quad={"controller_params": "true"}, **kw)
+    limited, _ = build(quad={"rotor_limits": True, "controller_params": "true"}, **kw)
     gen = torch.Generator().manual_seed(1)
     s_free = s_lim = start(free, params)
     for _ in range(20):
@@ -370,7 +375,7 @@ def test_simple_quad_constant_rate_is_exponential(n_substeps):
 def test_simple_quad_yaw_rate_lag(n_substeps):
     """With rate lag τ: yaw(t) = r (t − τ (1 − e^{−t/τ})) exactly."""
     tau, r = 0.05, 1.0
-    model, params = build("simple_quad", rate_tau=tau, n_substeps=n_substeps)
+    model, params = build("simple_quad", simple_quad={"rate_tau": tau}, n_substeps=n_substeps)
     state = start(model, params)
     for k in range(1, 31):
         state = model.step(state, action(params, 1.0, (0.0, 0.0, r)), params)
@@ -441,17 +446,18 @@ def test_preset_tables():
 @pytest.mark.parametrize(
     ("name", "kw", "match"),
     [
-        ("quad", {"controller_params": "truth"}, "controller_params"),
-        ("quad", {"motor_tau": -0.1}, "motor_tau"),
-        ("quad", {"motor_tau": float("nan")}, "motor_tau"),
+        ("quad", {"quad": {"controller_params": "truth"}}, r"quad\.controller_params"),
+        ("quad", {"quad": {"motor_tau": -0.1}}, r"quad\.motor_tau"),
+        ("quad", {"quad": {"motor_tau": float("nan")}}, r"quad\.motor_tau"),
         ("quad", {"dynamics_preset": "cf2"}, "valid presets"),
-        ("quad", {"rate_tau": 0.05}, "rate_tau"),
-        ("simple_quad", {"rate_tau": -1.0}, "rate_tau"),
-        ("simple_quad", {"dynamics_params": {"drag": 0.5}}, "drag=True"),
-        ("simple_quad", {"dynamics_params": {"rate_tau": 0.05}}, "rate_tau > 0"),
+        ("quad", {"simple_quad": {"rate_tau": 0.05}}, r"simple_quad options \{'rate_tau'"),
+        ("simple_quad", {"simple_quad": {"rate_tau": -1.0}}, r"simple_quad\.rate_tau"),
+        ("simple_quad", {"dynamics_params": {"drag": 0.5}}, r"simple_quad\.drag=True"),
+        ("simple_quad", {"dynamics_params": {"rate_tau": 0.05}}, r"simple_quad\.rate_tau > 0"),
         ("simple_quad", {"dynamics_preset": "crazyflie2"}, "dynamics_preset"),
-        ("simple_quad", {"motor_tau": 0.05}, "motor_tau"),
-        ("pmc", {"rotor_limits": True}, "rotor_limits"),
+        ("simple_quad", {"quad": {"motor_tau": 0.05}}, "quad options .*dynamics='simple_quad'"),
+        ("pmc", {"quad": {"rotor_limits": True}}, "quad options .*rotor_limits"),
+        ("quad", {"point_mass": {"action_frame": "world"}}, "point_mass options"),
     ],
 )
 def test_invalid_options(name, kw, match):
@@ -460,7 +466,12 @@ def test_invalid_options(name, kw, match):
 
 
 @pytest.mark.parametrize(
-    ("kw", "match"), [({"rotor_limits": "yes"}, "rotor_limits"), ({"drag": 1}, "drag")]
+    ("kw", "match"),
+    [
+        ({"quad": {"rotor_limits": "yes"}}, r"^quad\.rotor_limits must be"),
+        ({"simple_quad": {"drag": 1}}, r"^simple_quad\.drag must be"),
+        ({"quad": {"motr_tau": 1.0}}, r"'quad\.motr_tau'.*Did you mean 'motor_tau'"),
+    ],
 )
 def test_mistyped_options(kw, match):
     """A wrongly typed option is a TypeError naming the key (issue 23 item 6)."""
@@ -527,7 +538,7 @@ def test_quad_gyroscopic_feedback_linearisation_and_cap():
     From a spinning start (all three axes, so ω × J ω ≠ 0) the closed loop is exactly
     ω̇ = K (ω_des − ω): each axis relaxes with the RK4 factor. At rates where the cap is active,
     one Euler step leaves (1 − s_x) of the gyroscopic term uncompensated."""
-    model, params = build(controller_params="true")
+    model, params = build(quad={"controller_params": "true"})
     w0 = torch.tensor([1.0, -2.0, 1.5], dtype=F64)
     w_des = (0.5, 1.0, -1.0)
     state = start(model, params, body_rate=w0.expand(2, 1, 3).clone())
@@ -538,7 +549,7 @@ def test_quad_gyroscopic_feedback_linearisation_and_cap():
         want = target + (w0 - target) * phi**k
         torch.testing.assert_close(state.body_rate, want.expand(2, 1, 3), rtol=0, atol=1e-12)
     # the cap: ω = (0, 200, 200) gives ‖ω × J ω‖ = (J_z − J_xy) · 4e4 = 400 > 100, s_x = 1/4
-    model, params = build(controller_params="true", integrator="euler")
+    model, params = build(quad={"controller_params": "true"}, integrator="euler")
     w0 = torch.tensor([0.0, 200.0, 200.0], dtype=F64)
     state = model.step(start(model, params, body_rate=w0.expand(2, 1, 3).clone()),
                        action(params, 1.0, (0.0, 200.0, 200.0)), params)  # fmt: skip
@@ -558,7 +569,7 @@ def test_rotor_allocation_layout(axis, pattern):
     """X layout of SPEC.md 3.5 (rotors FL, BL, BR, FR; a = (1, −1, −1, 1), b = (1, 1, −1, −1),
     spin s = (−1, 1, −1, 1)): a positive roll, pitch or yaw rate command raises the thrust of
     the rotors with b_i > 0, a_i < 0 or s_i > 0, seen in the lagged rotor thrusts."""
-    model, params = build(dynamics_preset="crazyflie2", motor_tau=0.072)
+    model, params = build(dynamics_preset="crazyflie2", quad={"motor_tau": 0.072})
     hover = get_preset("crazyflie2").hover_rotor_thrust
     rate = [0.0, 0.0, 0.0]
     rate[axis] = 0.5

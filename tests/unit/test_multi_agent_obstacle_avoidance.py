@@ -76,7 +76,9 @@ def test_every_dynamics_model_constructs_and_steps(dynamics):
     ("sensor", "shape"), [("camera", (1, 4, 6)), ("lidar", (1, 5, 36)), ("relpos", (17 + 2, 3))]
 )
 def test_sensors_room_and_vector_env_checker(sensor, shape):
-    env = make(3, 3, "quad", scene={"preset": "room"}, sensor=sensor, camera={"height": 4, "width": 6})
+    env = make(
+        3, 3, "quad", scene={"preset": "room"}, sensor=sensor, camera={"height": 4, "width": 6}
+    )
     assert env.single_observation_space["perception"].shape == (3, *shape)
     check_vector_env(env, seed=0, steps=6)
 

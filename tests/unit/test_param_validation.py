@@ -17,7 +17,7 @@ import torch
 
 import diffaero_envs  # noqa: F401  (registers the ids)
 import diffaero_envs.dynamics.base as dynamics_base
-from diffaero_envs.config import OWN_TYPE_RULES
+from diffaero_envs.config import OWN_TYPE_RULES, sub_config_types
 from diffaero_envs.dynamics import PRESETS, DynamicsConfig, make_dynamics
 from diffaero_envs.dynamics.stability import REAL_STABILITY_BOUND, stability_function
 from diffaero_envs.tasks.config import EnvConfig
@@ -68,9 +68,11 @@ def _quad_variants():
                 for ctrl in ("nominal", "true"):
                     yield {
                         "dynamics_preset": preset.name,
-                        "motor_tau": lag,
-                        "rotor_limits": limits,
-                        "controller_params": ctrl,
+                        "quad": {
+                            "motor_tau": lag,
+                            "rotor_limits": limits,
+                            "controller_params": ctrl,
+                        },
                     }
 
 
@@ -82,7 +84,7 @@ def test_every_model_preset_and_option_builds(integrator):
     for kw in _quad_variants():
         make_dynamics("quad", DynamicsConfig(integrator=integrator, **kw))
     for kw in ({}, {"drag": True}, {"rate_tau": 0.05}, {"drag": True, "rate_tau": 0.05}):
-        make_dynamics("simple_quad", DynamicsConfig(integrator=integrator, **kw))
+        make_dynamics("simple_quad", DynamicsConfig(integrator=integrator, simple_quad=kw))
 
 
 def test_checks_run_at_construction_only(monkeypatch):
@@ -161,7 +163,7 @@ def test_a_vehicle_that_cannot_hover_is_rejected():
         "rotor limits.*mass < 0.06069",
         "quad",
         dynamics_preset="crazyflie2",
-        controller_params="true",
+        quad={"controller_params": "true"},
         dynamics_params={"mass": 0.07},
     )
     raises_value("thrust_gain", "simple_quad", dynamics_params={"thrust_gain": 0.15})
@@ -255,11 +257,11 @@ def test_pmd_drag_bound_and_the_limit_no_substep_can_cure():
 
 
 def test_quad_motor_lag_too_fast_for_the_step():
-    message = raises_value("motor_tau = 0.001", "quad", motor_tau=0.001)
+    message = raises_value("motor_tau = 0.001", "quad", quad={"motor_tau": 0.001})
     n = int(re.search(r"n_substeps=(\d+)", message).group(1))
     assert "motor_tau >" in message and n > 1
-    make_dynamics("quad", DynamicsConfig(motor_tau=0.001, n_substeps=n))
-    raises_value("motor_tau", "quad", motor_tau=0.001, n_substeps=n - 1)
+    make_dynamics("quad", DynamicsConfig(quad={"motor_tau": 0.001}, n_substeps=n))
+    raises_value("motor_tau", "quad", quad={"motor_tau": 0.001}, n_substeps=n - 1)
 
 
 def test_quad_light_vehicle_makes_the_drag_stiff():
@@ -276,7 +278,9 @@ def test_quad_rate_loop_with_a_long_control_period():
 
 
 def test_simple_quad_drag_stiffness():
-    message = raises_value("drag", "simple_quad", drag=True, dynamics_params={"drag": 300.0})
+    message = raises_value(
+        "drag", "simple_quad", simple_quad={"drag": True}, dynamics_params={"drag": 300.0}
+    )
     assert "n_substeps=4" in message  # 300 h / n < 2.785 for n >= 3.6
 
 
@@ -346,13 +350,25 @@ def test_every_mistyped_key_raises_a_type_error_naming_it(cls):
         assert message.startswith(f"{f.name} must be"), message
         assert repr(value) in message and type(value).__name__ in message, message
         checked += 1
-    assert checked > 30
+    assert checked > 20
+    # The same rule inside every sub-config, its keys named by their path (camera.height)
+    for name, sub in sub_config_types(cls).items():
+        sub_hints = typing.get_type_hints(sub)
+        for f in dataclasses.fields(sub):
+            value = _wrong_value(sub_hints[f.name])
+            with pytest.raises(TypeError) as info:
+                cls(**{name: {f.name: value}})
+            message = str(info.value)
+            assert message.startswith(f"{name}.{f.name} must be"), message
+            assert repr(value) in message, message
 
 
 def test_dynamics_config_types_are_checked_too():
-    for key, value in (("dt", "0.1"), ("n_substeps", 2.0), ("alpha", "1"), ("motor_tau", "0.05")):
+    for key, value in (("dt", "0.1"), ("n_substeps", 2.0), ("alpha", "1")):
         with pytest.raises(TypeError, match=f"^{key} must be"):
             DynamicsConfig(**{key: value})
+    with pytest.raises(TypeError, match=r"^quad\.motor_tau must be"):
+        DynamicsConfig(quad={"motor_tau": "0.05"})
 
 
 def test_numpy_numbers_and_lists_are_accepted():

@@ -51,7 +51,7 @@ def huber(x: torch.Tensor) -> torch.Tensor:
 
 def run(dynamics: str, obs_frame: str, steps: int = 4):
     """An env after ``steps`` random steps, with the pre-step yaw and action of the last one."""
-    kw = {"action_frame": "local"} if dynamics in POINT_MASS else {}
+    kw = {"point_mass": {"action_frame": "local"}} if dynamics in POINT_MASS else {}
     env = make_vec(dynamics, num_envs=N, seed=3, dtype="float64", obs_frame=obs_frame, **kw)
     env.reset(seed=3)
     gen = torch.Generator().manual_seed(11)
@@ -183,7 +183,9 @@ def test_point_mass_heading_follows_align_yaw(dynamics, align_yaw):
     """SPEC.md 3.4: q = (cos ψ_h/2, 0, 0, sin ψ_h/2) ⊗ q_tilt, ψ_h = atan2(e_y, e_x), with a
     tilt about a horizontal axis (no z part); e = vel_ema, v (post-step) or the target velocity
     (of the pre-step position)."""
-    env = make_vec(dynamics, num_envs=N, seed=6, dtype="float64", align_yaw=align_yaw)
+    env = make_vec(
+        dynamics, num_envs=N, seed=6, dtype="float64", point_mass={"align_yaw": align_yaw}
+    )
     env.reset(seed=6)
     gen = torch.Generator().manual_seed(4)
     for _ in range(3):
