@@ -153,7 +153,7 @@ def plot(payload: dict[str, Any], path: Path) -> None:
         if ax.lines:
             ax.legend(fontsize=8)
     fig.suptitle(
-        f"PPO on {payload.get('task', 'PositionControl')} (pmc, reward_preset='rl'), "
+        f"PPO on {payload.get('task', 'PositionControl')} (pmc, rewards.preset='rl'), "
         f"deterministic evaluation — {payload['machine']}",
         fontsize=9,
     )

@@ -23,8 +23,8 @@ times are exact; on CUDA the script synchronizes at each phase boundary (which s
 
 ``--env pc`` is PositionControl ``pmc`` with the learner defaults; ``--env oa`` is
 ObstacleAvoidance with the 9x16 depth camera, the CNN actor and the options of the
-docs/LEARNING.md recipe (``loss_weights={"oa": 10}``, ``oa_ground``, ``oa_top``,
-``normalize_obs``, linear learning-rate schedule).
+docs/LEARNING.md recipe (``rewards={"loss_weights": {"oa": 10}, "oa_ground": True,
+"oa_top": True}``, ``normalize_obs``, linear learning-rate schedule).
 """
 
 from __future__ import annotations
@@ -58,9 +58,7 @@ ENVS: dict[str, dict[str, Any]] = {
         "env_kwargs": {
             "dynamics": "pmc",
             "sensor": "camera",
-            "loss_weights": {"oa": 10.0},
-            "oa_ground": True,
-            "oa_top": True,
+            "rewards": {"loss_weights": {"oa": 10.0}, "oa_ground": True, "oa_top": True},
         },
         "learner_overrides": {
             "encoder": "cnn",

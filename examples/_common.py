@@ -1,9 +1,9 @@
 """Shared parts of the RL training examples: options, evaluation, training clock, report.
 
 The ``train_*`` examples (SB3, rsl_rl, TorchRL PPO and MAPPO, PettingZoo + SB3) import this module
-from their own folder. Every example trains on ``reward_preset="rl"`` by default (SPEC.md 7.2: a
-positive, bounded per-step reward with an arrival bonus; the default preset is negative far from
-the target, and PPO then learns to leave the box early) and reports the **success rate** of the
+from their own folder. Every example trains on ``rewards={"preset": "rl"}`` by default (SPEC.md
+7.2: a positive, bounded per-step reward with an arrival bonus; the default preset is negative far
+from the target, and PPO then learns to leave the box early) and reports the **success rate** of the
 deterministic policy on the first episode of ``--eval-envs`` fresh envs (SPEC.md 7.1).
 
 SIGINT (Ctrl-C) and SIGTERM stop training at the next check of :meth:`TrainClock.should_stop`;
@@ -70,7 +70,8 @@ def base_parser(
 
 def env_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     """Constructor options shared by the training and the evaluation envs."""
-    kw = {"dynamics": args.dynamics, "device": args.device, "reward_preset": args.reward_preset}
+    kw = {"dynamics": args.dynamics, "device": args.device}
+    kw["rewards"] = {"preset": args.reward_preset}
     if getattr(args, "n_agents", None) is not None:
         kw["n_agents"] = args.n_agents
     return kw

@@ -2,7 +2,7 @@
 
 ``--learner bptt|shac|sha2c`` trains through the differentiable simulator on the gate-frame loss
 (SPEC.md 7.4, ``objective="gates"``); ``--learner ppo`` trains Stable-Baselines3 PPO through
-``diffaero_envs.wrappers.sb3`` on Kaufmann et al.'s progress reward (``reward_preset="rl"``).
+``diffaero_envs.wrappers.sb3`` on Kaufmann et al.'s progress reward (``rewards={"preset": "rl"}``).
 ``--learner scripted`` flies the gate controller of the tests (no training): the reference lap
 time. After training the policy flies the first episode of ``--eval-episodes`` fresh envs (seed
 ``10_000 + --seed``, never used in training) until its first lap (``finish_laps=1``), and the JSON
@@ -19,6 +19,7 @@ policy's for comparison. The differentiable learners' checkpoint loads with
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -33,8 +34,12 @@ from torch import Tensor
 import diffaero_envs  # noqa: F401  (registers the ids)
 from diffaero_envs.learners import ALGORITHMS
 from diffaero_envs.math.rotations import cross, quat_body_z, quat_rotate_inverse, quat_yaw
+from diffaero_envs.tasks.racing import RacingConfig
 
 LEARNERS = (*ALGORITHMS, "ppo", "scripted")
+# the "rl" reward preset, as a sub-config where the env config nests its reward options
+_NESTED = "rewards" in {f.name for f in dataclasses.fields(RacingConfig)}
+RL_REWARD: dict[str, Any] = {"rewards": {"preset": "rl"}} if _NESTED else {"reward_preset": "rl"}
 GRAVITY = 9.81
 
 
@@ -63,7 +68,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         nargs="*",
         default=[],
         metavar="KEY=JSON",
-        help="extra env options, e.g. loss_weights='{\"margin\": 4}'",
+        help='extra env options, e.g. rewards=\'{"loss_weights": {"margin": 4}}\'',
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
@@ -87,7 +92,7 @@ def env_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     if args.dynamics_preset:
         kw["dynamics_preset"] = args.dynamics_preset
     if args.learner == "ppo":
-        kw["reward_preset"] = "rl"
+        kw["rewards"] = {"preset": "rl"}
     if args.dynamics in ("pmc", "pmd") and args.learner == "scripted":
         # the controller commands world-frame accelerations
         kw["point_mass"] = {"action_frame": "world"}
@@ -291,7 +296,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     kw = env_kwargs(args)
-    eval_kw = {k: v for k, v in kw.items() if k != "reward_preset"}
+    eval_kw = {k: v for k, v in kw.items() if k != "rewards"}  # laps, not rewards
     seed = 10_000 + args.seed  # never a training seed
 
     def evaluate(act: Callable, episodes: int | None = None) -> dict[str, float]:

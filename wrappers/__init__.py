@@ -16,10 +16,10 @@ module                                    adapters                  install with
 The adapters convert formats only: no algorithm code and no task knowledge. The names above are
 also reachable lazily from this package (``from diffaero_envs.wrappers import Sb3VecEnv``).
 
-For PPO and other model-free learners build the env with ``reward_preset="rl"`` (SPEC.md 7.2): the
-default Position Control reward is negative far from the target, and PPO then learns to leave
-the box early; the ``"rl"`` preset is positive and bounded with an arrival bonus, and PPO in
-each library reaches 95-100 % success (``benchmarks/learning_rl.py``).
+For PPO and other model-free learners build the env with ``rewards={"preset": "rl"}`` (SPEC.md
+7.2): the default Position Control reward is negative far from the target, and PPO then learns
+to leave the box early; the ``"rl"`` preset is positive and bounded with an arrival bonus, and
+PPO in each library reaches 95-100 % success (``benchmarks/learning_rl.py``).
 """
 
 from __future__ import annotations

@@ -243,7 +243,7 @@ class Sb3VecEnv(VecMonitor):
 
     Example::
 
-        vec = gym.make_vec("DiffAero/PositionControl-v0", num_envs=256, reward_preset="rl")
+        vec = gym.make_vec("DiffAero/PositionControl-v0", num_envs=256, rewards={"preset": "rl"})
         PPO("MlpPolicy", VecNormalize(Sb3VecEnv(vec))).learn(1_000_000)
 
     """

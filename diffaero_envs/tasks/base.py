@@ -94,18 +94,18 @@ class Task:
         self.n_agents = 1
 
     def overridden_loss_weights(self, defaults: dict[str, float]) -> dict[str, float]:
-        """The task's loss weights with the config's ``loss_weights`` entries replaced.
+        """The task's loss weights with the config's ``rewards.loss_weights`` entries replaced.
 
         :class:`BatchedEnv` applies it once the task is built. Raises ``ValueError`` for a
         name that is not one of this task's loss terms.
         """
-        overrides = self.config.loss_weights
+        overrides = self.config.rewards.loss_weights
         if not overrides:
             return defaults
         unknown = sorted(set(overrides) - set(defaults))
         if unknown:
             raise ValueError(
-                f"loss_weights: unknown term(s) {unknown}; the loss terms of this task and "
+                f"rewards.loss_weights: unknown term(s) {unknown}; the loss terms of this task and "
                 f"dynamics are {sorted(defaults)}"
             )
         return {**defaults, **{name: float(w) for name, w in overrides.items()}}

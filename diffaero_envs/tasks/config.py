@@ -40,11 +40,29 @@ DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
 @dataclass(frozen=True)
+class RewardConfig:
+    """Reward and loss options (the ``rewards`` sub-config of every task config, SPEC.md 7).
+
+    ``preset="default"`` is the shaped reward of SPEC.md 7 (``C − Σ wᴿ term``, what the SHA2C
+    critic trains on); ``"rl"`` a positive, bounded reward for PPO and other model-free
+    learners (SPEC.md 7.2). ``info["diff_reward"]`` (−loss) is the same for both.
+    """
+
+    preset: str = "default"  # "default" | "rl"
+    loss_weights: Mapping[str, float] | None = None  # loss term name -> weight (None: the task's)
+
+    def __post_init__(self) -> None:
+        check_field_types(self)
+        check_choice(self, "preset", ("default", "rl"))
+        check_weights(self, "loss_weights")  # term names are checked by the task
+
+
+@dataclass(frozen=True)
 class EnvConfig:
     """Options shared by every task (SPEC.md section 8, constructor kwargs).
 
-    Options of one concern are sub-configs (``imu``, and per dynamics model ``point_mass``,
-    ``quad``, ``simple_quad``; a task adds its sensors, scene, ...): a
+    Options of one concern are sub-configs (``imu``, ``rewards``, and per dynamics model
+    ``point_mass``, ``quad``, ``simple_quad``; a task adds its sensors, scene, ...): a
     dict merges onto the sub-config's defaults (``imu={"noise": False}``), an instance is taken
     as it is, and their keys are named by their path in errors (``imu.noise``).
 
@@ -64,13 +82,12 @@ class EnvConfig:
     alpha: float | None = None  # gradient decay rate [1/s]; None: model default
     randomize: bool = True  # per-episode domain randomization
     dynamics_params: Mapping[str, Any] | None = None  # name -> value or (min, max)
-    loss_weights: Mapping[str, float] | None = None  # loss term name -> weight (task defaults)
     # The options of one dynamics model (set for another model, they raise):
     point_mass: PointMassOptions = PointMassOptions()  # pmc, pmd: action frame, yaw alignment
     quad: QuadrotorOptions = QuadrotorOptions()  # controller params, rotor limits, motor lag
     simple_quad: SimpleQuadrotorOptions = SimpleQuadrotorOptions()  # drag, body-rate lag
     obs_frame: str = "local"  # "local" (yaw frame) | "world"
-    reward_preset: str = "default"  # "default" | "rl"
+    rewards: RewardConfig = RewardConfig()  # reward preset, loss weights
     last_action_in_obs: bool = False  # append the last normalized action to the observation
     obs_with_grad: bool = False  # returned obs carry the graph to earlier actions
     clip_actions: bool = True  # clamp normalized actions to [-1, 1]
@@ -92,7 +109,6 @@ class EnvConfig:
         check_choice(self, "dynamics_preset", PRESET_NAMES)
         check_choice(self, "integrator", ("rk4", "euler"))
         check_choice(self, "obs_frame", ("local", "world"))
-        check_choice(self, "reward_preset", ("default", "rl"))
         check_positive(self, "dt")
         if self.alpha is not None and not (math.isfinite(self.alpha) and self.alpha >= 0):
             raise ValueError(
@@ -103,7 +119,6 @@ class EnvConfig:
         else:
             check_time_limit(self)
         object.__setattr__(self, "seed", validate_seed(self.seed))  # the one seed rule
-        check_weights(self, "loss_weights")
         if self.dynamics_params is not None and not isinstance(self.dynamics_params, Mapping):
             raise TypeError("dynamics_params must be a dict: parameter name -> value or (min, max)")
         dtype = self.torch_dtype  # validates

@@ -79,7 +79,7 @@ from diffaero_envs.tasks.base import (
     target_velocity,
     weighted_sum,
 )
-from diffaero_envs.tasks.config import EnvConfig
+from diffaero_envs.tasks.config import EnvConfig, RewardConfig
 
 SENSORS = ("camera", "lidar", "relpos")
 PRIVILEGED_LAYOUTS = ("storage", "sorted")
@@ -123,6 +123,19 @@ class SceneConfig:
 
 
 @dataclass(frozen=True)
+class ObstacleAvoidanceRewards(RewardConfig):
+    """Obstacle Avoidance's ``rewards`` sub-config: the shared options and the ``oa`` planes."""
+
+    # True: the `oa` shaping term also treats the ground plane as an obstacle (nearest point
+    # straight below), penalizing descent faster than the target velocity's near it; False:
+    # obstacles (and the room's ceiling) only, as in the original (SPEC.md 7.3).
+    oa_ground: bool = False
+    # True: the same for the top of the outdoor flight volume (z = +H, above which an episode
+    # is truncated; the room's ceiling is an obstacle already); False: as the original.
+    oa_top: bool = False
+
+
+@dataclass(frozen=True)
 class ObstacleAvoidanceConfig(EnvConfig):
     """Obstacle Avoidance options (SPEC.md 7.3); shared options are on :class:`EnvConfig`.
 
@@ -150,13 +163,7 @@ class ObstacleAvoidanceConfig(EnvConfig):
     # held fixed, p* − p, the height) carry the gradient of p, so a critic's terminal value
     # pulls positions too; False: detached, as in the original (SPEC.md 7.3).
     privileged_grad: bool = False
-    # True: the `oa` shaping term also treats the ground plane as an obstacle (nearest point
-    # straight below), penalizing descent faster than the target velocity's near it; False:
-    # obstacles (and the room's ceiling) only, as in the original (SPEC.md 7.3).
-    oa_ground: bool = False
-    # True: the same for the top of the outdoor flight volume (z = +H, above which an episode
-    # is truncated; the room's ceiling is an obstacle already); False: as the original.
-    oa_top: bool = False
+    rewards: ObstacleAvoidanceRewards = ObstacleAvoidanceRewards()  # preset, weights, oa planes
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -335,7 +342,7 @@ class ObstacleAvoidance(Task):
         self.local = config.obs_frame == "local"
         self.n_obstacles = self.spec.n_obstacles
         loss_w, reward_w, constant = WEIGHTS[(model.family, self.room, "default")]
-        if config.reward_preset == "rl" and self.point_mass:
+        if config.rewards.preset == "rl" and self.point_mass:
             reward_w, constant = _PM_RL, 1.0
         self.loss_weights, self.reward_weights, self.reward_constant = loss_w, reward_w, constant
         self.act_dim = model.action_dim
@@ -679,13 +686,13 @@ class ObstacleAvoidance(Task):
     ) -> dict[str, Tensor]:
         """Unweighted loss terms ``[N, A]`` (SPEC.md 7.1, 7.3); ``coll``/``arrive`` added later.
 
-        ``nearest``/``dist`` are the obstacles the ``oa`` term avoids; ``oa_ground`` and
-        ``oa_top`` add the ground and (outdoors) the top of the flight volume to them.
+        ``nearest``/``dist`` are the obstacles the ``oa`` term avoids; ``rewards.oa_ground`` and
+        ``rewards.oa_top`` add the ground and (outdoors) the top of the flight volume to them.
         """
         planes = []
-        if self.config.oa_ground:
+        if self.config.rewards.oa_ground:
             planes.append((ts.scene.ground_z.unsqueeze(1), True))
-        if self.config.oa_top and not self.room:  # the room's ceiling is an obstacle already
+        if self.config.rewards.oa_top and not self.room:  # the room ceiling is an obstacle already
             planes.append(((self.spec.height_scale * ts.half_size).unsqueeze(1), False))
         allowance = None
         if planes:  # obstacles: no allowance (SPEC.md 7.3); planes: the target's approach speed

@@ -113,7 +113,7 @@ class PositionControl(Task):
         self.point_mass = model.family == "point_mass"
         self.local = config.obs_frame == "local"
         self.loss_weights, self.reward_weights, self.reward_constant = WEIGHTS[model.family]
-        self.rl_reward = RL_REWARD[model.family] if config.reward_preset == "rl" else None
+        self.rl_reward = RL_REWARD[model.family] if config.rewards.preset == "rl" else None
         base = sum(e[1] for e in own_state_layout(self.local, self.point_mass))  # 9 | 10
         self.act_dim = model.action_dim
         self.obs_dim = base + (self.act_dim if config.last_action_in_obs else 0)

@@ -278,7 +278,7 @@ class Racing(Task):
         self.gate_objective = config.objective == "gates"
         if self.gate_objective:
             self.loss_weights = dict(GATES_LOSS[model.family])
-        self.rl_reward = config.reward_preset == "rl"
+        self.rl_reward = config.rewards.preset == "rl"
         if self.rl_reward:
             self.reward_weights, self.reward_constant = dict(RL_WEIGHTS[model.family]), 0.0
         self.act_dim = model.action_dim

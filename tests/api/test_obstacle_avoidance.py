@@ -352,7 +352,7 @@ def test_out_of_bounds_truncates():
     "dynamics,preset", [("pmc", "default"), ("quad", "default"), ("pmd", "rl")]
 )
 def test_weighted_terms_give_both_channels(dynamics, preset):
-    env = make(n=4, dynamics=dynamics, reward_preset=preset, seed=2)
+    env = make(n=4, dynamics=dynamics, rewards={"preset": preset}, seed=2)
     env.reset(seed=2)
     task = env.unwrapped.core.task
     _, reward, _, _, info = env.step(torch.rand(4, env.single_action_space.shape[0]) * 2 - 1)
@@ -373,7 +373,7 @@ def test_loss_weights_override_the_named_loss_terms_only():
     action = torch.rand(4, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
     out = {}
     for weights in (None, {"oa": 10.0, "vel": 0.5}):
-        env = make(n=4, seed=2, loss_weights=weights)
+        env = make(n=4, seed=2, rewards={"loss_weights": weights})
         env.reset(seed=2)
         _, reward, _, _, info = env.step(action)
         out[weights is None] = (reward, info)
@@ -390,9 +390,14 @@ def test_loss_weights_override_the_named_loss_terms_only():
 @pytest.mark.parametrize("enabled", [False, True])
 def test_oa_ground_and_top_add_the_planes_to_the_avoidance_term(plane, enabled):
     """No obstacles: the drone flies toward the ground (or the top of the flight volume, z = +H)
-    from 1 m away; ``oa`` sees that plane iff ``oa_ground`` (``oa_top``) is on, penalizing the
-    approach speed beyond the target velocity's."""
-    flags = {"oa_ground": enabled and plane == "ground", "oa_top": enabled and plane == "top"}
+    from 1 m away; ``oa`` sees that plane iff ``rewards.oa_ground`` (``oa_top``) is on,
+    penalizing the approach speed beyond the target velocity's."""
+    flags = {
+        "rewards": {
+            "oa_ground": enabled and plane == "ground",
+            "oa_top": enabled and plane == "top",
+        }
+    }
     env = make(n=2, seed=4, scene={"n_spheres": 0, "n_boxes": 0}, dtype="float64", **flags)
     env.reset(seed=4)
     core = env.unwrapped.core
@@ -512,9 +517,15 @@ def test_rgb_array_frames():
         ({"privileged_grad": "false"}, TypeError, "privileged_grad must be True or False"),
         ({"randomize": 0}, TypeError, "randomize must be True or False"),
         ({"simple_quad": {"drag": "yes"}}, TypeError, r"simple_quad\.drag must be True or False"),
-        ({"loss_weights": {"collision": 1.0}}, ValueError, "unknown term.*'collision'.*'coll'"),
-        ({"loss_weights": {"oa": float("inf")}}, ValueError, r"loss_weights\['oa'\] must be"),
-        ({"loss_weights": 5.0}, TypeError, "loss_weights must be a dict"),
+        ({"rewards": {"loss_weights": {"collision": 1.0}}}, ValueError, "unknown term.*'coll'"),
+        (
+            {"rewards": {"loss_weights": {"oa": math.inf}}},
+            ValueError,
+            r"^rewards\.loss_weights\['oa'\]",
+        ),
+        ({"rewards": {"loss_weights": 5.0}}, TypeError, r"^rewards\.loss_weights must be a dict"),
+        ({"rewards": {"preset": "ppo"}}, ValueError, r"^rewards\.preset must be one of"),
+        ({"reward_preset": "rl"}, TypeError, "unknown config key 'reward_preset'"),
     ],
 )
 def test_bad_configs_raise_clear_errors(kw, error, match):
@@ -658,7 +669,7 @@ def _oa_term(offsets, d, v, r_drone):
 def test_reward_terms_and_weights_follow_the_spec(case):
     dynamics, scene, preset = case
     n = 5
-    env = make(n=n, dynamics=dynamics, scene={"preset": scene}, reward_preset=preset, seed=8,
+    env = make(n=n, dynamics=dynamics, scene={"preset": scene}, rewards={"preset": preset}, seed=8,
                dtype="float64", sensor="relpos")  # fmt: skip
     env.reset(seed=8)
     core = env.unwrapped.core

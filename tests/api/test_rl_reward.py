@@ -1,4 +1,5 @@
-"""PositionControl ``reward_preset="rl"``: positive, bounded, the documented formula, same loss."""
+"""PositionControl ``rewards={"preset": "rl"}``: positive, bounded, the documented formula, same
+loss."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ MA_ID = "DiffAero/MultiAgentPositionControl-v0"
 
 def rollout(preset: str, dynamics: str, steps: int = 40) -> list[tuple]:
     """``(reward, diff_reward, reward_terms)`` of ``steps`` seeded random-action steps."""
-    env = gym.make_vec(ENV_ID, num_envs=64, seed=3, dynamics=dynamics, reward_preset=preset)
+    env = gym.make_vec(ENV_ID, num_envs=64, seed=3, dynamics=dynamics, rewards={"preset": preset})
     env.reset(seed=3)
     gen = torch.Generator().manual_seed(0)
     out = []
@@ -46,7 +47,7 @@ def test_multi_agent_rl_reward_is_the_per_agent_positive_reward() -> None:
 
     weights, constant, bonus = RL_REWARD["point_mass"]
     kw = {"n_agents": 3, "num_envs": 16, "seed": 1}
-    envs = {p: parallel_env(MA_ID, reward_preset=p, **kw) for p in ("default", "rl")}
+    envs = {p: parallel_env(MA_ID, rewards={"preset": p}, **kw) for p in ("default", "rl")}
     for env in envs.values():
         env.reset(seed=1)
     gen = torch.Generator().manual_seed(0)
@@ -69,7 +70,7 @@ def test_multi_agent_rl_reward_is_the_per_agent_positive_reward() -> None:
 
 def test_multi_agent_rl_proximity_ramp() -> None:
     """``near``: 0 beyond 3·collision_radius (0.9 m), 1 at collision_radius, linear between."""
-    env = gym.make_vec(MA_ID, num_envs=5, n_agents=3, reward_preset="rl", seed=0)
+    env = gym.make_vec(MA_ID, num_envs=5, n_agents=3, rewards={"preset": "rl"}, seed=0)
     task = env.core.task
     r_c = task.config.collision_radius
     margin = MA_RL_NEAR_MARGIN * r_c

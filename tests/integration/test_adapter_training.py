@@ -1,10 +1,11 @@
 """Short PPO trainings through each adapter raise PositionControl's success rate.
 
-Each library trains through its example (``examples/train_<lib>_ppo.py``, ``reward_preset="rl"``)
-for a fixed number of env steps on one CPU thread (a generous time cap only guards a hang), and the
-deterministic policy is evaluated on the first episode of 128 fresh envs before and after. The
-untrained policy never succeeds (0 %); each short training must reach at least 50 % (on an idle
-2-core CPU they reach 90-100 %; ``benchmarks/learning_rl.py`` records the full curves).
+Each library trains through its example (``examples/train_<lib>_ppo.py``,
+``rewards={"preset": "rl"}``) for a fixed number of env steps on one CPU thread (a generous time
+cap only guards a hang), and the deterministic policy is evaluated on the first episode of 128
+fresh envs before and after. The untrained policy never succeeds (0 %); each short training must
+reach at least 50 % (on an idle 2-core CPU they reach 90-100 %; ``benchmarks/learning_rl.py``
+records the full curves).
 """
 
 from __future__ import annotations

@@ -194,12 +194,15 @@ def test_non_physical_dynamics_params():
 def test_loss_weights_of_another_task_or_model_are_rejected():
     # "att" is a quadrotor term of PositionControl; the point mass has none
     with pytest.raises(ValueError, match=r"unknown term\(s\) \['att'\].*'jerk', 'pos', 'vel'"):
-        make_vec("pmc", num_envs=2, loss_weights={"att": 1.0})
-    env = make_vec("quad", num_envs=2, loss_weights={"att": 1.0})
+        make_vec("pmc", num_envs=2, rewards={"loss_weights": {"att": 1.0}})
+    env = make_vec("quad", num_envs=2, rewards={"loss_weights": {"att": 1.0}})
     assert env.unwrapped.core.task.loss_weights["att"] == 1.0
     # a multi-agent term, checked against the multi-agent table (not its parent's)
     ma = gym.make_vec(
-        "DiffAero/MultiAgentPositionControl-v0", num_envs=2, n_agents=3, loss_weights={"coll": 1.0}
+        "DiffAero/MultiAgentPositionControl-v0",
+        num_envs=2,
+        n_agents=3,
+        rewards={"loss_weights": {"coll": 1.0}},
     )
     assert ma.unwrapped.core.task.loss_weights == {
         "vel": 1.0,

@@ -167,7 +167,9 @@ def test_oa_ground_makes_the_ground_count_in_the_avoidance_term():
     """Drones far apart descending at 1 m and 5 m above the ground: ``oa`` = v_z·κ(height)."""
     out = {}
     for flag in (False, True):
-        env = make(1, 3, "pmc", dtype="float64", sensor="relpos", oa_ground=flag, **EMPTY)
+        env = make(
+            1, 3, "pmc", dtype="float64", sensor="relpos", rewards={"oa_ground": flag}, **EMPTY
+        )
         env.reset(seed=0)
         z = float(env.core.task_state.scene.ground_z[0]) + 1.0
         p = torch.tensor([[[0.0, 0.0, z], [8.0, 0.0, z + 4], [0.0, -8.0, z + 4]]]).double()

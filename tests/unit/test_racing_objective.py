@@ -183,7 +183,7 @@ def test_parity_objective_keeps_the_original_terms():
 
 
 def test_rl_reward_is_kaufmanns_progress_reward():
-    core = gates_core(reward_preset="rl")
+    core = gates_core(rewards={"preset": "rl"})
     aim_with(core, 0)
     before, after = gate_point(0, -0.9), gate_point(0, -0.4)
     out, _, _ = step_from(core, before, after)
