@@ -19,7 +19,6 @@ policy's for comparison. The differentiable learners' checkpoint loads with
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import time
@@ -34,12 +33,8 @@ from torch import Tensor
 import diffaero_envs  # noqa: F401  (registers the ids)
 from diffaero_envs.learners import ALGORITHMS
 from diffaero_envs.math.rotations import cross, quat_body_z, quat_rotate_inverse, quat_yaw
-from diffaero_envs.tasks.racing import RacingConfig
 
 LEARNERS = (*ALGORITHMS, "ppo", "scripted")
-# the "rl" reward preset, as a sub-config where the env config nests its reward options
-_NESTED = "rewards" in {f.name for f in dataclasses.fields(RacingConfig)}
-RL_REWARD: dict[str, Any] = {"rewards": {"preset": "rl"}} if _NESTED else {"reward_preset": "rl"}
 GRAVITY = 9.81
 
 
@@ -99,6 +94,8 @@ def env_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     for item in args.env_set:
         key, _, value = item.partition("=")
         kw[key] = json.loads(value)
+    if args.learner == "ppo":  # Kaufmann et al.'s progress reward (SPEC.md 7.4)
+        kw["rewards"] = {**kw.get("rewards", {}), "preset": "rl"}
     return kw
 
 
