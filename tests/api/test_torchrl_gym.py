@@ -3,7 +3,7 @@
 ``GymEnv`` passes ``frameskip`` to ``gym.make``; the env refuses it with the ``TypeError`` TorchRL
 looks for, so TorchRL repeats the action in its wrapper (``frame_skip=k``). ``GymWrapper`` over
 the vector env uses ``AutoresetMode.DISABLED`` (TorchRL's preferred mode: it passes
-``reset_mask`` itself).
+``reset_mask`` itself). ``PettingZooWrapper`` takes the one-world multi-agent env.
 """
 
 from __future__ import annotations
@@ -15,9 +15,11 @@ import torch
 from adapter_helpers import ENV_ID, SHORT, make_vec
 from gymnasium.vector import AutoresetMode
 
+import diffaero_envs
+
 pytest.importorskip("torchrl")
 
-from torchrl.envs import GymEnv, GymWrapper  # noqa: E402
+from torchrl.envs import GymEnv, GymWrapper, PettingZooWrapper  # noqa: E402
 from torchrl.envs.utils import check_env_specs  # noqa: E402
 
 KW = {**SHORT, "dynamics": "pmc"}
@@ -53,3 +55,14 @@ def test_gym_wrapper_over_the_disabled_vector_env() -> None:
     carried = ~done[:, :-1]
     torch.testing.assert_close(nxt[carried], now[carried])  # unfinished envs continue
     assert not torch.allclose(nxt[~carried], now[~carried])  # finished ones restart
+
+
+def test_pettingzoo_wrapper_over_the_one_world_parallel_env() -> None:
+    kw = {**KW, "half_size": 2.0}
+    pz = diffaero_envs.parallel_env("DiffAero/MultiAgentPositionControl-v0", n_agents=2, **kw)
+    env = PettingZooWrapper(pz, return_state=True)
+    assert env.group_map == {"drone": ["drone_0", "drone_1"]}  # TorchRL groups by name prefix
+    check_env_specs(env, seed=0)
+    td = env.rollout(12, break_when_any_done=False)
+    assert td["next", "drone", "reward"].shape == (12, 2, 1)
+    assert td["state"].shape[-1] == pz.state_space.shape[0]
