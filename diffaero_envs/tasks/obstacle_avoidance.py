@@ -1,7 +1,7 @@
 """Obstacle Avoidance (SPEC.md 7.3): fly to a far target through an obstacle scene.
 
-``DiffAero/ObstacleAvoidance-v0`` (``scene="outdoor"``) and ``DiffAero/ObstacleAvoidanceRoom-v0``
-(``scene="room"``), for every dynamics model.
+``DiffAero/ObstacleAvoidance-v0`` (``scene={"preset": "outdoor"}``) and
+``DiffAero/ObstacleAvoidanceRoom-v0`` (``scene={"preset": "room"}``), for every dynamics model.
 
 Observation: ``{"state": [N, D], "perception": [N, 1, H, W]}`` with ``state`` in the Position
 Control layout (SPEC.md 7.2: target velocity, ``z_B`` or ``q``, velocity; local frame by

@@ -77,7 +77,7 @@ WEIGHTS = {
     ),
 }
 
-# reward_preset="rl" (for PPO & co.; SPEC.md 7.2): per family (weights, C, arrival bonus) of
+# rewards.preset="rl" (for PPO & co.; SPEC.md 7.2): per family (weights, C, arrival bonus) of
 # r = C·exp(−Σ_k w_k·term_k) + bonus·[arrived]: positive and bounded every step, so leaving the
 # box early (termination) forfeits reward instead of saving penalties, and hovering inside the
 # arrival radius is worth twice a step anywhere else.
@@ -251,7 +251,7 @@ class PositionControl(Task):
         )
 
     def positive_reward(self, detached: dict[str, Tensor], dist: Tensor) -> Tensor:
-        """``reward_preset="rl"``: ``C·exp(−Σ w_k term_k) + bonus·[‖p − p*‖ < r]`` ``[N, A]``.
+        """``rewards.preset="rl"``: ``C·exp(−Σ w_k term_k) + bonus·[‖p − p*‖ < r]`` ``[N, A]``.
 
         Adds the detached ``arrive`` term (``1 − [arrived]``, SPEC.md 7.1) to ``detached``.
         """
@@ -329,7 +329,7 @@ MA_WEIGHTS = {
 }
 
 
-# reward_preset="rl" of the multi-agent task: the per-agent positive reward is scaled by
+# rewards.preset="rl" of the multi-agent task: the per-agent positive reward is scaled by
 # 1 − near, near ramping from 0 at MA_RL_NEAR_MARGIN·collision_radius (0.9 m, less than the
 # formation edge 1.2 m) to 1 at collision_radius.
 MA_RL_NEAR_MARGIN = 3.0
@@ -487,7 +487,7 @@ class MultiAgentPositionControl(PositionControl):
     ``pos``, quads also ``att``) plus ``coll`` = [agent i is closer than ``collision_radius``
     to another agent]; weights of SPEC.md 7.5 (loss ``coll`` 5, reward ``coll`` 16, C = 4).
     ``info["team_reward"]`` and ``info["team_diff_reward"]`` sum over agents.
-    ``reward_preset="rl"``: each agent gets the single-agent positive reward (see
+    ``rewards.preset="rl"``: each agent gets the single-agent positive reward (see
     :class:`PositionControl`; no ``coll`` weight: a collision ends the episode and forfeits the
     rest of it) times ``1 − near_i``, a dense, bounded proximity factor: ``near_i`` is 0 while
     agent i's nearest neighbour is farther than ``3·collision_radius`` (0.9 m, below the 1.2 m
@@ -647,7 +647,7 @@ class MultiAgentPositionControl(PositionControl):
         return (close.to(self._incidence.dtype) @ self._incidence) > 0
 
     def proximity(self, dist_sq: Tensor) -> Tensor:
-        """The ``near`` term ``[N, n]`` of ``reward_preset="rl"`` from the pair distances².
+        """The ``near`` term ``[N, n]`` of ``rewards.preset="rl"`` from the pair distances².
 
         0 beyond ``MA_RL_NEAR_MARGIN·r_c``, 1 at ``r_c`` (``collision_radius``), linear in
         between, read at agent i's nearest neighbour (the largest ramp value over i's pairs).
@@ -673,7 +673,7 @@ class MultiAgentPositionControl(PositionControl):
         detached = {k: v.detach() for k, v in terms.items()}
         if self.rl_reward is None:
             reward = self.reward_constant - weighted_sum(detached, self.reward_weights)
-        else:  # reward_preset="rl": the single-agent positive reward, scaled by 1 − near
+        else:  # rewards.preset="rl": the single-agent positive reward, scaled by 1 − near
             detached["near"] = self.proximity(dist_sq).to(dist.dtype)
             reward = self.positive_reward(detached, dist) * (1.0 - detached["near"])
         new_task_state = PositionControlState(task_state.target, task_state.v_max, arrive_time)

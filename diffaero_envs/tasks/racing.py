@@ -37,7 +37,7 @@ collision). ``objective="gates"`` (default) adds the gate-frame terms ``margin``
 offset toward the opening's edge), ``align`` (speed off the gate normal), both near the plane,
 and ``handover`` (progress toward the next gate near the plane), and weights ``progress``;
 ``objective="parity"`` keeps the original loss. ``loss = Σ wᴸ term`` (graph-carrying),
-``reward = sg(−Σ wᴿ term)``; ``reward_preset="rl"`` is Kaufmann et al.'s progress reward
+``reward = sg(−Σ wᴿ term)``; ``rewards.preset="rl"`` is Kaufmann et al.'s progress reward
 (``progress``, ``perc``, ``jerk``, ``crash``).
 
 Starting state: target gate ~ U{0..G−1}, hover 1 m (``start_distance``) before it on its axis;
@@ -242,7 +242,7 @@ GATES_LOSS = {
         "handover": 0.5,
     },
 }
-# reward_preset="rl": the progress reward of Kaufmann et al. (Nature 2023, Methods), r =
+# rewards.preset="rl": the progress reward of Kaufmann et al. (Nature 2023, Methods), r =
 # (d⁻ − d) + 0.02·exp(−10 δ⁴) − λ·jerk − 5·[crash], written as r = −Σ w·term with
 # perc = −exp(−10 δ⁴). Their command terms map onto each family's jerk term: the body rate ‖ω‖
 # of quads (λ₄ = 2e-4) and the command change ‖u − a'‖² of point masses (λ₅ = 1e-4).

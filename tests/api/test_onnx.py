@@ -5,6 +5,7 @@ Each architecture is exported once per module (exports take seconds); networks a
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -21,6 +22,7 @@ ort = pytest.importorskip("onnxruntime")
 pytest.importorskip("onnxscript")
 
 import diffaero_envs  # noqa: E402,F401
+from diffaero_envs.config import build_config  # noqa: E402
 from diffaero_envs.dynamics.point_mass import point_mass_attitude  # noqa: E402
 from diffaero_envs.export import (  # noqa: E402
     ExportError,
@@ -297,6 +299,9 @@ def test_contract_round_trips_and_matches_env(exported, arch: str) -> None:
     assert contract["task"] == CASES[arch][0]
     assert contract["training"] == {"algorithm": "none", "seed": 1}
     assert contract["observation"]["normalization"] == ("embedded" if arch == "rnn" else "none")
+    config = env.core.config  # recorded nested, as spelled, and builds again
+    assert contract["config"]["imu"] == dataclasses.asdict(config.imu)
+    assert build_config(type(config), contract["config"]).imu == config.imu
     space = env.single_observation_space
     state_space = space["state"] if isinstance(space, gym.spaces.Dict) else space
     layout = contract["observation"]["layout"]

@@ -8,6 +8,7 @@ configs only, no env is stepped.
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import gymnasium as gym
 import pytest
@@ -101,3 +102,8 @@ def test_configs_are_frozen_and_round_trip_through_a_nested_dict(env_id):
         cfg.imu.noise = False  # type: ignore[misc]
     again = build_config(type(cfg), sub_config_dict(cfg), env_id)
     assert again == cfg
+    # through JSON, as the ONNX contract stores it (tuples come back as lists)
+    stored = json.loads(json.dumps(sub_config_dict(cfg)))
+    assert stored["imu"] == dataclasses.asdict(cfg.imu)
+    loaded = build_config(type(cfg), stored, env_id)
+    assert json.loads(json.dumps(sub_config_dict(loaded))) == stored
