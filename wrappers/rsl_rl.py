@@ -84,7 +84,8 @@ class RslRlVecEnv(_rsl_env.VecEnv):
         if mode != AutoresetMode.SAME_STEP:
             raise ValueError(
                 f"RslRlVecEnv needs a same-step autoreset env (AutoresetMode.SAME_STEP), got "
-                f"{mode}; build it without autoreset=False"
+                f"{mode}; build it with the default autoreset_mode (not NEXT_STEP, DISABLED or "
+                "autoreset=False)"
             )
         self.env = env
         self.core = env.core

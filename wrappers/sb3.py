@@ -147,7 +147,8 @@ class Sb3SlotsVecEnv(BatchedSlotsVecEnv):
         if mode != AutoresetMode.SAME_STEP:
             raise ValueError(
                 f"Sb3VecEnv needs a same-step autoreset env (AutoresetMode.SAME_STEP), got {mode}; "
-                "build it without autoreset=False"
+                "build it with the default autoreset_mode (not NEXT_STEP, DISABLED or "
+                "autoreset=False)"
             )
         self.env = env
         self.device = torch.device(getattr(env, "device", "cpu"))

@@ -43,7 +43,9 @@ TorchRL's own wrappers work too: ``torchrl.envs.GymEnv("DiffAero/...")`` (the on
 env; the env refuses ``frameskip`` with the ``TypeError`` TorchRL looks for, so
 ``GymEnv(..., frame_skip=k)`` repeats actions in TorchRL's wrapper) and ``GymWrapper`` over
 ``gym.make_vec(id, num_envs=N, autoreset_mode=AutoresetMode.DISABLED)`` (TorchRL's preferred
-mode; it resets finished envs with ``reset_mask``).
+mode; it resets finished envs with ``reset_mask``). ``GymWrapper`` over the default same-step env
+fails inside TorchRL 0.15: its same-step terminal-observation reader cannot take nested info
+dicts (``reward_terms``, ``episode_stats``).
 
 Install the library with ``pip install "diffaero-envs[torchrl]"``.
 """
