@@ -127,6 +127,10 @@ class DiffAeroVectorEnv(VectorEnv):
         # make_vec copies the registered default; the keyword or max_time may have changed it
         if spec is not None and spec.max_episode_steps is not None:
             spec = dataclasses.replace(spec, max_episode_steps=self.max_episode_steps)
+        if spec is not None and isinstance(spec.kwargs.get("autoreset_mode"), AutoresetMode):
+            # the mode's name, which the keyword accepts too, so that spec.to_json() works
+            kwargs = {**spec.kwargs, "autoreset_mode": spec.kwargs["autoreset_mode"].name}
+            spec = dataclasses.replace(spec, kwargs=kwargs)
         self._spec = spec
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Tensor, dict]:

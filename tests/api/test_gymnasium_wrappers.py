@@ -198,6 +198,9 @@ def test_autoreset_mode_keyword_names_and_conflicts() -> None:
         make(NEXT, autoreset=True)
     with pytest.raises(TypeError, match="unexpected keyword argument 'frameskip'"):
         make(frameskip=2)
+    spec = make(NEXT).spec  # the mode as its name: the spec serializes and rebuilds the mode
+    again = gym.make_vec(gym.envs.registration.EnvSpec.from_json(spec.to_json()))
+    assert again.autoreset_mode is NEXT
 
 
 @pytest.mark.parametrize("multi_agent", [False, True], ids=["single", "multi_agent"])
