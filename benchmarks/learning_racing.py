@@ -35,7 +35,7 @@ def _load(path: Path) -> Any:
     return module
 
 
-def entry(summary: dict[str, Any], command: list[str]) -> dict[str, Any]:
+def entry(summary: dict[str, Any], command: list[str], label: str | None = None) -> dict[str, Any]:
     """One ``runs`` entry from a ``train_racing.py`` summary."""
     machine = _load(HERE / "machine.py")
     keys = ("learner", "env_id", "env_kwargs", "env_steps", "train_seconds", "lap_success")
@@ -45,6 +45,7 @@ def entry(summary: dict[str, Any], command: list[str]) -> dict[str, Any]:
     if checkpoint and Path(checkpoint).is_absolute() and Path(checkpoint).is_relative_to(ROOT):
         out["checkpoint"] = str(Path(checkpoint).relative_to(ROOT))
     out.update(
+        label=label,
         untrained=summary.get("untrained"),
         curve=summary.get("curve", []),
         eval_seed=summary.get("eval_seed"),
@@ -75,7 +76,7 @@ def plot(results: dict[str, Any], path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for run in results["runs"]:
-        label = f"{run['learner']} {run['env_kwargs'].get('dynamics', '')}".strip()
+        label = run.get("label") or f"{run['learner']} {run['env_kwargs'].get('dynamics', '')}"
         if run["learner"] == "scripted":
             ax.axhline(run["lap_success"], ls="--", c="grey", label=f"{label} (no training)")
             continue
@@ -108,14 +109,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--results", type=Path, default=RESULTS, help="the JSON to merge into")
     p.add_argument("--add", type=Path, default=None, help="merge this existing summary JSON")
     p.add_argument("--command", default="", help="with --add: the options it was run with")
+    p.add_argument("--label", default=None, help="the run's name in the plot")
     p.add_argument("--plot-only", action="store_true", help="only redraw the PNG")
     args = p.parse_args(argv)
     results = json.loads(args.results.read_text()) if args.results.exists() else {"runs": []}
     if args.add is not None:
-        merge(results, entry(json.loads(args.add.read_text()), args.command.split()))
+        summary = json.loads(args.add.read_text())
+        merge(results, entry(summary, args.command.split(), args.label))
     elif not args.plot_only:
         summary = _load(ROOT / "examples" / "train_racing.py").main(passthrough)
-        merge(results, entry(summary, passthrough))
+        merge(results, entry(summary, passthrough, args.label))
     args.results.parent.mkdir(parents=True, exist_ok=True)
     args.results.write_text(json.dumps(results, indent=2) + "\n")
     if results["runs"]:
