@@ -182,8 +182,10 @@ def test_rgb_array_frames_show_gates_target_and_path():
         check_env(env.unwrapped)
     assert [str(w.message) for w in caught] == []
     assert env.metadata["render_modes"] == ["rgb_array"] and env.metadata["render_fps"] == 30
-    env.reset(seed=0)
     core = env.unwrapped.core
+    # Gates 1 and 5 share the figure-eight's centre and the later one is drawn over the
+    # earlier: start at a gate of its own.
+    seed = next(s for s in range(20) if env.reset(seed=s) and core.task_state.target[0, 0] % 4 != 1)
     frame = env.render()
     assert frame.shape == (400, 400, 3) and frame.dtype == np.uint8
     target = int(core.task_state.target[0, 0])
@@ -197,7 +199,7 @@ def test_rgb_array_frames_show_gates_target_and_path():
     later = env.render()
     assert tuple(later[_pixel(5.0, 400, x, y)]) == (70, 70, 70)  # the path from the start
     assert len(env.unwrapped._renderer.path) == 31
-    env.reset(seed=1)
+    env.reset(seed=seed + 1)
     assert len(env.unwrapped._renderer.path) == 1  # a new episode starts a new path
 
 
@@ -244,21 +246,28 @@ def test_depth_variant_with_obs_with_grad_conforms():
 
 def test_a_scripted_lap_succeeds_and_a_hover_does_not():
     """Success is a completed lap (SPEC.md 7.4); ``finish_laps=1`` ends the episode there."""
-    kw = {"randomize": False, "point_mass": {"action_frame": "world"}, "autoreset": False}
+    kw = {"randomize": False, "point_mass": {"action_frame": "world"}}
     env = make_vec("pmc", num_envs=4, finish_laps=1, **kw)
     env.reset(seed=0)
+    first: dict[int, dict] = {}  # env -> statistics of its first episode
     with torch.no_grad():
         for _ in range(900):
             _, _, terminated, truncated, info = env.step(gate_controller(env.core))
-            if (terminated | truncated).all():
+            for i in torch.nonzero(terminated | truncated).flatten().tolist():
+                ep = info["episode_stats"]
+                first.setdefault(i, {k: v[i].item() for k, v in ep.items()} | {
+                    "terminated": bool(terminated[i])
+                })  # fmt: skip
+            if len(first) == 4:
                 break
-    episode = info["episode_stats"]
-    assert not terminated.any() and torch.all(truncated) and torch.all(episode["success"])
-    assert torch.all(episode["laps"] == 1) and torch.all(episode["n_passed_gates"] == 8)
-    # The episode ends on the lap's last pass: its length is the lap time.
-    torch.testing.assert_close(episode["lap_time"], episode["length"].to(episode["lap_time"]) / 30)
+    assert len(first) == 4
+    for ep in first.values():
+        assert not ep["terminated"] and ep["success"]
+        assert ep["laps"] == 1 and ep["n_passed_gates"] == 8
+        # The episode ends on the lap's last pass: its length is the lap time.
+        assert ep["lap_time"] == pytest.approx(ep["length"] / 30, rel=1e-5)
     # A hover (speed 0 toward the gate) reaches the time limit without a lap: no success.
-    env = make_vec("pmc", num_envs=4, max_episode_steps=45, **kw)
+    env = make_vec("pmc", num_envs=4, max_episode_steps=45, autoreset=False, **kw)
     env.reset(seed=0)
     with torch.no_grad():
         for _ in range(45):
