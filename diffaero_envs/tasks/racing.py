@@ -562,7 +562,7 @@ class Racing(Task):
         """Gate events, laps, termination (collision), truncation (time, bounds), both rewards."""
         prev_p = prev_state.position.detach()
         p_det = state.position.detach()
-        passed, collided, ts = self.gate_events(prev_p, p_det, task_state)
+        _, collided, ts = self.gate_events(prev_p, p_det, task_state)  # passes: in ts
         geometry = self.geometry(prev_p, state, ts)
 
         px, py, pz = p_det.unbind(-1)
