@@ -38,7 +38,7 @@ from diffaero_envs.core.validation import (
 )
 from diffaero_envs.dynamics import make_dynamics
 from diffaero_envs.dynamics.base import tree_detach, tree_map, tree_put, tree_take, tree_where
-from diffaero_envs.math.splitmix import GOLDEN, KeyedNoise, draw_keys, mix, row_axes
+from diffaero_envs.math.splitmix import KeyedNoise, episode_keys, row_streams
 from diffaero_envs.tasks.base import StepOutcome, Task
 from diffaero_envs.tasks.config import EnvConfig
 from diffaero_envs.tasks.with_imu import WithImu
@@ -201,6 +201,7 @@ class BatchedEnv:
         )
         self.generator.manual_seed(seed)
         self._seed = seed
+        self._row_streams = row_streams(seed, self.num_envs, self.device)  # reset draws
         self._nonfinite = NonFiniteReport(self.num_envs)
         # what compiled steps read while nothing is pending (same metadata: no recompile)
         self._finite_rows = None
@@ -212,7 +213,7 @@ class BatchedEnv:
             config.compile and config.check_actions and not self.task.draws_per_step
         )
         self._make_cores()
-        self._reset_rows(None)
+        self._reset_rows(None, reseeded=True)
         if self.config.compile:
             self._warm_caches()
 
@@ -237,8 +238,9 @@ class BatchedEnv:
             validate_seed(seed)
             self.generator.manual_seed(int(seed))
             self._seed = int(seed)
+            self._row_streams = row_streams(self._seed, self.num_envs, self.device)
             self.task.on_reseed()
-        obs, priv = self._reset_rows(mask)
+        obs, priv = self._reset_rows(mask, reseeded=seed is not None)
         return map_obs(Tensor.detach, self._public(obs)), {"state": priv.detach()}
 
     def step(self, action: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
@@ -325,7 +327,7 @@ class BatchedEnv:
         return self._seed
 
     # the step closures and compiled graphs that :meth:`_make_cores` builds (not picklable)
-    _BUILT = ("_evolve", "_transition", "_masked_reset", "_fused_step", "_keyed_noise")
+    _BUILT = ("_evolve", "_transition", "_masked_reset", "_fused_step", "_reset_noise")
 
     def __getstate__(self) -> dict[str, Any]:
         """Everything but the built cores: state, params, task state, counters, generator."""
@@ -334,9 +336,7 @@ class BatchedEnv:
     def __setstate__(self, state: dict[str, Any]) -> None:
         """Rebuild the cores; the unpickled env continues the same trajectory."""
         self.__dict__.update(state)
-        noise_state = self._noise_state  # _make_cores clears the compiled steps' stream
         self._make_cores()
-        self._noise_state = noise_state
         if self.config.compile:
             self._warm_caches()
 
@@ -357,30 +357,37 @@ class BatchedEnv:
         return x if self.multi_agent else map_obs(_squeeze_agent, x)
 
     def _make_cores(self) -> None:
-        """Build the pure cores: the step transition and the masked reset.
+        """Build the pure cores: the step transition, the resets and their keyed draws.
 
-        Random draws happen eagerly outside them. Eager mode resets only the finished rows
-        (:meth:`_reset_some`, one ``nonzero`` host sync) and draws their noise only;
-        ``compile=True`` fuses transition and masked reset into one compiled graph that always
-        runs the reset (no host sync, CUDA-graph friendly) and therefore draws reset noise for
-        every row at every step, so eager and compiled runs of the same seed follow different
-        random streams after the first step.
+        Reset draws are a pure function of (seed, env row, episode index) (:meth:`_reset_draws`)
+        in every mode. Eager steps reset only the finished rows (:meth:`_start_episodes`, one
+        ``nonzero`` host sync); ``compile=True`` fuses transition and reset into one compiled
+        graph (the finished rows through a ``nonzero`` in the graph, or every row under a
+        mask: :meth:`_compiled_resets_rows`). Either way a row's new episode is the same.
         """
         model, task = self.model, self.task
         randomizes = model.randomizes
-        self._keyed_noise = self._noise_state = None
         row_reset = self.config.compile and self.config.autoreset and self._compiled_resets_rows()
         if row_reset:  # the graph traces the nonzero's size (process-wide, only ever turned on)
             torch._dynamo.config.capture_dynamic_output_shape_ops = True
-        if self.config.compile:
-            # the structure of one full-batch reset draw, from draws that leave no trace
-            saved = self.generator.get_state()
-            like = self._draw_reset_noise(force_params=False)
-            axes = None  # the env axis of every draw: row resets draw some rows only
-            if row_reset:
-                axes = row_axes(*(self._draw_reset_noise(False, rows=k) for k in (2, 3)))
-            self.generator.set_state(saved)
-            self._keyed_noise = KeyedNoise(like, self.device, axes)
+        # the structure of the reset draws, from example draws of 2 and 3 rows
+        scratch = torch.Generator(device=self.device)
+        n_agents, device, dtype = self.n_agents, self.device, self.dtype
+        examples = [
+            (
+                task.episode_noise(scratch, k),
+                model.param_noise(scratch, k, n_agents, device, dtype),
+            )
+            for k in (2, 3)
+        ]
+        task.on_reseed()  # draws made ahead from the scratch generator are dropped
+        task_noise = KeyedNoise(examples[0][0], examples[1][0], device)
+        param_noise = KeyedNoise(examples[0][1], examples[1][1], device, first=task_noise.end)
+
+        def reset_noise(keys: Tensor, with_params: bool) -> tuple[Any, Tensor | None]:
+            return task_noise(keys), (param_noise(keys) if with_params else None)
+
+        self._reset_noise = reset_noise
 
         def evolve(state, params, task_state, step_count, u, render=True):
             heading = task.heading(state, task_state) if model.needs_heading else None
@@ -398,7 +405,10 @@ class BatchedEnv:
             final_state = task.privileged_state(new_state, outcome.task_state)
             return new_state, t, outcome, final_obs, final_state
 
-        def masked_reset(mask, task_noise, param_noise, state, params, task_state, counters):
+        def masked_reset(mask, streams, state, params, task_state, counters):
+            """Every row's next episode drawn, the rows of ``mask`` ``[N]`` taken (pure)."""
+            keys = episode_keys(streams, counters.episode + 1)
+            task_noise, param_noise = reset_noise(keys, randomizes)
             start, new_task_state = task.episodes_from_noise(task_noise)
             new_params = model.params_from_noise(param_noise) if randomizes else params
             new_state = model.initial_state(start, new_params)
@@ -407,7 +417,7 @@ class BatchedEnv:
             state = tree_where(mask, new_state, state)
             task_state = task.merge_reset(mask, new_task_state, task_state)
             task_state = task.after_reset(state, task_state, mask)  # e.g. first images
-            counters = counters.zeroed_where(mask)
+            counters = counters.restarted_where(mask)
             obs = task.observe(state, task_state, counters.last_action)
             priv = task.privileged_state(state, task_state)
             return state, params, task_state, counters, obs, priv
@@ -434,7 +444,7 @@ class BatchedEnv:
             if builds_rows:  # e.g. obstacles and the first image of the new rows
                 task_state = task.after_reset(state, task_state, done)
                 new_rows = (new_rows[0], None)
-            counters = counters.zeroed_where(done)
+            counters = counters.restarted_where(done)
             # row-major observations: a copy with the k rows written (the select of
             # gathered_put reads every row's slot, costly for wide rows); not the spare
             obs, priv = first_observation(
@@ -446,10 +456,9 @@ class BatchedEnv:
         autoreset, multi_agent = self.config.autoreset, self.multi_agent
         clip, with_action = self.config.clip_actions, self.config.last_action_in_obs
         obs_with_grad = self.config.obs_with_grad
-        keyed_noise = self._keyed_noise
 
         def fused_step(
-            state, params, task_state, counters, action, noise_state, bounds, normalized, check,
+            state, params, task_state, counters, action, streams, bounds, normalized, check,
             pending=None,
         ):  # fmt: skip
             """Transition and the masked reset in one graph: no host sync (``compile=True``).
@@ -457,8 +466,8 @@ class BatchedEnv:
             ``action`` is normalized (clipped and rescaled here) if ``normalized``, else
             physical; ``check`` adds its finiteness flag to the outputs, which also reads the
             previous step's non-finite rows ``pending`` ``[N]`` (:class:`NonFiniteReport`).
-            The reset draws expand from the next key of the env's splitmix64 stream
-            ``noise_state`` ``[1]``.
+            The reset draws expand from the keys of the rows' next episodes (row streams
+            ``streams`` ``[N]``, :func:`episode_keys`).
 
             Renders twice (post-step images in ``evaluate``, first images in ``after_reset``):
             one shared cast of N + k views would give the graph a dynamic batch size, which
@@ -470,8 +479,6 @@ class BatchedEnv:
                 if pending is not None:
                     finite = finite & torch.isfinite(pending.sum())
             u, a = physical_action(action, bounds, normalized, clip, with_action)
-            noise_state = noise_state + GOLDEN  # splitmix64: one key per step
-            key = mix(noise_state)
             state, t, outcome, final_obs, final_state = transition(
                 state, params, task_state, counters.step_count, u, a
             )
@@ -480,20 +487,20 @@ class BatchedEnv:
             done = outcome.terminated | outcome.truncated
             team_reward = outcome.reward.sum(-1) if multi_agent else outcome.reward[:, 0]
             episode_return = counters.episode_return + team_reward
-            counters = _Counters(t, episode_return, a)
+            counters = _Counters(t, episode_return, a, counters.episode)
             task_state = outcome.task_state
             obs, priv = final_obs, final_state
             if row_reset:
                 finished = done.nonzero().squeeze(1)  # host sync: rows-reset tasks, CPU only
                 rows = torch.cat((finished, spare_row))  # [k + 1], a dynamic size
+                keys = episode_keys(streams[rows], counters.episode[rows] + 1)
                 state, params, task_state, counters, obs, priv = reset_finished_rows(
-                    done, rows, keyed_noise(key, rows), state, params, task_state, counters,
-                    final_obs, final_state,
+                    done, rows, reset_noise(keys, randomizes), state, params, task_state,
+                    counters, final_obs, final_state,
                 )  # fmt: skip
             elif autoreset:
-                task_noise, param_noise = keyed_noise(key)
                 state, params, task_state, counters, obs, priv = masked_reset(
-                    done, task_noise, param_noise, state, params, task_state, counters
+                    done, streams, state, params, task_state, counters
                 )
             if autoreset and randomizes:
                 lo, hi = model.action_bounds(params)
@@ -508,7 +515,7 @@ class BatchedEnv:
                 outcome, loss_terms={}, reward_terms={}, task_state=None, cache=None
             )
             step = step._replace(outcome=outcome, final_obs=None, obs=None, priv=None)
-            return state, params, task_state, counters, bounds, noise_state, finite, step, public
+            return state, params, task_state, counters, bounds, finite, step, public
 
         self._evolve = evolve
         self._transition = transition
@@ -558,9 +565,9 @@ class BatchedEnv:
             "final_obs": public.final_obs,
             "_final_obs": done,
             "final_state": step.final_state,
-            "episode": episode,
-            "_episode": done,
-            "final_info": {"success": outcome.success, "episode": episode, "_episode": done},
+            "episode_stats": episode,
+            "_episode_stats": done,
+            "final_info": {"success": outcome.success},
             "_final_info": done,
             "reset_mask": done if self.config.autoreset else torch.zeros_like(done),
         }
@@ -590,7 +597,7 @@ class BatchedEnv:
         episode_return = self.counters.episode_return + team_reward
         post_ts = outcome.task_state
         self.state, self.task_state = post, post_ts
-        self.counters = _Counters(t, episode_return, a_obs)
+        self.counters = _Counters(t, episode_return, a_obs, self.counters.episode)
         rows = None
         if self.config.autoreset:
             rows = done.nonzero().squeeze(1)  # host sync: reset work for these rows only
@@ -620,18 +627,18 @@ class BatchedEnv:
         pending = self._nonfinite.pending
         pending = self._finite_rows if pending is None else pending
         out = self._fused_step(
-            self.state, self.params, self.task_state, self.counters, action, self._noise_state,
+            self.state, self.params, self.task_state, self.counters, action, self._row_streams,
             (self.action_low, self.action_scale), normalized, check, pending,
         )  # fmt: skip
-        if check and not bool(out[6]):  # host sync: the finiteness check
+        if check and not bool(out[5]):  # host sync: the finiteness check
             rows = non_finite_rows(action)
             if rows:  # outputs discarded
                 raise non_finite_action(rows, self._action_shape(), self.dtype)
             self._nonfinite.report(non_finite_rows(pending))
-        self.state, self.params, self.task_state, self.counters, bounds, self._noise_state = out[:6]
+        self.state, self.params, self.task_state, self.counters, bounds = out[:5]
         self.action_low, self.action_scale = bounds
-        self._nonfinite.note(out[7].probe)
-        return out[7], out[8]
+        self._nonfinite.note(out[6].probe)
+        return out[6], out[7]
 
     def _warm_caches(self) -> None:
         """Run one eager transition (result discarded) before tracing.
@@ -646,50 +653,34 @@ class BatchedEnv:
                 self.state, self.params, self.task_state, self.counters.step_count, hover, last
             )
 
-    def _draw_reset_noise(
-        self, force_params: bool, rows: int | None = None
-    ) -> tuple[Tensor, Tensor | None]:
-        """Random draws for a reset of ``rows`` rows (default: every row).
-
-        Parameters are drawn only if they vary (or ``force_params``).
-        """
-        n, a = self.num_envs if rows is None else rows, self.n_agents
-        task_noise = self.task.episode_noise(self.generator, n)
-        param_noise = None  # constant parameters need no draw
-        if force_params or self.model.randomizes:
-            param_noise = self.model.param_noise(self.generator, n, a, self.device, self.dtype)
-        return task_noise, param_noise
-
-    def _reset_rows(self, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+    def _reset_rows(self, mask: Tensor | None, reseeded: bool = False) -> tuple[Tensor, Tensor]:
         """Re-sample the episodes of ``mask`` rows (all rows when ``None``) with fresh state.
 
-        Returns the new observation ``[N, A, D]`` and privileged state ``[N, S]``.
+        Every row's episode index advances, except after a new seed (``reseeded``) or at
+        construction, where the episodes start from index 0. Returns the new observation
+        ``[N, A, D]`` and privileged state ``[N, S]``.
         """
         n, a = self.num_envs, self.n_agents
         if mask is not None and not self.config.compile:
             return self._reset_some(mask, mask.nonzero().squeeze(1))  # host sync
-        task_noise, param_noise = self._draw_reset_noise(force_params=mask is None)
         if mask is None:  # first reset, or reset() of every env: no old state to merge with
+            counters = _Counters.zeros(
+                n, a, self.action_dim, self.device, self.dtype, self.config.last_action_in_obs
+            )
+            if not reseeded:
+                counters = dataclasses.replace(counters, episode=self.counters.episode + 1)
+            keys = episode_keys(self._row_streams, counters.episode)
+            task_noise, param_noise = self._reset_noise(keys, with_params=True)
             start, self.task_state = self.task.episodes_from_noise(task_noise)
             self.params = self.model.params_from_noise(param_noise)
             self.state = self.model.initial_state(start, self.params)
             self.task_state = self.task.after_reset(self.state, self.task_state, None)
-            self.counters = _Counters.zeros(
-                n, a, self.action_dim, self.device, self.dtype, self.config.last_action_in_obs
-            )
+            self.counters = counters
             obs = self.task.observe(self.state, self.task_state, self.counters.last_action)
             priv = self.task.privileged_state(self.state, self.task_state)
-            if self._keyed_noise is not None:  # the compiled steps' stream starts after the reset
-                self._noise_state = draw_keys(self.generator, 1, self.device)
         else:
             self.state, self.params, self.task_state, self.counters, obs, priv = self._masked_reset(
-                mask,
-                task_noise,
-                param_noise,
-                self.state,
-                self.params,
-                self.task_state,
-                self.counters,
+                mask, self._row_streams, self.state, self.params, self.task_state, self.counters
             )
         if mask is None or self.model.randomizes:
             self._update_action_bounds()
@@ -719,7 +710,8 @@ class BatchedEnv:
         first images wait for :meth:`Task.render_images`. Returns the k rows' dynamics state
         and task state (``None`` where the task completes its rows in ``after_reset``).
         """
-        noise = self._draw_reset_noise(force_params=False, rows=rows.shape[0])
+        keys = episode_keys(self._row_streams[rows], self.counters.episode[rows] + 1)
+        noise = self._reset_noise(keys, with_params=self.model.randomizes)
         self.state, self.params, task_state, new_rows = start_rows(
             self.task, self.model, rows, noise, self.state, self.params, self.task_state
         )
@@ -730,7 +722,7 @@ class BatchedEnv:
                 task_state = self.task.after_reset(self.state, task_state, mask, render=False)
             new_rows = (new_rows[0], None)  # completed in the batch: gathered when observed
         self.task_state = task_state
-        self.counters = self.counters.zeroed_where(mask)
+        self.counters = self.counters.restarted_where(mask)
         if self.model.randomizes:
             self._update_action_bounds()
         return new_rows
@@ -757,38 +749,38 @@ class BatchedEnv:
             "counters": copy(self.counters),
             "generator": self.generator.get_state().clone(),
         }
-        if self._noise_state is not None:  # compiled steps' splitmix64 stream
-            snap["noise_state"] = self._noise_state.clone()
         return snap
 
 
 @dataclasses.dataclass(frozen=True)
 class _Counters:
-    """Per-env bookkeeping that resets with the episode."""
+    """Per-env bookkeeping of the current episode."""
 
     step_count: Tensor  # [N] long, steps taken in the current episode
     episode_return: Tensor  # [N], sum of (team) rewards in the current episode
     last_action: Tensor | None  # [N, A, act_dim] normalized, zero after reset; None if unused
+    episode: Tensor  # [N] long, index of the current episode since the last seed (reset draws)
 
     @staticmethod
     def zeros(
         n: int, a: int, act_dim: int, device: torch.device, dtype: torch.dtype, with_action: bool
     ) -> _Counters:
-        """Counters of fresh episodes."""
+        """Counters of first episodes."""
         last = torch.zeros(n, a, act_dim, dtype=dtype, device=device) if with_action else None
-        return _Counters(
-            torch.zeros(n, dtype=torch.long, device=device),
-            torch.zeros(n, dtype=dtype, device=device),
-            last,
-        )
+        step_count = torch.zeros(n, dtype=torch.long, device=device)
+        episode = torch.zeros(n, dtype=torch.long, device=device)
+        return _Counters(step_count, torch.zeros(n, dtype=dtype, device=device), last, episode)
 
-    def zeroed_where(self, mask: Tensor) -> _Counters:
-        """These counters with the rows of ``mask`` ``[N]`` zeroed (fresh episodes)."""
+    def restarted_where(self, mask: Tensor) -> _Counters:
+        """These counters with the rows of ``mask`` ``[N]`` at the start of their next episode."""
         last = self.last_action
         if last is not None:
             last = last.masked_fill(mask.view(-1, *([1] * (last.dim() - 1))), 0.0)
         return _Counters(
-            self.step_count.masked_fill(mask, 0), self.episode_return.masked_fill(mask, 0.0), last
+            self.step_count.masked_fill(mask, 0),
+            self.episode_return.masked_fill(mask, 0.0),
+            last,
+            self.episode + mask,
         )
 
 

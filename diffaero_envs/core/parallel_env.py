@@ -19,7 +19,6 @@ from torch import Tensor
 from diffaero_envs.config import build_config, validate_seed
 from diffaero_envs.core.batched_env import BatchedEnv
 from diffaero_envs.core.spaces import agent_action_space, agent_observation_space
-from diffaero_envs.core.vector_env import rename_episode_stats
 from diffaero_envs.tasks.base import Task
 
 # info keys that describe the whole world; the batched view shares them between agents
@@ -299,7 +298,6 @@ class DiffAeroParallelEnv(ParallelEnv):
     def _batched_out(self, obs: Tensor, reward: Tensor, term: Tensor, trunc: Tensor, info: dict):
         """Per-agent views of the batched step (tensors with a leading env axis)."""
         agents = self.possible_agents
-        rename_episode_stats(info)  # the vector env's names (no clash with Gymnasium's)
         shared = {k: info[k] for k in _SHARED_INFO}
         final_obs = _per_agent(info["final_obs"])
         diff = info["diff_reward"].unbind(1)

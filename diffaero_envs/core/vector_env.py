@@ -169,9 +169,8 @@ class DiffAeroVectorEnv(VectorEnv):
         return out
 
     def _finish_step(self, out: tuple[Any, Tensor, Tensor, Tensor, dict]) -> tuple:
-        """The core's step as this face returns it (info keys renamed, NEXT_STEP resets)."""
+        """The core's step as this face returns it (NEXT_STEP: resets the step after a finish)."""
         obs, reward, terminated, truncated, info = out
-        rename_episode_stats(info)
         if self.autoreset_mode is not AutoresetMode.NEXT_STEP:
             return obs, reward, terminated, truncated, info
         # The returned obs of a finished row is its terminal one, so the same-step keys would
@@ -296,22 +295,6 @@ def reject_frameskip(kwargs: dict[str, Any]) -> None:
             "skip (set the control period with dt); TorchRL's GymEnv(frame_skip=k) repeats "
             "actions in its wrapper"
         )
-
-
-def rename_episode_stats(info: dict) -> None:
-    """The core's ``episode`` / ``_episode`` keys as ``episode_stats`` / ``_episode_stats``.
-
-    Gymnasium's ``RecordEpisodeStatistics`` refuses an info that has ``episode`` already. The
-    statistics stay at the top level only: ``final_info`` keeps ``success``, as a nested dict
-    there breaks readers that iterate ``final_info`` per env (TorchRL's ``GymWrapper``).
-    No-op for an info without them (a core that already uses the new names).
-    """
-    if "episode" in info:
-        info["episode_stats"] = info.pop("episode")
-        info["_episode_stats"] = info.pop("_episode")
-    final = info.get("final_info")
-    if isinstance(final, dict) and ("episode" in final or "episode_stats" in final):
-        info["final_info"] = {k: v for k, v in final.items() if "episode" not in k}
 
 
 def _rows(mask: Tensor, value: Tensor) -> Tensor:

@@ -1,11 +1,11 @@
 """splitmix64 on int64 tensors: counter-based random numbers that compiled code can compute.
 
 A generator call is a host-side op that ``torch.compile`` cannot trace with a user generator,
-and on the CPU it is a sequential Mersenne Twister pass over every value, a noticeable part of
-a compiled step at large batches. splitmix64 (Steele, Lea and Flood, "Fast splittable
-pseudorandom number generators", OOPSLA 2014) is a pure function of a seed and a counter, so a
-whole batch of draws is a handful of fused integer ops: the compiled step takes one drawn key
-and expands every reset draw from it inside its graph.
+and a generator's stream depends on which rows happened to draw before. splitmix64 (Steele,
+Lea and Flood, "Fast splittable pseudorandom number generators", OOPSLA 2014) is a pure
+function of a seed and a counter: every reset draw of an env row is expanded from the key of
+(seed, row, episode) (:func:`row_streams`, :func:`episode_keys`, :class:`KeyedNoise`), the same
+in eager and compiled steps, a handful of fused integer ops.
 """
 
 from __future__ import annotations
@@ -59,68 +59,80 @@ def draw_keys(generator: torch.Generator, n: int, device: torch.device) -> Tenso
     return torch.randint(0, 1 << KEY_BITS, (n,), generator=generator, device=device)
 
 
-class NoiseSpec(NamedTuple):
-    """Shape, dtype and splitmix64 stream of one keyed draw (see :class:`KeyedNoise`)."""
+def row_streams(seed: int, num_rows: int, device: torch.device) -> Tensor:
+    """The splitmix64 stream state ``[num_rows]`` (int64) of every env row under ``seed``.
 
-    shape: tuple[int, ...]
+    Row ``r``'s stream is the ``r``-th output of splitmix64 seeded with the mixed seed: rows are
+    independent, and a row's stream does not depend on how many rows the env has.
+    """
+    base = mix(torch.tensor([seed % (1 << 63)], dtype=torch.int64, device=device))
+    return mix(base + stream_offsets(0, num_rows, device))
+
+
+def episode_keys(streams: Tensor, episode: Tensor) -> Tensor:
+    """The keys ``[k]`` of episode ``episode`` ``[k]`` (long) of the rows with ``streams`` ``[k]``.
+
+    The ``episode``-th output of each row's stream: a pure function of (seed, row, episode),
+    so a row's episodes are the same whichever rows reset with it and however the step runs.
+    """
+    return mix(streams + (episode + 1) * GOLDEN)
+
+
+class NoiseSpec(NamedTuple):
+    """Shape, dtype and per-row stream offsets of one keyed draw (see :class:`KeyedNoise`)."""
+
     dtype: torch.dtype
-    offsets: Tensor  # [*shape] int64 stream increments, a constant
-    row_axis: int | None  # the env axis (for draws of some rows only), if known
+    offsets: Tensor  # int64 stream increments, the draw's shape with its env axis of size 1
+    row_axis: int  # the env axis
 
 
 class KeyedNoise:
-    """Expands one key into draws with the structure of an eager draw (``compile=True``).
+    """Reset draws of some rows, each row expanded from its own key.
 
-    ``like`` is an example draw: a tensor, ``None`` or a tuple of those (nested). Float tensors
-    become uniforms in (0, 1), int64 tensors uniform 62-bit keys, as the eager draws are; every
-    value has its own position in one splitmix64 stream of the key, so the draws of one key are
-    independent, and equal keys give equal draws.
-
-    ``row_axes`` (a tree like ``like`` of ints, see :func:`row_axes`) names the env axis of
-    every draw: a call with ``rows`` then returns just those rows of the full draw.
+    ``two`` and ``three`` are example draws of 2 and 3 rows (a tensor, ``None`` or a tuple of
+    those, nested); the one axis whose size differs is each draw's env axis (:func:`row_axes`).
+    A call with keys ``[k]`` returns draws of the same structure for k rows: float tensors
+    become uniforms in (0, 1), int64 tensors uniform 62-bit keys, as the example draws are.
+    Every value of a row has its own position in that row's key's splitmix64 stream, so the
+    draws of one key are independent and equal keys give equal rows.
     """
 
-    def __init__(self, like: object, device: torch.device, row_axes: object = None) -> None:
-        self._next = 0
+    def __init__(self, two: object, three: object, device: torch.device, first: int = 0) -> None:
+        self._next = first  # the first stream position (another KeyedNoise of the keys: after it)
         self._device = device
-        self._specs = self._spec_tree(like, row_axes)
+        self._specs = self._spec_tree(two, row_axes(two, three))
+        self.end = self._next  # one past the last stream position used
 
-    def _spec_tree(self, like: object, axes: object) -> object:
+    def _spec_tree(self, like: object, axis: object) -> object:
         if like is None:
             return None
         if isinstance(like, tuple):
-            axes = (None,) * len(like) if axes is None else axes
-            return tuple(self._spec_tree(x, a) for x, a in zip(like, axes, strict=True))
+            return tuple(self._spec_tree(x, a) for x, a in zip(like, axis, strict=True))
         if not isinstance(like, Tensor) or like.dtype not in (
             torch.float32,
             torch.float64,
             torch.int64,
         ):
             raise TypeError(f"keyed draws are float32/float64/int64 tensors, got {like!r}")
-        count = math.prod(like.shape)
-        offsets = stream_offsets(self._next, count, self._device).view(like.shape)
-        spec = NoiseSpec(tuple(like.shape), like.dtype, offsets, axes)
+        shape = list(like.shape)
+        shape[axis] = 1  # one row's draws
+        count = math.prod(shape)
+        offsets = stream_offsets(self._next, count, self._device).view(shape)
         self._next += count
-        return spec
+        return NoiseSpec(like.dtype, offsets, axis)
 
-    def __call__(self, key: Tensor, rows: Tensor | None = None) -> object:
-        """The draws of ``key`` ``[1]`` (int64): same structure, shapes and dtypes as ``like``.
+    def __call__(self, keys: Tensor) -> object:
+        """The draws of ``keys.shape[0]`` rows, row ``i`` from ``keys[i]`` (int64)."""
+        return self._expand(keys, self._specs)
 
-        With ``rows`` ``[k]`` (env indices; needs ``row_axes``): those rows of the full draws.
-        """
-        return self._expand(key, self._specs, rows)
-
-    def _expand(self, key: Tensor, spec: object, rows: Tensor | None) -> object:
+    def _expand(self, keys: Tensor, spec: object) -> object:
         if spec is None:
             return None
         if isinstance(spec, tuple) and not isinstance(spec, NoiseSpec):
-            return tuple(self._expand(key, s, rows) for s in spec)
-        offsets = spec.offsets
-        if rows is not None:
-            if spec.row_axis is None:
-                raise ValueError("KeyedNoise: draws of some rows need row_axes")
-            offsets = offsets.index_select(spec.row_axis, rows)
-        z = mix(key + offsets)
+            return tuple(self._expand(keys, s) for s in spec)
+        shape = [1] * spec.offsets.dim()
+        shape[spec.row_axis] = -1
+        z = mix(keys.view(shape) + spec.offsets)
         if spec.dtype == torch.int64:
             return z & ((1 << KEY_BITS) - 1)
         return bits_to_uniform(z, spec.dtype)

@@ -292,10 +292,14 @@ def test_multi_agent_rgb_array_frames_show_the_teammates(env_id):
 
     venv = gym.make_vec(env_id, num_envs=2, n_agents=4, render_mode="rgb_array")
     venv.reset(seed=0)
+    core = venv.unwrapped.core
+    near = core.state.position.clone()
+    offsets = torch.tensor([[0.6, 0.0, 0.0], [0.0, 0.6, 0.0], [0.0, 0.0, 0.6]])
+    near[:, 1:] = near[:, :1] + offsets  # teammates beside agent 0, which the camera follows
+    core.state = dataclasses.replace(core.state, position=near)
     frames = venv.render()
     assert len(frames) == 2 and all(f.shape == (144, 192, 3) for f in frames)
-    core = venv.unwrapped.core
-    far = core.state.position.clone()
+    far = near.clone()
     far[:, 1:] += 1e3  # teammates far out of sight: no blue left
     with_mates = frames[0]
     core.state = dataclasses.replace(core.state, position=far)

@@ -235,15 +235,13 @@ def test_partial_reset_rebuilds_only_the_reset_rows_like_a_full_rebuild():
 
 
 @pytest.mark.parametrize("env_id", [OA, "DiffAero/MultiAgentObstacleAvoidance-v0"])
-def test_episode_blocks_serve_every_reset_and_restart_with_the_seed(env_id):
-    """Eager resets take their episode keys from blocks built in one batch (EpisodeBlock):
-    every row's target and scene must be those of its own key, across block refills, and
-    ``reset(seed)`` must drop the keys drawn ahead (equal seeds, equal rollouts)."""
+def test_every_reset_builds_the_episode_of_its_key_and_restarts_with_the_seed(env_id):
+    """Every reset row's target and scene are those of its own episode key, and ``reset(seed)``
+    restarts the episodes (equal seeds, equal rollouts)."""
     multi = env_id != OA
     kw = {"n_agents": 2, "camera": {"height": 4, "width": 6}} if multi else {}
     env = make(env_id, n=4, seed=7, max_episode_steps=3, **kw).unwrapped
     core = env.core
-    core.task.block_size = 6  # small blocks: a refill every one or two resets
     spec = core.task.spec
     shape = core._action_shape()
 
@@ -270,8 +268,8 @@ def test_episode_blocks_serve_every_reset_and_restart_with_the_seed(env_id):
                 assert torch.equal(target, ts.target)
                 assert torch.equal(scene.box_center, ts.scene.box_center)
                 assert torch.equal(scene.sphere_radius, ts.scene.sphere_radius)
-                # New episodes' geometry (from the block's start geometry) is that of the
-                # drones where they are: a fresh distance query of the reset rows.
+                # New episodes' geometry is that of the drones where they are: a fresh
+                # distance query of the reset rows.
                 new = term | trunc
                 nearest, dist = core.task.geometry(ts.scene, core.state.position)
                 assert torch.equal(ts.nearest[new], nearest[new])
@@ -281,17 +279,18 @@ def test_episode_blocks_serve_every_reset_and_restart_with_the_seed(env_id):
 
     a, b = rollout(), rollout()
     assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
-    assert len({int(k) for k in torch.cat(a[2::3])}) > 6  # several blocks were used
+    assert len({int(k) for k in torch.cat(a[2::3])}) > 6  # every episode has its own key
     assert reset_rows > 6
 
 
-def test_the_first_reset_after_a_seed_draws_its_keys_directly():
-    """A block starts with the request's own keys (then the keys drawn ahead), so the episodes
-    after ``reset(seed)`` are those of a direct draw, as the compiled path (no blocks) makes."""
-    env = make(n=5, seed=3).unwrapped
-    env.reset(seed=11)
-    direct = torch.randint(0, 1 << 62, (5,), generator=torch.Generator().manual_seed(11))
-    assert torch.equal(env.core.task_state.pending, direct)
+def test_episode_keys_depend_on_seed_row_and_episode_only():
+    """A row's episodes are the same in a batch of 3 or of 5 envs (counter-based draws)."""
+    five, three = make(n=5, seed=3).unwrapped, make(n=3, seed=3).unwrapped
+    five.reset(seed=11)
+    three.reset(seed=11)
+    assert torch.equal(five.core.task_state.pending[:3], three.core.task_state.pending)
+    three.reset()  # the next episode of every row: other keys
+    assert not torch.equal(five.core.task_state.pending[:3], three.core.task_state.pending)
 
 
 def test_seeding_is_deterministic():

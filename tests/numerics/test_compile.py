@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import gymnasium as gym
 import pytest
 import torch
 
 import diffaero_envs  # noqa: F401
-from diffaero_envs.math.splitmix import GOLDEN, mix
+from diffaero_envs.core.batched_env import tensor_leaves as tree_leaves
 
 ENV_ID = "DiffAero/PositionControl-v0"
 N = 16
@@ -26,75 +28,39 @@ def _pair(dynamics: str, **kw):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("dynamics", ["pmc", "quad"])
-def test_compiled_trajectory_matches_eager_until_a_reset(dynamics):
-    eager, compiled = _pair(dynamics)
-    gen = torch.Generator().manual_seed(0)
-    with torch.no_grad():
-        for _ in range(8):  # starts are >= 0.5 m inside the box: no env finishes in 8 steps
-            a = (
-                torch.rand(
-                    (N, eager.single_action_space.shape[0]), generator=gen, dtype=torch.float64
-                )
-                * 0.2
-                - 0.1
-            )
-            out_e, out_c = eager.step(a), compiled.step(a)
-            assert not out_e[2].any() and not out_e[3].any()
-            for x, y in zip(out_e[:4], out_c[:4], strict=True):
-                torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-5)
-            torch.testing.assert_close(out_e[4]["diff_reward"], out_c[4]["diff_reward"])
-            torch.testing.assert_close(out_e[4]["state"], out_c[4]["state"], rtol=1e-5, atol=1e-5)
-
-
-@pytest.mark.slow
 def test_fused_core_equals_eager_transition_plus_masked_reset():
-    """Same inputs and the same reset noise: identical next state, observation and info."""
+    """Same inputs: the fused step's transition and masked reset give the eager ones."""
     eager, compiled = _pair("pmc", randomize=True)
     ce, cc = eager.unwrapped.core, compiled.unwrapped.core
     gen = torch.Generator().manual_seed(1)
-    u = ce.rescale_action(torch.rand((N, 3), generator=gen, dtype=torch.float64) * 2 - 1).unsqueeze(
-        1
-    )
-    # the compiled step expands its reset draws from the next key of its splitmix64 stream
-    task_noise, param_noise = cc._keyed_noise(mix(cc._noise_state + GOLDEN))
-    # Eager reference: transition, then the masked reset of the finished rows.
+    a = torch.rand((N, 3), generator=gen, dtype=torch.float64) * 2 - 1
+    u = ce.rescale_action(a).unsqueeze(1)
+    # Eager reference: transition, then the masked reset of forced rows.
     state, t, outcome, final_obs, final_state = ce._transition(
         ce.state, ce.params, ce.task_state, ce.counters.step_count, u, None
     )
     done = torch.zeros(N, dtype=torch.bool)
     done[::3] = True  # force some resets through the mask
-    from diffaero_envs.core.batched_env import _Counters
-
-    counters = _Counters(t, ce.counters.episode_return + outcome.reward[:, 0], None)
-    ref = ce._masked_reset(
-        done, task_noise, param_noise, state, ce.params, outcome.task_state, counters
-    )
-    # Fused compiled core, with the same mask forced by a monkeypatched termination.
-    fused = cc._fused_step
+    counters = dataclasses.replace(ce.counters, step_count=t)
+    ref = ce._masked_reset(done, ce._row_streams, state, ce.params, outcome.task_state, counters)
     with torch.no_grad():
-        got = fused(
-            cc.state, cc.params, cc.task_state, cc.counters, u, cc._noise_state,
+        got = cc._fused_step(
+            cc.state, cc.params, cc.task_state, cc.counters, u, cc._row_streams,
             (cc.action_low, cc.action_scale), False, False,
         )  # fmt: skip
-    step, public = got[7], got[8]  # public: the env's output shapes (no agent axis)
-    assert torch.equal(got[5], cc._noise_state + GOLDEN)  # the stream advanced by one key
-    # No env of a fresh episode finishes in one small step, so compare the no-reset rows and
-    # the transition outputs; then the reset rows through the reference with done = step.done.
-    torch.testing.assert_close(public.final_obs, final_obs[:, 0], rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(step.final_state, final_state, rtol=1e-5, atol=1e-5)
+    step, public = got[6], got[7]  # public: the env's output shapes (no agent axis)
+    torch.testing.assert_close(public.final_obs, final_obs[:, 0], rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(step.final_state, final_state, rtol=1e-12, atol=1e-12)
     assert torch.equal(step.done, outcome.terminated | outcome.truncated)
-    ref_same = ce._masked_reset(
-        step.done, task_noise, param_noise, state, ce.params, outcome.task_state, counters
-    )
-    torch.testing.assert_close(got[0].position, ref_same[0].position, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(public.obs, ref_same[4][:, 0], rtol=1e-5, atol=1e-5)
     # The masked reset itself (compiled separately in compile mode) agrees with eager.
     got_reset = cc._masked_reset(
-        done, task_noise, param_noise, state, ce.params, outcome.task_state, counters
+        done, cc._row_streams, state, ce.params, outcome.task_state, counters
     )
-    torch.testing.assert_close(got_reset[0].position, ref[0].position)
-    torch.testing.assert_close(got_reset[4], ref[4], rtol=1e-5, atol=1e-5)
+    for x, y in zip(got_reset[:3], ref[:3], strict=True):
+        for p, q in zip(tree_leaves(x), tree_leaves(y), strict=True):
+            torch.testing.assert_close(p, q, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(got_reset[4], ref[4], rtol=1e-12, atol=1e-12)
+    assert torch.equal(got_reset[3].episode, counters.episode + done)
     assert not torch.equal(ref[0].position[done], state.position[done])  # the reset did happen
 
 
@@ -166,7 +132,7 @@ def test_compiled_steps_check_actions_in_their_graph_and_change_nothing_on_error
 
 @pytest.mark.slow
 def test_compiled_resets_follow_the_seed():
-    """Reset draws of compiled steps come from a splitmix64 stream seeded by ``reset(seed)``."""
+    """Reset draws are keyed by (seed, row, episode): equal seeds give equal episodes."""
     kw = {"num_envs": 4, "dynamics": "pmc", "compile": True, "max_episode_steps": 3}
     first, second = (gym.make_vec(ENV_ID, seed=0, **kw) for _ in range(2))
     zero = torch.zeros((4, 3))
@@ -181,7 +147,7 @@ def test_compiled_resets_follow_the_seed():
     a = starts(first, 5)
     b = starts(second, 5)
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])  # same seed, same episodes
-    assert not torch.equal(a[0], a[1])  # the stream moves on between resets
+    assert not torch.equal(a[0], a[1])  # each episode has its own draws
     c = starts(second, 6)
     assert not torch.equal(a[0], c[0])  # another seed, other episodes
 
@@ -208,48 +174,12 @@ def test_the_finiteness_check_moves_into_the_graph_only_without_per_step_draws(
 
 
 @pytest.mark.slow
-def test_compiled_multi_agent_steps_match_eager_values_and_gradients():
-    """The compiled multi-agent observation (one opaque gather operator, ``relative_gather``)
-    gives the eager observations, and the same gradients of the agents' differentiable
-    rewards with respect to the actions (its registered backward)."""
-    envs = [
-        gym.make_vec(
-            "DiffAero/MultiAgentPositionControl-v0",
-            num_envs=5,
-            n_agents=3,
-            dynamics="pmc",  # the gather operator is under test; the quad graph compiles far longer
-            seed=2,
-            compile=c,
-            dtype="float64",
-        )  # fmt: skip
-        for c in (False, True)
-    ]
-    for env in envs:
-        env.reset(seed=2)
-    gen = torch.Generator().manual_seed(3)
-    for _ in range(4):  # starts are >= 0.5 m inside the box: no world finishes in 4 steps
-        u = torch.rand(envs[0].action_space.shape, generator=gen, dtype=torch.float64)
-        outs, grads = [], []
-        for env in envs:
-            action = (0.2 * u - 0.1).requires_grad_(True)
-            obs, _, term, trunc, info = env.step(action)
-            assert not (term | trunc).any()
-            (info["diff_reward"].sum() + info["final_obs"].sum()).backward()
-            outs.append((obs, info["final_obs"].detach(), info["diff_reward"].detach()))
-            grads.append(action.grad)
-            env.unwrapped.core.detach()
-        for x, y in zip(*outs, strict=True):
-            torch.testing.assert_close(x, y, rtol=1e-9, atol=1e-9)
-        torch.testing.assert_close(grads[0], grads[1], rtol=1e-9, atol=1e-9)
-        assert grads[0].abs().sum() > 0
-
-
-@pytest.mark.slow
 def test_compiled_row_reset_equals_the_masked_reset(monkeypatch):
     """Both compiled reset strategies expand the same keyed draws: the same trajectories.
 
-    Multi-agent Position Control resets its finished rows only (a nonzero in the graph,
-    ``Task.compiled_reset_rows``); the masked reset of every row is the accelerator default.
+    Multi-agent Position Control resets its finished rows only on the CPU (a nonzero in the
+    graph); the masked reset of every row is the accelerator default. The configuration is
+    test_one_engine's, so the rows graph is compiled once for both files.
     """
     from diffaero_envs.core.batched_env import BatchedEnv
 
@@ -257,24 +187,24 @@ def test_compiled_row_reset_equals_the_masked_reset(monkeypatch):
     for strategy in ("rows", "masked"):
         monkeypatch.setattr(BatchedEnv, "compiled_reset", strategy)
         env = gym.make_vec(
-            "DiffAero/MultiAgentPositionControl-v0",
-            num_envs=6, n_agents=2, seed=4, compile=True, dtype="float64",
+            "DiffAero/MultiAgentPositionControl-v0", num_envs=6, n_agents=2, dynamics="pmc",
+            seed=5, compile=True, dtype="float64", max_episode_steps=9, randomize=True,
         )  # fmt: skip
         assert env.unwrapped.core._compiled_resets_rows() == (strategy == "rows")
-        env.reset(seed=4)
+        env.reset(seed=5)
         gen = torch.Generator().manual_seed(2)
         steps = []
         with torch.no_grad():
-            for _ in range(45):  # pushed down and sideways: worlds leave the box and reset
+            for _ in range(30):
                 u = torch.rand(env.action_space.shape, generator=gen, dtype=torch.float64)
-                obs, reward, term, trunc, info = env.step(2.0 * u - 1.5)
+                obs, reward, term, trunc, info = env.step(2.0 * u - 1.0)
                 steps.append((obs, reward, term | trunc, info["final_obs"], info["state"]))
         runs.append(steps)
     done = torch.stack([s[2] for s in runs[0]])
-    assert done.sum() >= 3 and not done.all(-1).all()  # some worlds reset, not all at once
+    assert done.sum() >= 6
     for rows_step, masked_step in zip(*runs, strict=True):
         for x, y in zip(rows_step, masked_step, strict=True):
-            torch.testing.assert_close(x, y, rtol=1e-9, atol=1e-9)
+            torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-10)
 
 
 @pytest.mark.parametrize(

@@ -111,14 +111,10 @@ ALLOWED: dict[tuple[str, str, str], tuple[int | None, str]] = {
     # Config-time integers of frozen dataclasses (Python bools and ints, no tensor).
     ("scene/obstacles.py", "SceneSpec.n_obstacles", "int()"): (1, "config arithmetic"),
     ("sensors/imu.py", "ImuConfig.draws_per_step", "int()"): (2, "config arithmetic"),
-    # Episode blocks (eager Obstacle Avoidance): the block refill test compares Python ints
-    # (cursor, block size); a reset's keys are checked against the latest hand-out with
-    # torch.equal (ObstacleAvoidance._handed_out, not an if: eager reset path only, next to
-    # its nonzero; compiled steps skip blocks).
-    ("tasks/obstacle_avoidance.py", "ObstacleAvoidance.episode_noise", "if-tensor"): (
-        1,
-        "Python ints: cursor + k > block size",
-    ),
+    ("tasks/obstacle_avoidance.py", "SceneConfig.spec", "float()"): (2, "config arithmetic"),
+    # NEXT_STEP autoreset (opt-in): whether any row waits for its reset, read once per step.
+    ("core/vector_env.py", "DiffAeroVectorEnv._finish_step", "bool()"): (1, "NEXT_STEP only"),
+    ("core/vector_env.py", "DiffAeroVectorEnv._finish_step", "if-tensor"): (1, "NEXT_STEP only"),
 }
 
 

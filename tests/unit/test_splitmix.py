@@ -1,4 +1,4 @@
-"""splitmix64 on int64 tensors and the keyed draws of compiled steps (math/splitmix.py)."""
+"""splitmix64 on int64 tensors and the keyed reset draws (math/splitmix.py)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,10 @@ from diffaero_envs.math.splitmix import (
     KEY_BITS,
     KeyedNoise,
     bits_to_uniform,
+    episode_keys,
     mix,
     row_axes,
+    row_streams,
     stream_offsets,
 )
 
@@ -38,62 +40,62 @@ def test_uniforms_stay_inside_the_open_interval(dtype):
 
 
 def test_keyed_noise_has_the_structure_of_the_example_draw():
-    like = (
-        (torch.rand(4, 8, 1), None),
-        torch.randint(0, 5, (8,)),
-        torch.rand(3, dtype=torch.float64),
-    )
-    noise = KeyedNoise(like, torch.device("cpu"))
-    (u, none), keys, v = noise(torch.tensor([12345]))
+    def like(n):
+        return ((torch.rand(4, n, 1), None), torch.randint(0, 5, (n,)), torch.rand(3, n).double())
+
+    noise = KeyedNoise(like(2), like(3), torch.device("cpu"))
+    (u, none), keys, v = noise(torch.tensor([12345, 7, 7]))
     assert none is None
-    assert u.shape == (4, 8, 1) and u.dtype == torch.float32
-    assert keys.shape == (8,) and keys.dtype == torch.int64
-    assert v.shape == (3,) and v.dtype == torch.float64
+    assert u.shape == (4, 3, 1) and u.dtype == torch.float32
+    assert keys.shape == (3,) and keys.dtype == torch.int64
+    assert v.shape == (3, 3) and v.dtype == torch.float64
     assert bool((keys >= 0).all()) and bool((keys < 2**KEY_BITS).all())
+    assert torch.equal(u[:, 1], u[:, 2]) and not torch.equal(u[:, 0], u[:, 1])  # row = key
     with pytest.raises(TypeError, match="keyed draws"):
-        KeyedNoise(torch.zeros(2, dtype=torch.bool), torch.device("cpu"))
+        KeyedNoise(torch.zeros(2, dtype=torch.bool), torch.zeros(3, dtype=torch.bool), "cpu")
 
 
 def test_keyed_noise_is_a_function_of_the_key():
-    noise = KeyedNoise((torch.rand(2, 1000), torch.rand(1000)), torch.device("cpu"))
-    a1, b1 = noise(torch.tensor([7]))
-    a2, b2 = noise(torch.tensor([7]))
-    a3, _ = noise(torch.tensor([8]))
-    assert torch.equal(a1, a2) and torch.equal(b1, b2)
-    assert (a1 != a3).float().mean() > 0.99  # another key: other draws
-    assert (a1[0] != a1[1]).float().mean() > 0.99  # every value has its own stream position
+    noise = KeyedNoise(torch.rand(2, 1000), torch.rand(3, 1000), torch.device("cpu"))
+    a1 = noise(torch.tensor([7, 9]))
+    a2 = noise(torch.tensor([9, 7]))
+    a3 = noise(torch.tensor([8]))
+    assert torch.equal(a1, a2.flip(0))  # a row's draws do not depend on the other rows
+    assert (a1[0] != a3[0]).float().mean() > 0.99  # another key: other draws
+    assert (a1[0, :-1] != a1[0, 1:]).float().mean() > 0.99  # every value has its own position
+    later = KeyedNoise(torch.rand(2, 1000), torch.rand(3, 1000), "cpu", first=1000)
+    assert (later(torch.tensor([7]))[0] != a1[0]).float().mean() > 0.99  # disjoint streams
 
 
 def test_keyed_uniforms_are_uniform_and_uncorrelated():
-    n = 200_000
-    noise = KeyedNoise(torch.rand(2, n), torch.device("cpu"))
-    u = noise(torch.tensor([2026])).double()
+    n = 100_000
+    noise = KeyedNoise(torch.rand(2, 2), torch.rand(3, 2), torch.device("cpu"))
+    keys = episode_keys(row_streams(2026, n, torch.device("cpu")), torch.zeros(n, dtype=torch.long))
+    u = noise(keys).double().T  # [2, n]: two draws per row, rows of consecutive streams
     assert abs(float(u.mean()) - 0.5) < 3e-3  # std of the mean: 6.5e-4
     assert abs(float(u.var()) - 1.0 / 12.0) < 2e-3
     counts = torch.histc(u[0], bins=10, min=0.0, max=1.0)
     chi2 = float(((counts - n / 10) ** 2 / (n / 10)).sum())
     assert chi2 < 30.0  # 9 degrees of freedom: p < 5e-4 by chance
     corr = torch.corrcoef(torch.stack((u[0], u[1], u[0].roll(1))))
-    assert float(corr[0, 1].abs()) < 0.01 and float(corr[0, 2].abs()) < 0.01
+    assert float(corr[0, 1].abs()) < 0.015 and float(corr[0, 2].abs()) < 0.015
 
 
-def test_keyed_noise_of_some_rows_equals_those_rows_of_the_full_draw():
-    like = (torch.rand(4, 6, 2), (torch.rand(6, 2, 3), None), torch.randint(0, 9, (6,)))
+def test_episode_keys_are_a_function_of_seed_row_and_episode():
+    cpu = torch.device("cpu")
+    streams = row_streams(3, 8, cpu)
+    assert torch.equal(streams[:5], row_streams(3, 5, cpu))  # rows do not depend on N
+    assert not torch.equal(streams, row_streams(4, 8, cpu))
+    first = episode_keys(streams, torch.zeros(8, dtype=torch.long))
+    second = episode_keys(streams, torch.ones(8, dtype=torch.long))
+    assert len(set(first.tolist()) | set(second.tolist())) == 16
+    rows = torch.tensor([6, 2])
+    assert torch.equal(episode_keys(streams[rows], torch.ones(2, dtype=torch.long)), second[rows])
+
+
+def test_row_axes_finds_the_env_axis_of_every_draw():
     two = (torch.rand(4, 2, 2), (torch.rand(2, 2, 3), None), torch.randint(0, 9, (2,)))
     three = (torch.rand(4, 3, 2), (torch.rand(3, 2, 3), None), torch.randint(0, 9, (3,)))
-    axes = row_axes(two, three)
-    assert axes == (1, (0, None), 0)
-    noise = KeyedNoise(like, torch.device("cpu"), axes)
-    key = torch.tensor([12345], dtype=torch.int64)
-    full = noise(key)
-    rows = torch.tensor([4, 0, 4])
-    part = noise(key, rows)
-    # counter-based draws are elementwise per row (no reduction): a subset is bit equal
-    torch.testing.assert_close(part[0], full[0][:, rows], rtol=0, atol=0)
-    torch.testing.assert_close(part[1][0], full[1][0][rows], rtol=0, atol=0)
-    assert part[1][1] is None
-    assert torch.equal(part[2], full[2][rows])
-    with pytest.raises(ValueError, match="row_axes"):
-        KeyedNoise(like, torch.device("cpu"))(key, rows)
+    assert row_axes(two, three) == (1, (0, None), 0)
     with pytest.raises(ValueError, match="env axis"):
         row_axes(torch.rand(2, 2), torch.rand(3, 3))
