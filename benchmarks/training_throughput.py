@@ -52,7 +52,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 ALGOS = ("bptt", "shac", "sha2c")
 SIZES = (256, 1024, 4096)
 MODES = ("eager", "fast")
-QUICK_POINTS = ["shac:pmc:256", "sha2c:oa:256"]
+QUICK_POINTS = ["shac:pmc:256", "sha2c:pmc:1024"]
 
 WORKLOADS: dict[str, dict[str, Any]] = {
     "pmc": {
