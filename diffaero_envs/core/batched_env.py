@@ -17,8 +17,6 @@ the next step's action check also reads them, and warns once (:class:`NonFiniteR
 from __future__ import annotations
 
 import dataclasses
-import types
-import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -28,6 +26,12 @@ from torch import Tensor
 
 from diffaero_envs.config import validate_seed
 from diffaero_envs.core.allocator import check_num_envs_fit
+from diffaero_envs.core.compiled import (
+    PrivateCompiled,
+    allow_data_dependent_shapes,
+    resets_finished_rows,
+    uses_cpp_wrapper,
+)
 from diffaero_envs.core.validation import (
     NonFiniteReport,
     non_finite_action,
@@ -51,68 +55,6 @@ def map_obs(fn: Callable[[Tensor], Tensor], obs: Obs) -> Obs:
     if isinstance(obs, dict):
         return {k: fn(v) for k, v in obs.items()}
     return fn(obs)
-
-
-class PrivateCompiled:
-    """``torch.compile`` of a private copy of the closure ``fn``, guarded on its inputs only.
-
-    Dynamo caches compiled graphs per code object and tells them apart by guards: here about
-    450 per call, most on the task's and model's Python attributes that a step reads, and
-    checking them all is a visible part of a small compiled step. Those objects (frozen config,
-    constants set at construction) never change once an env is built, so only the guards that
-    can fail are kept (:func:`input_guards`), and the copy gives every env a cache of its own:
-    envs with equal shapes but other settings (e.g. ``max_episode_steps``) never share a graph.
-
-    ``cpp_wrapper`` (the task's :attr:`~diffaero_envs.tasks.base.Task.compile_cpp_wrapper`)
-    generates the code that allocates buffers and calls the kernels in C++ instead of Python.
-
-    That holds for one whole graph only (``fullgraph=True``): a graph break would compile the
-    functions it calls on their shared code objects. If a configuration breaks the graph, the
-    core falls back to a plain ``torch.compile`` with every guard (and says so once).
-    """
-
-    def __init__(self, fn: Callable, cpp_wrapper: bool = False) -> None:
-        code = fn.__code__.replace()  # a new code object: a cache of its own
-        own = types.FunctionType(code, fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__)
-        arguments = set(code.co_varnames[: code.co_argcount])
-        options = {
-            "guard_filter_fn": lambda entries: input_guards(entries, arguments),
-            "cpp_wrapper": cpp_wrapper,  # the wrapper around the kernels in C++, not Python
-        }
-        self._fn = fn
-        self._strict = torch.compile(own, dynamic=False, fullgraph=True, options=options)
-        self._guarded: Callable | None = None
-
-    def __call__(self, *args: Any) -> Any:
-        """Run the compiled core (compiling it on first use and on new input metadata)."""
-        if self._guarded is None:
-            try:
-                return self._strict(*args)
-            except torch._dynamo.exc.Unsupported as err:  # a graph break: keep every guard
-                first_line = str(err).splitlines()[0] if str(err) else type(err).__name__
-                warnings.warn(
-                    f"compile=True: the step does not compile to one graph ({first_line}); "
-                    "compiling it with every dynamo guard instead (slower per step)",
-                    stacklevel=3,
-                )
-                self._guarded = torch.compile(self._fn, dynamic=False)
-        return self._guarded(*args)
-
-
-def input_guards(entries: list, arguments: set[str]) -> list[bool]:
-    """Which dynamo guards to keep: global state and everything about the arguments.
-
-    Global state (grad mode, autocast, default device, dynamic-shape facts) has an empty source
-    name; guards on the arguments (tensor shape, stride, dtype, device, ``requires_grad``,
-    which inputs are one tensor, which are ``None``, container types) are named from the
-    argument. Guards on closure variables and globals (the env's fixed objects) are dropped.
-    """
-    keep = []
-    for entry in entries:
-        name = entry.name
-        root = name.split(".", 1)[0].split("[", 1)[0]
-        keep.append(name == "" or (not entry.is_global and root in arguments))
-    return keep
 
 
 def _squeeze_agent(x: Tensor) -> Tensor:
@@ -155,9 +97,8 @@ class BatchedEnv:
     """
 
     # How a compiled step resets finished envs: "rows" (only those rows, through a nonzero in
-    # the graph), "masked" (every row, then a select: no host sync) or "auto" (the task's
-    # choice, Task.compiled_reset_rows, on the CPU; masked on accelerators). Both follow the
-    # same keyed draws (tests compare them).
+    # the graph), "masked" (every row, then a select: no host sync) or "auto"
+    # (core/compiled.py resets_finished_rows). Both follow the same keyed draws (tests compare).
     compiled_reset = "auto"
 
     def __init__(self, task_cls: type[Task], config: EnvConfig) -> None:
@@ -182,8 +123,8 @@ class BatchedEnv:
         self.task.loss_weights = self.task.overridden_loss_weights(self.task.loss_weights)
         if config.imu_in_obs:  # the IMU is simulated only when observed (tasks/with_imu.py)
             self.task = WithImu(self.task)
-        # tasks that override after_reset build part of a new episode there (OA: the scene)
-        self._task_builds_rows = type(self.task).after_reset is not Task.after_reset
+        # tasks that complete new episodes in after_reset (OA: the scene, the first image)
+        self._task_builds_rows = self.task.completes_rows_after_reset
         # eager steps of such tasks cast post-step and first images together (render_images)
         self._defers_render = bool(self.task.defers_render) and not config.compile
         self.n_agents = self.task.n_agents
@@ -368,8 +309,8 @@ class BatchedEnv:
         model, task = self.model, self.task
         randomizes = model.randomizes
         row_reset = self.config.compile and self.config.autoreset and self._compiled_resets_rows()
-        if row_reset:  # the graph traces the nonzero's size (process-wide, only ever turned on)
-            torch._dynamo.config.capture_dynamic_output_shape_ops = True
+        if self.config.compile:  # nonzero (finished rows, ragged casts) inside the graph
+            allow_data_dependent_shapes()
         # the structure of the reset draws, from example draws of 2 and 3 rows
         scratch = torch.Generator(device=self.device)
         n_agents, device, dtype = self.n_agents, self.device, self.dtype
@@ -381,13 +322,8 @@ class BatchedEnv:
             for k in (2, 3)
         ]
         task.on_reseed()  # draws made ahead from the scratch generator are dropped
-        task_noise = KeyedNoise(examples[0][0], examples[1][0], device)
-        param_noise = KeyedNoise(examples[0][1], examples[1][1], device, first=task_noise.end)
-
-        def reset_noise(keys: Tensor, with_params: bool) -> tuple[Any, Tensor | None]:
-            return task_noise(keys), (param_noise(keys) if with_params else None)
-
-        self._reset_noise = reset_noise
+        # (task draws, parameter draws) of the rows with keys [k]
+        reset_noise = self._reset_noise = KeyedNoise(examples[0], examples[1], device)
 
         def evolve(state, params, task_state, step_count, u, render=True):
             heading = task.heading(state, task_state) if model.needs_heading else None
@@ -408,7 +344,7 @@ class BatchedEnv:
         def masked_reset(mask, streams, state, params, task_state, counters):
             """Every row's next episode drawn, the rows of ``mask`` ``[N]`` taken (pure)."""
             keys = episode_keys(streams, counters.episode + 1)
-            task_noise, param_noise = reset_noise(keys, randomizes)
+            task_noise, param_noise = reset_noise(keys)
             start, new_task_state = task.episodes_from_noise(task_noise)
             new_params = model.params_from_noise(param_noise) if randomizes else params
             new_state = model.initial_state(start, new_params)
@@ -495,7 +431,7 @@ class BatchedEnv:
                 rows = torch.cat((finished, spare_row))  # [k + 1], a dynamic size
                 keys = episode_keys(streams[rows], counters.episode[rows] + 1)
                 state, params, task_state, counters, obs, priv = reset_finished_rows(
-                    done, rows, reset_noise(keys, randomizes), state, params, task_state,
+                    done, rows, reset_noise(keys), state, params, task_state,
                     counters, final_obs, final_state,
                 )  # fmt: skip
             elif autoreset:
@@ -522,7 +458,7 @@ class BatchedEnv:
         self._masked_reset = masked_reset
         self._fused_step = None
         if self.config.compile:
-            cpp_wrapper = self.task.compile_cpp_wrapper
+            cpp_wrapper = uses_cpp_wrapper(self.task)
             self._fused_step = PrivateCompiled(fused_step, cpp_wrapper)
             self._masked_reset = PrivateCompiled(masked_reset, cpp_wrapper)
 
@@ -531,7 +467,7 @@ class BatchedEnv:
         if self.compiled_reset not in ("auto", "rows", "masked"):
             raise ValueError(f"compiled_reset: auto, rows or masked, not {self.compiled_reset!r}")
         if self.compiled_reset == "auto":
-            return self.device.type == "cpu" and self.task.compiled_reset_rows
+            return resets_finished_rows(self.task, self.device)
         return self.compiled_reset == "rows"
 
     def _advance(
@@ -670,7 +606,7 @@ class BatchedEnv:
             if not reseeded:
                 counters = dataclasses.replace(counters, episode=self.counters.episode + 1)
             keys = episode_keys(self._row_streams, counters.episode)
-            task_noise, param_noise = self._reset_noise(keys, with_params=True)
+            task_noise, param_noise = self._reset_noise(keys)
             start, self.task_state = self.task.episodes_from_noise(task_noise)
             self.params = self.model.params_from_noise(param_noise)
             self.state = self.model.initial_state(start, self.params)
@@ -711,7 +647,7 @@ class BatchedEnv:
         and task state (``None`` where the task completes its rows in ``after_reset``).
         """
         keys = episode_keys(self._row_streams[rows], self.counters.episode[rows] + 1)
-        noise = self._reset_noise(keys, with_params=self.model.randomizes)
+        noise = self._reset_noise(keys)
         self.state, self.params, task_state, new_rows = start_rows(
             self.task, self.model, rows, noise, self.state, self.params, self.task_state
         )

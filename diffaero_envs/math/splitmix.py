@@ -21,6 +21,7 @@ GOLDEN = -7046029254386353131
 MIX1 = -4658895280553007687
 MIX2 = -7723592293110705685
 KEY_BITS = 62  # keys drawn from torch generators: uniform in [0, 2^62)
+EPISODE_STRIDE = -3335678366873096957  # 0xD1B54A32D192ED03: odd, a row stream's step per episode
 
 
 def shift_right(x: Tensor, s: int) -> Tensor:
@@ -72,17 +73,19 @@ def row_streams(seed: int, num_rows: int, device: torch.device) -> Tensor:
 def episode_keys(streams: Tensor, episode: Tensor) -> Tensor:
     """The keys ``[k]`` of episode ``episode`` ``[k]`` (long) of the rows with ``streams`` ``[k]``.
 
-    The ``episode``-th output of each row's stream: a pure function of (seed, row, episode),
-    so a row's episodes are the same whichever rows reset with it and however the step runs.
+    ``stream + (episode + 1)·δ`` with an odd δ other than the draws' γ: a pure function of
+    (seed, row, episode), so a row's episodes are the same whichever rows reset with it and
+    however the step runs. The draws hash each key again (:class:`KeyedNoise`).
     """
-    return mix(streams + (episode + 1) * GOLDEN)
+    return streams + (episode + 1) * EPISODE_STRIDE
 
 
 class NoiseSpec(NamedTuple):
-    """Shape, dtype and per-row stream offsets of one keyed draw (see :class:`KeyedNoise`)."""
+    """Where one draw of a :class:`KeyedNoise` sits in a row's stream, and its layout."""
 
+    start: int  # first stream position of the draw within a row
+    shape: tuple[int, ...]  # the draw's shape without its env axis
     dtype: torch.dtype
-    offsets: Tensor  # int64 stream increments, the draw's shape with its env axis of size 1
     row_axis: int  # the env axis
 
 
@@ -93,15 +96,18 @@ class KeyedNoise:
     those, nested); the one axis whose size differs is each draw's env axis (:func:`row_axes`).
     A call with keys ``[k]`` returns draws of the same structure for k rows: float tensors
     become uniforms in (0, 1), int64 tensors uniform 62-bit keys, as the example draws are.
-    Every value of a row has its own position in that row's key's splitmix64 stream, so the
-    draws of one key are independent and equal keys give equal rows.
+    Every value of a row has its own position in that row's key's splitmix64 stream (all draws
+    of a row in one expansion), so the draws of one key are independent and equal keys give
+    equal rows.
     """
 
-    def __init__(self, two: object, three: object, device: torch.device, first: int = 0) -> None:
-        self._next = first  # the first stream position (another KeyedNoise of the keys: after it)
-        self._device = device
+    def __init__(self, two: object, three: object, device: torch.device) -> None:
+        self._count = 0
         self._specs = self._spec_tree(two, row_axes(two, three))
-        self.end = self._next  # one past the last stream position used
+        self._offsets = stream_offsets(0, self._count, device)  # [M] a row's stream positions
+        self._float_dtypes = {
+            s.dtype for s in _spec_leaves(self._specs) if s.dtype.is_floating_point
+        }
 
     def _spec_tree(self, like: object, axis: object) -> object:
         if like is None:
@@ -114,28 +120,35 @@ class KeyedNoise:
             torch.int64,
         ):
             raise TypeError(f"keyed draws are float32/float64/int64 tensors, got {like!r}")
-        shape = list(like.shape)
-        shape[axis] = 1  # one row's draws
-        count = math.prod(shape)
-        offsets = stream_offsets(self._next, count, self._device).view(shape)
-        self._next += count
-        return NoiseSpec(like.dtype, offsets, axis)
+        shape = tuple(like.shape[:axis] + like.shape[axis + 1 :])
+        spec = NoiseSpec(self._count, shape, like.dtype, axis)
+        self._count += math.prod(shape)
+        return spec
 
     def __call__(self, keys: Tensor) -> object:
         """The draws of ``keys.shape[0]`` rows, row ``i`` from ``keys[i]`` (int64)."""
-        return self._expand(keys, self._specs)
+        z = mix(keys.unsqueeze(1) + self._offsets)  # [k, M]
+        values = {dtype: bits_to_uniform(z, dtype) for dtype in self._float_dtypes}
+        if any(s.dtype == torch.int64 for s in _spec_leaves(self._specs)):
+            values[torch.int64] = z & ((1 << KEY_BITS) - 1)
+        return self._expand(values, self._specs)
 
-    def _expand(self, keys: Tensor, spec: object) -> object:
+    def _expand(self, values: dict[torch.dtype, Tensor], spec: object) -> object:
         if spec is None:
             return None
         if isinstance(spec, tuple) and not isinstance(spec, NoiseSpec):
-            return tuple(self._expand(keys, s) for s in spec)
-        shape = [1] * spec.offsets.dim()
-        shape[spec.row_axis] = -1
-        z = mix(keys.view(shape) + spec.offsets)
-        if spec.dtype == torch.int64:
-            return z & ((1 << KEY_BITS) - 1)
-        return bits_to_uniform(z, spec.dtype)
+            return tuple(self._expand(values, s) for s in spec)
+        flat = values[spec.dtype][:, spec.start : spec.start + math.prod(spec.shape)]
+        draw = flat.view(-1, *spec.shape)  # [k, ...] row-major within the row
+        return draw.movedim(0, spec.row_axis) if spec.row_axis else draw
+
+
+def _spec_leaves(spec: object) -> list[NoiseSpec]:
+    if spec is None:
+        return []
+    if isinstance(spec, tuple) and not isinstance(spec, NoiseSpec):
+        return [leaf for s in spec for leaf in _spec_leaves(s)]
+    return [spec]
 
 
 def row_axes(two: object, three: object) -> object:

@@ -73,15 +73,6 @@ class Task:
     # True if ``evaluate`` and ``after_reset`` take ``render=False`` and then leave the sensor
     # images to :meth:`render_images` (an eager step casts all its images in one call).
     defers_render: bool = False
-    # ``compile=True``: generate the graph's wrapper in C++ (inductor's ``cpp_wrapper``). Pays off
-    # for the sensor tasks' large graphs (~190 buffers per step, each a Python call otherwise);
-    # not for Position Control's small one, whose compile it slows.
-    compile_cpp_wrapper: bool = False
-    # ``compile=True`` on the CPU: reset only the finished rows in the graph (a ``nonzero``)
-    # instead of every row under a mask. Pays off where a new episode is costly to build (the
-    # multi-agent start cells), as only the finished rows pay for it; where it is cheap
-    # (single-agent Position Control) the masked reset, with no host sync, wins.
-    compiled_reset_rows: bool = False
 
     def __init__(
         self, config: EnvConfig, model: DynamicsModel, device: torch.device, dtype: torch.dtype
@@ -170,6 +161,11 @@ class Task:
         every field (``tree_where``).
         """
         return tree_where(mask, new, old)
+
+    @property
+    def completes_rows_after_reset(self) -> bool:
+        """Whether :meth:`after_reset` completes new episodes (tasks that override it do)."""
+        return type(self).after_reset is not Task.after_reset
 
     def after_reset(self, state: Any, task_state: Any, mask: Tensor | None) -> Any:
         """Task state after the rows ``mask`` (all rows if ``None``) started new episodes.

@@ -322,7 +322,6 @@ class ObstacleAvoidance(Task):
 
     config_cls = ObstacleAvoidanceConfig
     render_modes = ("rgb_array",)
-    compile_cpp_wrapper = True  # a large graph: its wrapper in C++ (see Task)
 
     def __init__(
         self,
@@ -352,14 +351,8 @@ class ObstacleAvoidance(Task):
             self.sensor = DepthCamera(config.camera, device, dtype, config.compile)
         elif config.sensor == "lidar":
             self.sensor = Lidar(config.lidar, device, dtype, config.compile)
-        if config.compile:
-            # The ragged ray caster and the reset-row rebuild call ``nonzero``: let dynamo
-            # capture data-dependent shapes so that the compiled step stays one graph (instead
-            # of a graph break, with guards and resume functions, at every ``nonzero``).
-            # Process-wide, and only turned on: code without such ops is unaffected.
-            torch._dynamo.config.capture_dynamic_output_shape_ops = True
-            if hasattr(model, "gravity"):  # fill the model's constant cache before tracing, or
-                model.gravity(torch.zeros(3, device=device, dtype=dtype))  # it recompiles once
+        if config.compile and hasattr(model, "gravity"):  # fill the model's constant cache
+            model.gravity(torch.zeros(3, device=device, dtype=dtype))  # before tracing
         self.relpos_k = config.relpos.k or self.n_obstacles
         if self.sensor is not None:
             self.perception_shape: tuple[int, ...] = (1, *self.sensor.shape)

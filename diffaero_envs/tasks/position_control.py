@@ -524,7 +524,6 @@ class MultiAgentPositionControl(PositionControl):
     config_cls = MultiAgentPositionControlConfig
     multi_agent = True
     pettingzoo_name = "position_control_v0"
-    compiled_reset_rows = True  # new episodes' distinct start cells are costly (see Task)
 
     def __init__(self, config: MultiAgentPositionControlConfig, model, device, dtype) -> None:
         super().__init__(config, model, device, dtype)

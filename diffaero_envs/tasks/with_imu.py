@@ -34,6 +34,11 @@ class WithImuState:
     inner: Any
     imu: ImuState
 
+    @property
+    def completes_rows_after_reset(self) -> bool:
+        """The inner task's (the IMU's own rows are complete at reset)."""
+        return self.inner.completes_rows_after_reset
+
     def __getattr__(self, name: str) -> Any:
         # Only called when normal lookup fails: delegate to the wrapped task's state.
         if name.startswith("__"):
@@ -63,8 +68,6 @@ class WithImu(Task):
         self.config_cls = inner.config_cls
         self.finite_diff_acc = inner.model.name == "pmd"  # SPEC.md 3.3: pmd's a_total is off
         self.defers_render = inner.defers_render
-        self.compile_cpp_wrapper = inner.compile_cpp_wrapper
-        self.compiled_reset_rows = inner.compiled_reset_rows
 
     def __getattr__(self, name: str) -> Any:
         if name.startswith("__") or name == "inner":

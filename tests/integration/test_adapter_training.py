@@ -24,7 +24,8 @@ MAX_TRAIN_S = {"sb3": 600.0, "rsl_rl": 600.0, "torchrl": 600.0}
 MIN_SUCCESS_GAIN = 0.5  # required success-rate improvement (the untrained policy: 0)
 
 # Fixed step budgets (about 20-90 s of training on an idle 2-core CPU), stopped early once the
-# success rate reaches 0.9 in an evaluation.
+# success rate reaches 0.6 in an evaluation (above the 0.5 the test asks for; the full curves to
+# 0.9 and beyond are benchmarks/learning_rl.py's).
 RUNS = {
     "sb3": ["--total-steps", "800000", "--eval-every", "200000"],
     "rsl_rl": ["--iterations", "60", "--num-envs", "512", "--eval-every", "10"],
@@ -49,7 +50,7 @@ def test_short_training_improves_success(library, tmp_path, one_thread):
     argv = [
         *RUNS[library],
         "--time-budget", str(MAX_TRAIN_S[library]), "--threads", "1", "--eval-envs", "128",
-        "--logdir", str(tmp_path), "--no-progress", "--target-success", "0.9",
+        "--logdir", str(tmp_path), "--no-progress", "--target-success", "0.6",
         "--target-streak", "1",
     ]  # fmt: skip
     result = module.train(module.parse_args(argv))

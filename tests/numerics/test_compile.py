@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import gymnasium as gym
 import pytest
 import torch
 
 import diffaero_envs  # noqa: F401
-from diffaero_envs.core.batched_env import tensor_leaves as tree_leaves
 
 ENV_ID = "DiffAero/PositionControl-v0"
 N = 16
@@ -25,43 +22,6 @@ def _pair(dynamics: str, **kw):
     for env in envs:
         env.reset(seed=3)
     return envs
-
-
-@pytest.mark.slow
-def test_fused_core_equals_eager_transition_plus_masked_reset():
-    """Same inputs: the fused step's transition and masked reset give the eager ones."""
-    eager, compiled = _pair("pmc", randomize=True)
-    ce, cc = eager.unwrapped.core, compiled.unwrapped.core
-    gen = torch.Generator().manual_seed(1)
-    a = torch.rand((N, 3), generator=gen, dtype=torch.float64) * 2 - 1
-    u = ce.rescale_action(a).unsqueeze(1)
-    # Eager reference: transition, then the masked reset of forced rows.
-    state, t, outcome, final_obs, final_state = ce._transition(
-        ce.state, ce.params, ce.task_state, ce.counters.step_count, u, None
-    )
-    done = torch.zeros(N, dtype=torch.bool)
-    done[::3] = True  # force some resets through the mask
-    counters = dataclasses.replace(ce.counters, step_count=t)
-    ref = ce._masked_reset(done, ce._row_streams, state, ce.params, outcome.task_state, counters)
-    with torch.no_grad():
-        got = cc._fused_step(
-            cc.state, cc.params, cc.task_state, cc.counters, u, cc._row_streams,
-            (cc.action_low, cc.action_scale), False, False,
-        )  # fmt: skip
-    step, public = got[6], got[7]  # public: the env's output shapes (no agent axis)
-    torch.testing.assert_close(public.final_obs, final_obs[:, 0], rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(step.final_state, final_state, rtol=1e-12, atol=1e-12)
-    assert torch.equal(step.done, outcome.terminated | outcome.truncated)
-    # The masked reset itself (compiled separately in compile mode) agrees with eager.
-    got_reset = cc._masked_reset(
-        done, cc._row_streams, state, ce.params, outcome.task_state, counters
-    )
-    for x, y in zip(got_reset[:3], ref[:3], strict=True):
-        for p, q in zip(tree_leaves(x), tree_leaves(y), strict=True):
-            torch.testing.assert_close(p, q, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(got_reset[4], ref[4], rtol=1e-12, atol=1e-12)
-    assert torch.equal(got_reset[3].episode, counters.episode + done)
-    assert not torch.equal(ref[0].position[done], state.position[done])  # the reset did happen
 
 
 @pytest.mark.slow
@@ -90,7 +50,7 @@ def test_compiled_envs_keep_their_own_graphs_and_grad_mode():
 def test_a_graph_break_falls_back_to_a_fully_guarded_compile():
     """PrivateCompiled drops guards only for one whole graph; a break must warn and compile with
     every guard instead, with the same results."""
-    from diffaero_envs.core.batched_env import PrivateCompiled
+    from diffaero_envs.core.compiled import PrivateCompiled
 
     def core(x):
         y = x + 1.0
@@ -132,17 +92,21 @@ def test_compiled_steps_check_actions_in_their_graph_and_change_nothing_on_error
 
 @pytest.mark.slow
 def test_compiled_resets_follow_the_seed():
-    """Reset draws are keyed by (seed, row, episode): equal seeds give equal episodes."""
-    kw = {"num_envs": 4, "dynamics": "pmc", "compile": True, "max_episode_steps": 3}
+    """Reset draws are keyed by (seed, row, episode): equal seeds give equal episodes.
+
+    test_one_engine's configuration: its compiled graph serves this test too.
+    """
+    kw = {"num_envs": 6, "dynamics": "pmc", "compile": True, "max_episode_steps": 9}
+    kw.update(dtype="float64", randomize=True)
     first, second = (gym.make_vec(ENV_ID, seed=0, **kw) for _ in range(2))
-    zero = torch.zeros((4, 3))
+    zero = torch.zeros((6, 3), dtype=torch.float64)
 
     def starts(env, seed):  # the first observations of two auto-reset episodes
         env.reset(seed=seed)
         with torch.no_grad():
-            out = [env.step(zero) for _ in range(6)]
-        assert out[2][3].all() and out[5][3].all()  # every env truncated at steps 3 and 6
-        return out[2][0], out[5][0]
+            out = [env.step(zero) for _ in range(18)]
+        assert out[8][3].all() and out[17][3].all()  # every env truncated at steps 9 and 18
+        return out[8][0], out[17][0]
 
     a = starts(first, 5)
     b = starts(second, 5)

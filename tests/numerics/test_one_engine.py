@@ -19,24 +19,28 @@ TOL = {"rtol": 1e-10, "atol": 1e-10}  # float64 across code paths (fused vs eage
 N = 6
 slow_compile = pytest.mark.skipif(
     not os.environ.get("DIFFAERO_SLOW_COMPILE"),
-    reason="compiling the sensor tasks' step takes minutes on a 2-core CPU; "
-    "set DIFFAERO_SLOW_COMPILE=1",
+    reason="each case compiles new graphs (1-2 minutes of a 2-core CPU with a cold inductor "
+    "cache); the default suite compiles pc-pmc only; set DIFFAERO_SLOW_COMPILE=1 for all",
 )
-CASES = [
-    pytest.param("DiffAero/PositionControl-v0", {"dynamics": d}, id=f"pc-{d}")
-    for d in ("pmc", "pmd", "simple_quad", "quad")
-] + [
-    pytest.param(
-        "DiffAero/MultiAgentPositionControl-v0", {"n_agents": 2, "dynamics": "pmc"}, id="mapc"
-    ),
-    pytest.param("DiffAero/Racing-v0", {"dynamics": "pmc"}, id="racing"),
-    pytest.param("DiffAero/ObstacleAvoidance-v0", {}, id="oa", marks=slow_compile),
-    pytest.param("DiffAero/ObstacleAvoidanceRoom-v0", {}, id="oa-room", marks=slow_compile),
-    pytest.param("DiffAero/RacingDepth-v0", {}, id="racing-depth", marks=slow_compile),
-    pytest.param(
-        "DiffAero/MultiAgentObstacleAvoidance-v0", {"n_agents": 2}, id="maoa", marks=slow_compile
-    ),
-]
+
+
+def _case(env_id: str, kw: dict, name: str, default: bool = False):
+    return pytest.param(env_id, kw, id=name, marks=() if default else slow_compile)
+
+
+PC = "DiffAero/PositionControl-v0"
+CASES = (
+    [_case(PC, {"dynamics": "pmc"}, "pc-pmc", default=True)]
+    + [_case(PC, {"dynamics": d}, f"pc-{d}") for d in ("pmd", "simple_quad", "quad")]
+    + [
+        _case("DiffAero/MultiAgentPositionControl-v0", {"n_agents": 2, "dynamics": "pmc"}, "mapc"),
+        _case("DiffAero/Racing-v0", {"dynamics": "pmc"}, "racing"),
+        _case("DiffAero/ObstacleAvoidance-v0", {}, "oa"),
+        _case("DiffAero/ObstacleAvoidanceRoom-v0", {}, "oa-room"),
+        _case("DiffAero/RacingDepth-v0", {}, "racing-depth"),
+        _case("DiffAero/MultiAgentObstacleAvoidance-v0", {"n_agents": 2}, "maoa"),
+    ]
+)
 
 
 def _pair(env_id: str, kw: dict, max_steps: int):

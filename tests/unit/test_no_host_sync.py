@@ -75,11 +75,11 @@ ALLOWED: dict[tuple[str, str, str], tuple[int | None, str]] = {
     # gathers its rows the same way.
     ("core/batched_env.py", "BatchedEnv._advance_eager", "nonzero"): (1, "finished rows"),
     ("core/batched_env.py", "BatchedEnv._reset_rows", "nonzero"): (1, "reset_mask rows"),
-    # Compiled steps of tasks with Task.compiled_reset_rows (CPU only; SPEC.md 2.2) gather
+    # Compiled steps that reset finished rows only (core/compiled.py, CPU; SPEC.md 2.2) gather
     # their finished rows the same way inside the graph.
     ("core/batched_env.py", "BatchedEnv._make_cores.fused_step", "nonzero"): (
         1,
-        "finished rows of a compiled CPU step (Task.compiled_reset_rows)",
+        "finished rows of a compiled CPU step (core/compiled.py resets_finished_rows)",
     ),
     # reset(seed=...): the seed is a Python int handed to torch.Generator.manual_seed.
     ("core/batched_env.py", "BatchedEnv.reset", "int()"): (2, "Python seed, not a tensor"),

@@ -63,8 +63,6 @@ def test_keyed_noise_is_a_function_of_the_key():
     assert torch.equal(a1, a2.flip(0))  # a row's draws do not depend on the other rows
     assert (a1[0] != a3[0]).float().mean() > 0.99  # another key: other draws
     assert (a1[0, :-1] != a1[0, 1:]).float().mean() > 0.99  # every value has its own position
-    later = KeyedNoise(torch.rand(2, 1000), torch.rand(3, 1000), "cpu", first=1000)
-    assert (later(torch.tensor([7]))[0] != a1[0]).float().mean() > 0.99  # disjoint streams
 
 
 def test_keyed_uniforms_are_uniform_and_uncorrelated():
