@@ -11,6 +11,7 @@ Usage::
 
     python benchmarks/ab.py --base 5a50e62                    # default grid, 1 thread
     python benchmarks/ab.py --base main~3 --points pmc:4096 quad:1024 --pairs 7
+    python benchmarks/ab.py --base main~3 --points oa:1024 --compile --steps 50   # a task
 
 Writes ``results/ab_<name>.json`` and a PNG (``--name``, default ``step``).
 """
@@ -32,6 +33,8 @@ from machine import cpu_name
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 DEFAULT_POINTS = ["pmc:1024", "pmc:8192", "quad:1024", "quad:8192"]
+# task points (``oa:1024``): the task's default options (9 x 16 depth camera for OA)
+TASK_POINTS = {"oa": "DiffAero/ObstacleAvoidance-v0", "racing": "DiffAero/Racing-v0"}
 
 
 def worktree(path: Path, rev: str) -> Path:
@@ -59,6 +62,17 @@ def revision(tree: Path) -> str:
 def time_point(tree: Path, point: str, args: argparse.Namespace) -> dict:
     """One fresh process of ``tree``'s ``fps.py --point``; ``tree`` is first on the path."""
     dynamics, num_envs = point.split(":")
+    if dynamics in TASK_POINTS:  # a whole task through the public API (task_point.py)
+        cmd = [
+            sys.executable, str(ROOT / "benchmarks" / "task_point.py"), TASK_POINTS[dynamics],
+            num_envs, "1" if args.compile else "0", str(args.steps), str(args.rounds),
+            str(args.threads),
+        ]  # fmt: skip
+        env = {**os.environ, "PYTHONPATH": str(tree)}
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
+        if out.returncode != 0:
+            raise RuntimeError(f"{tree}: point {point} failed:\n{out.stderr[-3000:]}")
+        return json.loads(out.stdout.strip().splitlines()[-1])
     cmd = [
         sys.executable, str(tree / "benchmarks" / "fps.py"), "--device", args.device,
         "--threads", str(args.threads), "--rounds", str(args.rounds),
@@ -116,7 +130,9 @@ def main() -> None:
     )
     parser.add_argument("--base", default="HEAD~1", help="revision A")
     parser.add_argument("--head", default=None, help="revision B (default: the working tree)")
-    parser.add_argument("--points", nargs="+", default=DEFAULT_POINTS, help="DYNAMICS:NUM_ENVS")
+    parser.add_argument(
+        "--points", nargs="+", default=DEFAULT_POINTS, help="DYNAMICS:NUM_ENVS or oa:NUM_ENVS"
+    )
     parser.add_argument("--mode", default="random", choices=("random", "freefall"))
     parser.add_argument("--compile", action="store_true", help="compile=True in both")
     parser.add_argument("--steps", type=int, default=200, help="timed steps per round")
