@@ -12,8 +12,8 @@ Usage::
 
 from __future__ import annotations
 
+import argparse
 import json
-import sys
 import time
 
 import gymnasium as gym
@@ -21,26 +21,33 @@ import torch
 
 
 def main() -> None:
-    """``ENV_ID NUM_ENVS COMPILE STEPS ROUNDS THREADS`` -> one JSON line."""
-    env_id, n, compile_, steps, rounds, threads = sys.argv[1:7]
-    n, steps, rounds = int(n), int(steps), int(rounds)
-    torch.set_num_threads(int(threads))
+    """Parse the point, time it in this process, print one JSON line."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("env_id")
+    parser.add_argument("num_envs", type=int)
+    parser.add_argument("compile", choices=("0", "1"))
+    parser.add_argument("steps", type=int)
+    parser.add_argument("rounds", type=int)
+    parser.add_argument("threads", type=int)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
     import diffaero_envs  # noqa: F401  (registers the ids of the revision on PYTHONPATH)
 
-    env = gym.make_vec(env_id, num_envs=n, compile=compile_ == "1", seed=0)
+    n = args.num_envs
+    env = gym.make_vec(args.env_id, num_envs=n, compile=args.compile == "1", seed=0)
     env.reset(seed=0)
     gen = torch.Generator().manual_seed(0)
     shape = env.action_space.shape
-    actions = [torch.rand(shape, generator=gen) * 2 - 1 for _ in range(steps)]
+    actions = [torch.rand(shape, generator=gen) * 2 - 1 for _ in range(args.steps)]
     best = float("inf")
     with torch.no_grad():
-        for r in range(rounds + 2):
+        for r in range(args.rounds + 2):
             start = time.perf_counter()
             for a in actions:
                 env.step(a)
             if r >= 2:
                 best = min(best, time.perf_counter() - start)
-    print(json.dumps({"env_id": env_id, "num_envs": n, "fps": n * steps / best}))
+    print(json.dumps({"env_id": args.env_id, "num_envs": n, "fps": n * args.steps / best}))
 
 
 if __name__ == "__main__":

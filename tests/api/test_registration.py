@@ -156,10 +156,17 @@ def test_aec_env_pickles():
 
 @pytest.mark.slow
 def test_compiled_vector_env_pickles_and_continues():
-    """compile=True: the compiled cores are rebuilt and the keyed noise stream is kept."""
-    env = gym.make_vec(PC, num_envs=4, seed=1, compile=True, max_episode_steps=4)
+    """compile=True: the compiled cores are rebuilt, the episode counters kept (through a reset).
+
+    test_one_engine's pc-pmc configuration, so the compiled graph is shared with it.
+    """
+    env = gym.make_vec(
+        PC, num_envs=6, dynamics="pmc", seed=1, compile=True, dtype="float64",
+        max_episode_steps=9, randomize=True,
+    )  # fmt: skip
     env.reset(seed=1)
-    _continues_after_pickle(env, torch.full(env.action_space.shape, 0.1), steps=6)
+    action = torch.full(env.action_space.shape, 0.1, dtype=torch.float64)
+    _continues_after_pickle(env, action, steps=10)
 
 
 def test_vector_spec_reports_the_env_limit_and_round_trips():

@@ -10,6 +10,10 @@ import diffaero_envs  # noqa: F401
 
 ENV_ID = "DiffAero/PositionControl-v0"
 N = 16
+# test_one_engine's pc-pmc configuration: tests that use it share its compiled graphs (inductor's
+# graph cache), so the suite compiles the pmc step once with and once without gradients
+SHARED = {"num_envs": 6, "dynamics": "pmc", "compile": True, "dtype": "float64"}
+SHARED.update(max_episode_steps=9, randomize=True)
 
 
 def _pair(dynamics: str, **kw):
@@ -29,18 +33,19 @@ def test_compiled_envs_keep_their_own_graphs_and_grad_mode():
     """Compiled cores guard on tensors and global state only (``compile_private``): two envs with
     equal shapes but different settings must not share a graph, and a graph compiled without
     gradients must not serve a step that needs them."""
-    kw = {"num_envs": 4, "dynamics": "pmc", "seed": 0, "compile": True, "randomize": False}
-    short, long_ = (gym.make_vec(ENV_ID, max_episode_steps=m, **kw) for m in (2, 3))
-    zero = torch.zeros((4, 3))
-    truncated = {2: [], 3: []}
+    short = gym.make_vec(ENV_ID, seed=0, **SHARED)  # 9 steps
+    long_ = gym.make_vec(ENV_ID, seed=0, **{**SHARED, "max_episode_steps": 10})
+    zero = torch.zeros((6, 3), dtype=torch.float64)
+    truncated = {9: [], 10: []}
     for env in (short, long_):
         env.reset(seed=0)
     with torch.no_grad():
-        for _ in range(3):
-            for env, limit in ((short, 2), (long_, 3)):
+        for _ in range(10):
+            for env, limit in ((short, 9), (long_, 10)):
                 truncated[limit].append(bool(env.step(zero)[3].all()))
-    assert truncated == {2: [False, True, False], 3: [False, False, True]}
-    action = torch.zeros((4, 3), requires_grad=True)
+    assert [i for i, t in enumerate(truncated[9]) if t] == [8]
+    assert [i for i, t in enumerate(truncated[10]) if t] == [9]
+    action = torch.zeros((6, 3), dtype=torch.float64, requires_grad=True)
     _, _, _, _, info = short.step(action)  # grad mode on: a second graph, with autograd
     info["diff_reward"].sum().backward()
     assert action.grad is not None and torch.isfinite(action.grad).all()
@@ -68,11 +73,11 @@ def test_compiled_steps_check_actions_in_their_graph_and_change_nothing_on_error
     """The finiteness flag comes out of the graph; a bad action raises before any state moves."""
     from conftest import assert_snapshots_equal
 
-    env = gym.make_vec(ENV_ID, num_envs=4, dynamics="pmc", seed=0, compile=True)
+    env = gym.make_vec(ENV_ID, seed=0, **SHARED)
     env.reset(seed=0)
     core = env.unwrapped.core
     assert core._check_in_graph
-    zero = torch.zeros((4, 3))
+    zero = torch.zeros((6, 3), dtype=torch.float64)
     with torch.no_grad():
         env.step(zero)
         for method, bad_value in (("step", float("nan")), ("step_physical", -float("inf"))):

@@ -110,7 +110,7 @@ def test_compiled_rollout_gradients_equal_the_eager_ones(env_id, kw):
     """The gradient of a 32-step rollout's summed ``diff_reward`` (resets inside) w.r.t. its
     actions is the same through the compiled graphs as through the eager steps."""
     grads = []
-    for env in _pair(env_id, kw, max_steps=12):
+    for env in _pair(env_id, kw, max_steps=9):  # the value test's graphs, with autograd
         actions = [a.requires_grad_(True) for a in _actions(env, 32)]
         total = sum(env.step(a)[4]["diff_reward"].sum() for a in actions)
         total.backward()
