@@ -32,10 +32,9 @@ from torch import Tensor
 
 import diffaero_envs  # noqa: F401  (registers the ids)
 from diffaero_envs.learners import ALGORITHMS
-from diffaero_envs.math.rotations import cross, quat_body_z, quat_rotate_inverse, quat_yaw
+from diffaero_envs.testing.racing import gate_controller
 
 LEARNERS = (*ALGORITHMS, "ppo", "scripted")
-GRAVITY = 9.81
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -142,31 +141,6 @@ def evaluate_laps(
         "mean_gates": stats["gates"].mean().item(),
         "episodes": float(episodes),
     }
-
-
-def gate_controller(core: Any, speed: float = 2.5, kv: float = 3.0, kr: float = 6.0) -> Tensor:
-    """The tests' scripted controller: velocity ``speed`` toward the target gate's centre.
-
-    Point masses (world action frame) command ``kv (v_ref − v) + g e₃`` (plus drag); quadrotors
-    get the collective and body rates that tilt ``z_B`` toward it, yaw held at 0.
-    """
-    state, ts = core.state, core.task_state
-    gate = ts.ahead[:, 0, :3, 0]
-    p, v = state.position[:, 0], state.velocity[:, 0]
-    d = gate - p
-    v_ref = speed * d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-    acc = kv * (v_ref - v) + torch.tensor([0.0, 0.0, GRAVITY], dtype=p.dtype)
-    if core.model.family == "point_mass":
-        u = acc + core.params.drag[:, 0, None] * v
-    else:
-        q = state.quat[:, 0]
-        z_b = quat_body_z(q)
-        rate = kr * quat_rotate_inverse(q, cross(z_b, acc / acc.norm(dim=-1, keepdim=True)))
-        u = torch.stack(
-            [(acc * z_b).sum(-1) / GRAVITY, rate[:, 0], rate[:, 1], -2.0 * quat_yaw(q)], -1
-        )
-    low, high = core.action_low[:, 0], core.action_high[:, 0]
-    return (2 * (u - low) / (high - low) - 1).clamp(-1, 1)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -16,11 +16,10 @@ from conftest import DYNAMICS
 from gymnasium.utils.env_checker import check_env
 
 from diffaero_envs.core.vector_env import DiffAeroVectorEnv
-from diffaero_envs.math.rotations import cross, quat_body_z, quat_rotate_inverse, quat_yaw
 from diffaero_envs.testing import check_vector_env
+from diffaero_envs.testing.racing import gate_controller
 
 ENV_ID = "DiffAero/Racing-v0"
-G = 9.81
 
 
 def make_vec(dynamics: str, num_envs: int = 8, **kwargs):
@@ -76,31 +75,6 @@ def test_random_actions_stay_inside_the_spaces():
 # ----------------------------------------------------------------------------------------------
 # a scripted controller flies laps
 # ----------------------------------------------------------------------------------------------
-def gate_controller(core, speed: float = 2.5, kv: float = 3.0, kr: float = 6.0) -> torch.Tensor:
-    """Normalized actions that fly each env toward the centre of its target gate.
-
-    Velocity reference ``speed · (g − p)/‖g − p‖``, acceleration ``kv (v_ref − v) + g e3``;
-    point masses (world action frame) command it directly (plus drag); quadrotors get the
-    collective ``a·z_B / g`` and body rates ``kr · Rᵀ(z_B × a/‖a‖)`` with the yaw held at 0.
-    """
-    state, ts = core.state, core.task_state
-    gate = ts.ahead[:, 0, :3, 0]  # [N, 3]: position of the target gate
-    p, v = state.position[:, 0], state.velocity[:, 0]
-    d = gate - p
-    v_ref = speed * d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-    acc = kv * (v_ref - v) + torch.tensor([0.0, 0.0, G], dtype=p.dtype)
-    if core.model.family == "point_mass":
-        u = acc + core.params.drag[:, 0, None] * v
-    else:
-        q = state.quat[:, 0]
-        z_b = quat_body_z(q)
-        rate = kr * quat_rotate_inverse(q, cross(z_b, acc / acc.norm(dim=-1, keepdim=True)))
-        yaw_rate = -2.0 * quat_yaw(q)
-        u = torch.stack([(acc * z_b).sum(-1) / G, rate[:, 0], rate[:, 1], yaw_rate], -1)
-    low, high = core.action_low[:, 0], core.action_high[:, 0]
-    return (2 * (u - low) / (high - low) - 1).clamp(-1, 1)
-
-
 @pytest.mark.parametrize(
     ("dynamics", "options"),
     [
