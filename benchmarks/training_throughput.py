@@ -46,6 +46,7 @@ from pathlib import Path
 from typing import Any
 
 from machine import cpu_name, git_sha
+from profile_training import ENVS as PROFILED_ENVS
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -65,21 +66,8 @@ WORKLOADS: dict[str, dict[str, Any]] = {
         "env_kwargs": {"dynamics": "quad", "dynamics_preset": "crazyflie2"},
         "learner_overrides": {},
     },
-    "oa": {
-        "id": "DiffAero/ObstacleAvoidance-v0",
-        "env_kwargs": {
-            "dynamics": "pmc",
-            "sensor": "camera",
-            "rewards": {"loss_weights": {"oa": 10.0}, "oa_ground": True, "oa_top": True},
-        },
-        "learner_overrides": {
-            "encoder": "cnn",
-            "normalize_obs": True,
-            "lr_schedule": "linear",
-            "lr_schedule_steps": 5_242_880,
-            "lr_final_ratio": 0.1,
-        },
-    },
+    # the OA 9x16 SHA2C recipe that profile_training.py profiles (one definition)
+    "oa": {k: v for k, v in PROFILED_ENVS["oa"].items() if k != "eval_every"},
 }
 
 
