@@ -180,7 +180,6 @@ class BatchedEnv:
             self.generator.manual_seed(int(seed))
             self._seed = int(seed)
             self._row_streams = row_streams(self._seed, self.num_envs, self.device)
-            self.task.on_reseed()
         obs, priv = self._reset_rows(mask, reseeded=seed is not None)
         return map_obs(Tensor.detach, self._public(obs)), {"state": priv.detach()}
 
@@ -321,7 +320,6 @@ class BatchedEnv:
             )
             for k in (2, 3)
         ]
-        task.on_reseed()  # draws made ahead from the scratch generator are dropped
         # (task draws, parameter draws) of the rows with keys [k]
         reset_noise = self._reset_noise = KeyedNoise(examples[0], examples[1], device)
 

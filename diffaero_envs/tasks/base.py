@@ -138,9 +138,6 @@ class Task:
         """Start positions ``[N, A, 3]`` and task state from :meth:`episode_noise` (pure)."""
         raise NotImplementedError
 
-    def on_reseed(self) -> None:
-        """Called when the env's generator is re-seeded (drop draws made ahead; default none)."""
-
     @property
     def draws_per_step(self) -> bool:
         """Whether :meth:`prepare_step` draws from the generator (tasks that override it do)."""

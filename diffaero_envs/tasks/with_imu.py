@@ -102,10 +102,6 @@ class WithImu(Task):
         imu = initial_imu_state(self.imu_cfg, noise[1], self.config.randomize)
         return start, WithImuState(inner, imu)
 
-    def on_reseed(self) -> None:
-        """The inner task's draws made ahead are dropped."""
-        self.inner.on_reseed()
-
     def prepare_step(self, task_state: WithImuState, generator: torch.Generator) -> WithImuState:
         """Draw the IMU's noise of the coming step (and whatever the inner task draws)."""
         inner = self.inner.prepare_step(task_state.inner, generator)
